@@ -1,0 +1,465 @@
+"""TOML configs -> validated, frozen run config + parameter pytrees.
+
+A config is a TOML document with sections ``run``, ``plant``, ``disturbance``, ``noise``,
+``actuator``, ``observer``, ``controller``, ``reference`` and ``task`` (see
+``configs/two_link_paper.toml``, which is also the packaged default).  Jobs may add their own
+top-level sections (``tune``, ``sweep``, ...), validated by the job.
+
+Plants and controllers are chosen by ``kind``; each kind registers its schema and a builder
+in :data:`PLANTS` / :data:`CONTROLLERS`, so new kinds plug in without touching the loop.
+
+Every error is a :class:`ConfigError` with a one-line message naming the field and the value.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import importlib.resources
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffctrl import actuators, core, references
+from diffctrl.controllers import blf
+from diffctrl.disturbances import DisturbanceParams
+from diffctrl.observers import hybrid, levant, ndo
+from diffctrl.plants import two_link
+
+DEFAULT_CONFIG = "two_link_paper.toml"
+
+
+class ConfigError(ValueError):
+    """A user mistake in a config: the message is one line naming the field and the value."""
+
+
+# ----------------------------------------------------------------------------------------------
+# A tiny schema language.
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    kind: str  # "float" | "int" | "bool" | "str" | "vec" (n floats, scalar broadcast) | "matrix"
+    default: Any = None  # None: required
+    positive: bool = False
+    nonneg: bool = False
+    choices: tuple = ()
+    doc: str = ""
+
+
+def _fmt(v) -> str:
+    return repr(v) if isinstance(v, str) else str(v)
+
+
+def _check(path: str, f: Field, v, n: int | None):
+    def bad(msg):
+        raise ConfigError(f"{path} {msg}, got {_fmt(v)}")
+
+    is_num = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)
+    if f.kind == "float":
+        if not is_num(v):
+            bad("must be a number")
+        v = float(v)
+        if not math.isfinite(v):
+            bad("must be finite")
+    elif f.kind == "int":
+        if not isinstance(v, int) or isinstance(v, bool):
+            bad("must be an integer")
+    elif f.kind == "bool":
+        if not isinstance(v, bool):
+            bad("must be true or false")
+    elif f.kind == "str":
+        if not isinstance(v, str):
+            bad("must be a string")
+        if f.choices and v not in f.choices:
+            bad(f"must be one of {', '.join(f.choices)}")
+        return v
+    elif f.kind in ("vec", "matrix") and v == [] and f.default == []:
+        return []  # optional, unset
+    elif f.kind == "vec":
+        if is_num(v):
+            v = [float(v)] * (n or 1)
+        if not (isinstance(v, list) and all(is_num(x) for x in v)):
+            bad(f"must be a number or a list of {n} numbers")
+        if n is not None and len(v) != n:
+            bad(f"must have {n} entries (one per joint)")
+        v = [float(x) for x in v]
+        if not all(math.isfinite(x) for x in v):
+            bad("must be finite")
+    elif f.kind == "matrix":
+        if not (isinstance(v, list) and all(isinstance(r, list) and all(is_num(x) for x in r) for r in v)):
+            bad("must be a list of lists of numbers")
+        if n is not None and len(v) != n:
+            bad(f"must have {n} rows (one per joint)")
+        if len({len(r) for r in v}) > 1:
+            bad("must have rows of equal length")
+        return [[float(x) for x in r] for r in v]
+    vals = v if isinstance(v, list) else [v]
+    if f.positive and not all(x > 0 for x in vals):
+        bad("must be > 0")
+    if f.nonneg and not all(x >= 0 for x in vals):
+        bad("must be >= 0")
+    return v
+
+
+def validate_section(name: str, raw: dict, schema: dict[str, Field], n: int | None,
+                     allow_sub: tuple = ()) -> dict:
+    """Fill defaults, reject unknown keys, check types and signs."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{name} must be a table, got {_fmt(raw)}")
+    out = {}
+    for key in raw:
+        if key not in schema and key not in allow_sub:
+            raise ConfigError(f"unknown key {name}.{key} (known: {', '.join(sorted(schema))})")
+    for key, f in schema.items():
+        if key in raw:
+            out[key] = _check(f"{name}.{key}", f, raw[key], n)
+        elif f.default is None:
+            raise ConfigError(f"missing required key {name}.{key}")
+        else:
+            out[key] = _check(f"{name}.{key}", f, copy.deepcopy(f.default), n)
+    for key in allow_sub:
+        if key in raw:
+            out[key] = raw[key]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Schemas of the shared sections.
+
+RUN = {
+    "horizon": Field("float", 20.0, positive=True, doc="simulated time (s)"),
+    "dt": Field("float", 1e-4, positive=True, doc="control period (s)"),
+    "substeps": Field("int", 1, positive=True, doc="RK4 steps per control period"),
+    "sample_every": Field("int", 1, positive=True, doc="position sampled every N control steps"),
+    "steady_start": Field("float", 5.0, nonneg=True, doc="start of the steady-state window (s)"),
+    "save_every": Field("int", 100, positive=True, doc="trajectory decimation for plots"),
+    "dtype": Field("str", "float32", choices=("float32", "float64")),
+    "seed": Field("int", 0, nonneg=True),
+    "unroll": Field("int", 1, positive=True, doc="lax.scan unroll factor"),
+}
+DISTURBANCE = {
+    "amplitude": Field("vec", [10.0, 10.0], doc="N·m, Eq. (48)"),
+    "rise_rate": Field("float", 0.28, nonneg=True, doc="1/s"),
+    "omega": Field("vec", [0.5 * math.pi] * 2, doc="rad/s"),
+    "phase": Field("vec", [0.0, 0.5 * math.pi], doc="rad"),
+}
+NOISE = {"position_std": Field("float", 0.0, nonneg=True, doc="rad")}
+ACTUATOR = {
+    "deadzone": Field("str", "paper", choices=actuators.DEADZONE_FORMS),
+    "b_r": Field("vec", 2.5), "b_l": Field("vec", -4.5),
+    "m_r": Field("vec", 1.0, positive=True), "m_l": Field("vec", 1.0, positive=True),
+    "compensate": Field("bool", True),
+    "nominal_b_r": Field("vec", [], doc="compensator's b_r (default: b_r)"),
+    "nominal_b_l": Field("vec", [], doc="compensator's b_l (default: b_l)"),
+    "saturation": Field("bool", True),
+    "tau_max": Field("vec", 50.0, positive=True, doc="N·m"),
+    "hysteresis": Field("bool", False),
+    "hysteresis_a": Field("vec", 1.0, nonneg=True),
+    "hysteresis_c": Field("vec", 1.0, positive=True),
+    "hysteresis_b": Field("vec", 0.8, nonneg=True),
+}
+OBSERVER = {
+    "l1": Field("vec", 10.0, positive=True), "l2": Field("vec", 15.0, positive=True),
+    "l3": Field("vec", 15.0, positive=True),
+    "lipschitz": Field("vec", 100.0, positive=True, doc="L of the Lipschitz scaling"),
+    "ndo_c1": Field("vec", 40.0, positive=True), "ndo_c2": Field("vec", 400.0, positive=True),
+    "use_ndo": Field("bool", True), "model_input": Field("bool", True),
+    "smooth": Field("bool", False), "eps": Field("float", 1e-3, positive=True),
+}
+REFERENCE = {
+    "kind": Field("str", "sum_of_sines", choices=("sum_of_sines",)),
+    "preset": Field("str", "paper_51", choices=("paper_51", "paper_54", "custom")),
+    "offset": Field("vec", []), "amplitude": Field("matrix", []),
+    "omega": Field("matrix", []), "phase": Field("matrix", []),
+}
+TASK = {"constraint": Field("vec", [], doc="output bound |q_i| < constraint_i (default: k_a)")}
+
+
+# ----------------------------------------------------------------------------------------------
+# Plants and controllers by kind.
+
+
+class BuildContext(NamedTuple):
+    n: int
+    dtype: Any
+    dt: float
+    substeps: int
+    sample_every: int
+    model: Any  # RigidBodyModel (nominal dynamics)
+    nominal: Any  # nominal model params
+    disturbance: DisturbanceParams
+    cfg: dict  # the whole validated config
+
+
+class PlantKind(NamedTuple):
+    schema: dict
+    n_joints: Callable[[dict], int]
+    # build(section, ctx_without_model) -> (component, params, model, nominal params)
+    build: Callable
+
+
+class ControllerKind(NamedTuple):
+    schema: dict
+    build: Callable  # build(section, ctx) -> (component, params)
+    k_a: Callable[[dict], list | None]  # the barrier bound the controller enforces, if any
+
+
+TWO_LINK = {
+    "kind": Field("str", "two_link"),
+    "m1": Field("float", 1.950, positive=True), "m2": Field("float", 1.835, positive=True),
+    "l1": Field("float", 0.3035, positive=True), "l2": Field("float", 0.208, positive=True),
+    "g": Field("float", 9.81, nonneg=True),
+    "delta": Field("float", 0.2, doc="true = (1 + delta) nominal, Eq. (47)"),
+    "viscous": Field("vec", 0.0, nonneg=True),
+    "q0": Field("vec", 0.0), "qd0": Field("vec", 0.0),
+}
+
+
+def _build_two_link(sec: dict, ctx: BuildContext):
+    a = lambda x: jnp.asarray(x, ctx.dtype)
+    nominal = two_link.TwoLinkParams(m1=a(sec["m1"]), m2=a(sec["m2"]), l1=a(sec["l1"]),
+                                     l2=a(sec["l2"]), g=a(sec["g"]))
+    if sec["delta"] <= -1.0:
+        raise ConfigError(f"plant.delta must be > -1 (true = (1 + delta) nominal), got {sec['delta']}")
+    params = two_link.PlantParams(model=nominal, delta=a(sec["delta"]), viscous=a(sec["viscous"]),
+                                  disturbance=ctx.disturbance, q0=a(sec["q0"]), qd0=a(sec["qd0"]))
+    comp = two_link.make_plant(two_link.PlantConfig(dt=ctx.dt, substeps=ctx.substeps))
+    return comp, params, two_link.MODEL, nominal
+
+
+PLANTS: dict[str, PlantKind] = {"two_link": PlantKind(TWO_LINK, lambda sec: 2, _build_two_link)}
+
+BLF = {
+    "kind": Field("str", "blf"),
+    "k_a": Field("vec", 100.0, positive=True, doc="barrier bound, Eq. (27)"),
+    "k_1": Field("vec", 100.0, positive=True, doc="virtual-control gain, Eq. (32)"),
+    "K": Field("vec", 5.0, positive=True, doc="diag K, Eq. (38)"),
+    "compensate_disturbance": Field("bool", True),
+}
+
+
+def _build_blf(sec: dict, ctx: BuildContext):
+    a = lambda x: jnp.asarray(x, ctx.dtype)
+    params = blf.BLFParams(k_a=a(sec["k_a"]), k_1=a(sec["k_1"]), K=a(sec["K"]), model=ctx.nominal)
+    comp = blf.make_blf_controller(blf.BLFConfig(sec["compensate_disturbance"]), ctx.model)
+    return comp, params
+
+
+CONTROLLERS: dict[str, ControllerKind] = {"blf": ControllerKind(BLF, _build_blf, lambda sec: sec["k_a"])}
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading.
+
+SECTIONS = ("run", "plant", "disturbance", "noise", "actuator", "observer", "controller",
+            "reference", "task")
+
+
+def default_config_text() -> str:
+    return importlib.resources.files("diffctrl.configs").joinpath(DEFAULT_CONFIG).read_text()
+
+
+def parse_value(text: str):
+    """A --set value: any TOML value (number, bool, list, quoted string); else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict, overrides: list[str] | None) -> dict:
+    """Apply ``key.path=value`` overrides (values parsed as TOML) to a raw config dict."""
+    raw = copy.deepcopy(raw)
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, text = item.split("=", 1)
+        parts = key.strip().split(".")
+        if not all(parts):
+            raise ConfigError(f"--set has an empty key part, got {item!r}")
+        node = raw
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {key}: {p} is not a table")
+        node[parts[-1]] = parse_value(text.strip())
+    return raw
+
+
+def load_raw(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
+    """Read a TOML config (the packaged paper case when ``path`` is None) and apply overrides."""
+    if path is None:
+        text, where = default_config_text(), f"<default {DEFAULT_CONFIG}>"
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        text, where = p.read_text(), str(path)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: invalid TOML: {exc}") from None
+    return apply_overrides(raw, overrides)
+
+
+def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
+    """Validate a raw config; returns the full config with every default filled in."""
+    for name in raw:
+        if name not in SECTIONS and name not in extra_sections:
+            raise ConfigError(f"unknown section [{name}] (known: {', '.join(SECTIONS + extra_sections)})")
+    cfg = {"run": validate_section("run", raw.get("run", {}), RUN, None)}
+    run = cfg["run"]
+    n_steps = run["horizon"] / run["dt"]
+    if abs(n_steps - round(n_steps)) > 1e-6 * max(1.0, n_steps):
+        raise ConfigError(f"run.horizon = {run['horizon']} is not a multiple of run.dt = {run['dt']}")
+    if run["steady_start"] >= run["horizon"]:
+        raise ConfigError(f"run.steady_start = {run['steady_start']} must be below run.horizon = {run['horizon']}")
+    steps = int(round(n_steps))
+    if steps % run["save_every"]:
+        raise ConfigError(f"run.save_every = {run['save_every']} must divide the {steps} steps of the horizon")
+
+    plant_raw = raw.get("plant", {})
+    kind = plant_raw.get("kind", "two_link")
+    if kind not in PLANTS:
+        raise ConfigError(f"plant.kind must be one of {', '.join(PLANTS)}, got {_fmt(kind)}")
+    pk = PLANTS[kind]
+    n = pk.n_joints(plant_raw)
+    cfg["plant"] = validate_section("plant", plant_raw, pk.schema, n)
+    cfg["disturbance"] = validate_section("disturbance", raw.get("disturbance", {}), DISTURBANCE, n)
+    cfg["noise"] = validate_section("noise", raw.get("noise", {}), NOISE, n)
+    cfg["actuator"] = validate_section("actuator", raw.get("actuator", {}), ACTUATOR, n)
+    for side in ("b_r", "b_l"):
+        if not cfg["actuator"]["nominal_" + side]:
+            cfg["actuator"]["nominal_" + side] = list(cfg["actuator"][side])
+    if any(r < l for r, l in zip(cfg["actuator"]["b_r"], cfg["actuator"]["b_l"])):
+        raise ConfigError(f"actuator.b_r = {cfg['actuator']['b_r']} must be >= actuator.b_l = {cfg['actuator']['b_l']}")
+    cfg["observer"] = validate_section("observer", raw.get("observer", {}), OBSERVER, n)
+
+    ctrl_raw = raw.get("controller", {})
+    ckind = ctrl_raw.get("kind", "blf")
+    if ckind not in CONTROLLERS:
+        raise ConfigError(f"controller.kind must be one of {', '.join(CONTROLLERS)}, got {_fmt(ckind)}")
+    ck = CONTROLLERS[ckind]
+    cfg["controller"] = validate_section("controller", ctrl_raw, ck.schema, n)
+
+    ref = validate_section("reference", raw.get("reference", {}), REFERENCE, None)
+    if ref["preset"] != "custom":
+        ref.update(references.paper_two_link() if ref["preset"] == "paper_51" else references.paper_jaka())
+    for key in ("offset", "amplitude", "omega", "phase"):
+        f = REFERENCE[key]
+        ref[key] = _check(f"reference.{key}", f, ref[key], n)
+    if not ref["amplitude"] or not (len(ref["amplitude"][0]) == len(ref["omega"][0]) == len(ref["phase"][0])):
+        raise ConfigError(f"reference.amplitude, omega and phase must be {n} rows of equal length, "
+                          f"got amplitude={ref['amplitude']}")
+    cfg["reference"] = ref
+
+    cfg["task"] = validate_section("task", raw.get("task", {}), TASK, n)
+    k_a = ck.k_a(cfg["controller"])
+    if not cfg["task"]["constraint"]:
+        if k_a is None:
+            raise ConfigError(f"task.constraint is required with controller.kind = {ckind!r}")
+        cfg["task"]["constraint"] = list(k_a)
+    xd_max = references.max_abs(_reference_params(ref, np.float64), run["horizon"])
+    bound = np.asarray(k_a if k_a is not None else cfg["task"]["constraint"])
+    field = "controller.k_a" if k_a is not None else "task.constraint"
+    if np.any(bound <= xd_max):
+        raise ConfigError(f"{field} = {list(map(float, bound))} must exceed max |x_d| = "
+                          f"{[round(float(x), 4) for x in xd_max]} (BLF infeasible from the start)")
+    q0 = np.asarray(cfg["plant"].get("q0", [0.0] * n))
+    if np.any(np.abs(q0) >= bound):
+        raise ConfigError(f"plant.q0 = {list(q0)} must lie inside {field} = {list(map(float, bound))}")
+    for name in extra_sections:
+        if name in raw:
+            cfg[name] = raw[name]
+    return cfg
+
+
+def _reference_params(ref: dict, dtype) -> references.SumOfSinesParams:
+    a = lambda x: jnp.asarray(x, dtype) if dtype is not np.float64 else np.asarray(x, np.float64)
+    return references.SumOfSinesParams(offset=a(ref["offset"]), amplitude=a(ref["amplitude"]),
+                                       omega=a(ref["omega"]), phase=a(ref["phase"]))
+
+
+# ----------------------------------------------------------------------------------------------
+# Building the loop.
+
+
+class Sim(NamedTuple):
+    """Everything one config describes: the wired loop, its params, the validated config."""
+
+    loop: core.Loop
+    params: core.LoopParams
+    config: dict
+    seed: int
+
+
+def build(cfg: dict) -> Sim:
+    """Build the loop and its parameter pytree from a *validated* config."""
+    run = cfg["run"]
+    if run["dtype"] == "float64" and not jax.config.jax_enable_x64:
+        raise ConfigError('run.dtype = "float64" needs jax_enable_x64: call '
+                          'jax.config.update("jax_enable_x64", True) first (the CLI does this)')
+    dtype = jnp.float64 if run["dtype"] == "float64" else jnp.float32
+    a = lambda x: jnp.asarray(x, dtype)
+    dt = run["dt"]
+    n_steps = int(round(run["horizon"] / dt))
+    dist = DisturbanceParams(amplitude=a(cfg["disturbance"]["amplitude"]),
+                             rise_rate=a(cfg["disturbance"]["rise_rate"]),
+                             omega=a(cfg["disturbance"]["omega"]), phase=a(cfg["disturbance"]["phase"]))
+    pk = PLANTS[cfg["plant"]["kind"]]
+    n = pk.n_joints(cfg["plant"])
+    ctx = BuildContext(n=n, dtype=dtype, dt=dt, substeps=run["substeps"], sample_every=run["sample_every"],
+                       model=None, nominal=None, disturbance=dist, cfg=cfg)
+    plant, plant_params, model, nominal = pk.build(cfg["plant"], ctx)
+    ctx = ctx._replace(model=model, nominal=nominal)
+
+    act = cfg["actuator"]
+    acfg = actuators.ActuatorConfig(deadzone=act["deadzone"], compensate=act["compensate"],
+                                    hysteresis=act["hysteresis"], saturation=act["saturation"],
+                                    inverse_span=_inverse_span(act))
+    dz = lambda br, bl: actuators.DeadzoneParams(b_r=a(br), b_l=a(bl), m_r=a(act["m_r"]), m_l=a(act["m_l"]))
+    aparams = actuators.ActuatorParams(
+        deadzone=dz(act["b_r"], act["b_l"]), deadzone_nominal=dz(act["nominal_b_r"], act["nominal_b_l"]),
+        hysteresis=actuators.HysteresisParams(a=a(act["hysteresis_a"]), c=a(act["hysteresis_c"]),
+                                              b=a(act["hysteresis_b"])),
+        tau_max=a(act["tau_max"]))
+
+    ob = cfg["observer"]
+    ocfg = hybrid.HybridConfig(dt=dt, smooth=ob["smooth"], use_ndo=ob["use_ndo"],
+                               model_input=ob["model_input"], sample_every=run["sample_every"])
+    oparams = hybrid.HybridParams(
+        levant=levant.LevantParams(l1=a(ob["l1"]), l2=a(ob["l2"]), l3=a(ob["l3"]),
+                                   lipschitz=a(ob["lipschitz"]), eps=a(ob["eps"])),
+        ndo=ndo.NDOParams(c1=a(ob["ndo_c1"]), c2=a(ob["ndo_c2"])), model=nominal)
+
+    controller, cparams = CONTROLLERS[cfg["controller"]["kind"]].build(cfg["controller"], ctx)
+    loop_cfg = core.LoopConfig(n_joints=n, dt=dt, n_steps=n_steps, sample_every=run["sample_every"],
+                               steady_start=run["steady_start"], save_every=run["save_every"],
+                               noise=cfg["noise"]["position_std"] > 0, unroll=run["unroll"])
+    loop = core.make_loop(loop_cfg, plant=plant, actuator=actuators.make_actuator(acfg),
+                          observer=hybrid.make_hybrid_observer(ocfg, model), controller=controller,
+                          reference=references.sum_of_sines)
+    params = core.LoopParams(plant=plant_params, actuator=aparams, observer=oparams, controller=cparams,
+                             reference=_reference_params(cfg["reference"], dtype),
+                             constraint=a(cfg["task"]["constraint"]),
+                             noise_std=a(cfg["noise"]["position_std"]))
+    return Sim(loop=loop, params=params, config=cfg, seed=run["seed"])
+
+
+def _inverse_span(act: dict) -> float:
+    """Paper deadzone: the inverse table must reach D_r(u) >= 1.2 tau_max (peaks at π/2 + 2πk)."""
+    need = 1.2 * max(act["tau_max"])
+    b_r = max(act["nominal_b_r"])
+    k = math.ceil((b_r + need / 4.0 - math.pi / 2) / (2 * math.pi))
+    return max(math.pi / 2 + 2 * math.pi * k - b_r, 0.0) + math.pi
+
+
+def load(path: str | Path | None = None, overrides: list[str] | None = None,
+         extra_sections: tuple[str, ...] = ()) -> Sim:
+    """Read, validate and build a config in one call (the packaged paper case by default)."""
+    return build(validate(load_raw(path, overrides), extra_sections))

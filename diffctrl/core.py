@@ -1,0 +1,285 @@
+"""The component protocol and the one place where the closed loop is composed.
+
+Every component is built by a factory ``make_x(config, ...) -> Component(init, step)``:
+
+* ``init(params, ...) -> state``
+* ``step(params, state, inputs) -> (state, outputs)``
+
+A plant's state must expose ``.q`` and ``.qd`` (the true joint position and velocity); that is
+all the loop reads from it.
+
+Both are pure.  ``params`` and ``state`` are pytrees of float arrays (NamedTuples), so
+``jax.grad``, ``jax.vmap`` and optax work on them unchanged; everything that changes the code
+path (sizes, flags, integrator choices) lives in the frozen, hashable config closed over by the
+factory.
+
+:func:`make_loop` wires reference -> observer -> controller -> actuator -> plant into one step,
+and :func:`rollout` runs it with ``lax.scan``.  Time stepping per control step k (t_k = k dt):
+
+1. measure y_k = q(t_k) (+ noise), held for ``sample_every`` control steps (multi-rate sampling);
+2. advance the observer (explicit Euler) with y_k and the model torque of step k-1;
+3. compute the control at t_k from the estimates and the reference;
+4. pass it through the actuator chain (compensation, deadzone, hysteresis, saturation);
+5. integrate the plant over [t_k, t_k + dt] with the torque held (zero-order hold).
+
+Batching is ``vmap`` outside: nothing inside a component knows it is batched.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from diffctrl import metrics as metrics_lib
+
+
+class Component(NamedTuple):
+    """A pair of pure functions ``init(params, ...) -> state``, ``step(params, state, inputs)``."""
+
+    init: Callable[..., Any]
+    step: Callable[..., Any]
+
+
+# ----------------------------------------------------------------------------------------------
+# Signals passed between components.  Shapes: n = number of joints.
+
+
+class Reference(NamedTuple):
+    """Desired trajectory at one instant: x_d, its first and second time derivative, each (n,)."""
+
+    xd: jax.Array
+    xd_dot: jax.Array
+    xd_ddot: jax.Array
+
+
+class ObserverInput(NamedTuple):
+    y: jax.Array  # (n,) measured (possibly held) joint position
+    tau: jax.Array  # (n,) model torque of the previous control step
+    fresh: jax.Array  # () 1.0 when y is a new sample this step, else 0.0
+
+
+class ObserverOutput(NamedTuple):
+    q_hat: jax.Array  # (n,) position estimate x̂1
+    qd_hat: jax.Array  # (n,) velocity estimate x̂2
+    qdd_hat: jax.Array  # (n,) acceleration estimate x̂3
+    d_hat: jax.Array  # (n,) lumped disturbance estimate, acceleration level (rad/s^2)
+    f: jax.Array  # (n,) nominal-model acceleration M0^-1 (tau - C0 qd_hat - G0) used above
+
+
+class ControllerInput(NamedTuple):
+    t: jax.Array  # () time
+    y: jax.Array  # (n,) latest measurement
+    obs: ObserverOutput
+    ref: Reference
+
+
+class ActuatorOutput(NamedTuple):
+    u: jax.Array  # (n,) command sent to the drive (after controller-side compensation)
+    applied: jax.Array  # (n,) torque that reaches the joint
+    model: jax.Array  # (n,) torque the controller believes is applied (fed to the observer)
+    saturated: jax.Array  # (n,) 1.0 where the output limit is active
+    excess: jax.Array  # (n,) how far the demanded torque exceeds the limit (>= 0), for penalties
+
+
+class PlantInput(NamedTuple):
+    tau: jax.Array  # (n,) applied joint torque, held over the step
+    t: jax.Array  # () start time of the step
+
+
+class PlantOutput(NamedTuple):
+    q: jax.Array  # (n,) position at the start of the step
+    qd: jax.Array  # (n,) velocity at the start of the step
+    qdd: jax.Array  # (n,) acceleration at the start of the step under the applied torque
+
+
+# ----------------------------------------------------------------------------------------------
+# The closed loop.
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """How the loop is run (static): control period, horizon, rates, what is recorded."""
+
+    n_joints: int
+    dt: float  # control period (s)
+    n_steps: int  # horizon / dt
+    sample_every: int = 1  # position sampled every this many control steps (zero-order hold)
+    steady_start: float = 5.0  # start of the steady-state metrics window (s)
+    save_every: int = 1  # trajectory decimation (trajectory mode only)
+    noise: bool = False  # add Gaussian position-measurement noise (needs a key)
+    unroll: int = 1  # lax.scan unroll factor of the time loop
+    checkpoint: bool = False  # jax.checkpoint the scan body (bounded reverse-mode memory)
+
+    def __post_init__(self):
+        if self.n_steps % self.save_every:
+            raise ValueError(f"n_steps={self.n_steps} is not a multiple of save_every={self.save_every}")
+
+
+class LoopParams(NamedTuple):
+    """Every number of one closed-loop scenario; a pytree, so it can be vmapped and differentiated."""
+
+    plant: Any
+    actuator: Any
+    observer: Any
+    controller: Any
+    reference: Any
+    constraint: jax.Array  # (n,) output constraint |q_i| < constraint_i (the barrier bound)
+    noise_std: jax.Array  # () position measurement noise standard deviation (rad)
+
+
+class Loop(NamedTuple):
+    """The wired components and the run config; build with :func:`make_loop`."""
+
+    config: LoopConfig
+    plant: Component
+    actuator: Component
+    observer: Component
+    controller: Component
+    reference: Callable[[Any, jax.Array], Reference]
+
+
+class Carry(NamedTuple):
+    plant: Any
+    actuator: Any
+    observer: Any
+    controller: Any
+    y_held: jax.Array
+    tau_model: jax.Array
+    tau_prev: jax.Array
+    qdd_prev: jax.Array
+    acc: metrics_lib.Accumulator
+
+
+class StepRecord(NamedTuple):
+    """One saved sample of a trajectory (trajectory mode)."""
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    qdd: jax.Array
+    xd: jax.Array
+    xd_dot: jax.Array
+    q_hat: jax.Array
+    qd_hat: jax.Array
+    qdd_hat: jax.Array
+    d_hat: jax.Array
+    d_true: jax.Array
+    tau_cmd: jax.Array
+    tau_applied: jax.Array
+
+
+class RolloutResult(NamedTuple):
+    metrics: dict
+    trajectory: StepRecord | None
+
+
+def make_loop(config: LoopConfig, *, plant: Component, actuator: Component, observer: Component,
+              controller: Component, reference: Callable[[Any, jax.Array], Reference]) -> Loop:
+    return Loop(config, plant, actuator, observer, controller, reference)
+
+
+def _init_carry(loop: Loop, params: LoopParams) -> Carry:
+    n = loop.config.n_joints
+    plant_state = loop.plant.init(params.plant)
+    y0 = plant_state.q
+    dtype = y0.dtype
+    zeros = jnp.zeros((n,), dtype)
+    return Carry(
+        plant=plant_state,
+        actuator=loop.actuator.init(params.actuator),
+        observer=loop.observer.init(params.observer, y0),
+        controller=loop.controller.init(params.controller),
+        y_held=y0,
+        tau_model=zeros,
+        tau_prev=zeros,
+        qdd_prev=zeros,
+        acc=metrics_lib.init(n, dtype),
+    )
+
+
+def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, StepRecord]:
+    cfg = loop.config
+    dtype = carry.y_held.dtype
+    t = (k * cfg.dt).astype(dtype)
+
+    # 1. measurement (zero-order-held every `sample_every` steps)
+    q_true, qd_true = carry.plant.q, carry.plant.qd
+    y = q_true
+    if cfg.noise:
+        y = y + params.noise_std * jax.random.normal(jax.random.fold_in(key, k), y.shape, dtype)
+    if cfg.sample_every > 1:
+        fresh = (k % cfg.sample_every == 0)
+        y = jnp.where(fresh, y, carry.y_held)
+        fresh = fresh.astype(dtype)
+    else:
+        fresh = jnp.ones((), dtype)
+
+    # 2. observer, with the model torque of the previous step
+    obs_state, obs = loop.observer.step(params.observer, carry.observer,
+                                        ObserverInput(y=y, tau=carry.tau_model, fresh=fresh))
+    # 3. control at t_k
+    ref = loop.reference(params.reference, t)
+    ctrl_state, tau_cmd = loop.controller.step(params.controller, carry.controller,
+                                               ControllerInput(t=t, y=y, obs=obs, ref=ref))
+    # 4. actuator chain
+    act_state, act = loop.actuator.step(params.actuator, carry.actuator, tau_cmd)
+    # 5. plant over [t_k, t_k + dt]
+    plant_state, pout = loop.plant.step(params.plant, carry.plant, PlantInput(tau=act.applied, t=t))
+
+    # lumped disturbance actually felt at step k-1 (acceleration level), for the observer error
+    d_true = carry.qdd_prev - obs.f
+    e = q_true - ref.xd
+    acc = metrics_lib.update(
+        carry.acc, t=t, steady_start=cfg.steady_start, e=e, q=q_true, constraint=params.constraint,
+        qd_err=obs.qd_hat - qd_true, qdd_err=obs.qdd_hat - pout.qdd, d_err=obs.d_hat - d_true,
+        tau_cmd=tau_cmd, tau_prev=carry.tau_prev, tau_applied=act.applied, saturated=act.saturated, excess=act.excess,
+        first=(k == 0))
+    new = Carry(plant=plant_state, actuator=act_state, observer=obs_state, controller=ctrl_state,
+                y_held=y, tau_model=act.model, tau_prev=tau_cmd, qdd_prev=pout.qdd, acc=acc)
+    rec = StepRecord(t=t, q=q_true, qd=qd_true, qdd=pout.qdd, xd=ref.xd, xd_dot=ref.xd_dot,
+                     q_hat=obs.q_hat, qd_hat=obs.qd_hat, qdd_hat=obs.qdd_hat, d_hat=obs.d_hat,
+                     d_true=d_true, tau_cmd=tau_cmd, tau_applied=act.applied)
+    return new, rec
+
+
+def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
+            trajectory: bool = False) -> RolloutResult:
+    """Run one closed-loop rollout with ``lax.scan``; pure, so ``jit``/``vmap``/``grad`` apply.
+
+    Returns the per-rollout metrics (see :mod:`diffctrl.metrics`) and, with ``trajectory=True``,
+    a :class:`StepRecord` of arrays sampled every ``config.save_every`` steps.
+    """
+    cfg = loop.config
+    if key is None:
+        if cfg.noise:
+            raise ValueError("rollout: config.noise=True needs a PRNG key")
+        key = jax.random.PRNGKey(0)
+    carry = _init_carry(loop, params)
+
+    def body(c, k):
+        return _step(loop, params, key, c, k)
+
+    if cfg.checkpoint:
+        body = jax.checkpoint(body)
+
+    n_outer = cfg.n_steps // cfg.save_every
+    ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(n_outer, cfg.save_every)
+
+    if trajectory:
+        def outer(c, ks_inner):
+            c, recs = jax.lax.scan(body, c, ks_inner, unroll=min(cfg.unroll, cfg.save_every))
+            return c, jax.tree.map(lambda r: r[0], recs)
+
+        carry, traj = jax.lax.scan(outer, carry, ks)
+    else:
+        def body_no_rec(c, k):
+            c, _ = body(c, k)
+            return c, None
+
+        carry, _ = jax.lax.scan(body_no_rec, carry, ks.reshape(-1), unroll=cfg.unroll)
+        traj = None
+    m = metrics_lib.finalize(carry.acc, n_steps=cfg.n_steps, dt=cfg.dt, steady_start=cfg.steady_start,
+                             constraint=params.constraint)
+    return RolloutResult(metrics=m, trajectory=traj)

@@ -1,0 +1,26 @@
+"""External disturbance τ_d(t) (Eq. (48)) in a general form; uncertainty of Eq. (47) lives in
+the plant (a relative scale of the true model), measurement noise in the loop.
+
+τ_d,i(t) = A_i (1 − exp(−β t)) sin(ω_i t + φ_i)
+
+Eq. (48) is A = (10, 10) N·m, β = 0.28 1/s, ω = (0.5π, 0.5π) rad/s, φ = (0, π/2) (the second
+joint's cos written as a phase-shifted sin).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class DisturbanceParams(NamedTuple):
+    amplitude: jax.Array  # (n,) N·m
+    rise_rate: jax.Array  # () 1/s, the β of the (1 − exp(−β t)) envelope
+    omega: jax.Array  # (n,) rad/s
+    phase: jax.Array  # (n,) rad
+
+
+def external_torque(p: DisturbanceParams, t) -> jax.Array:
+    """τ_d(t) of Eq. (48), shape (n,)."""
+    return p.amplitude * (1.0 - jnp.exp(-p.rise_rate * t)) * jnp.sin(p.omega * t + p.phase)

@@ -1,0 +1,84 @@
+"""Finite-time state observer, Eq. (11)/(52): Levant's recursive second-order robust exact
+differentiator on the measured position, optionally driven by a known model acceleration.
+
+Per joint, with e0 = z0 − y (explicit Euler, step h):
+
+    v0 = −l1 L^(1/3) |e0|^(2/3) sgn(e0) + z1
+    v1 = −l2 L^(1/2) |z1 − v0|^(1/2) sgn(z1 − v0) + z2 + a
+    ż2 = −l3 L sgn(z2 − (v1 − a))
+
+z0 ≈ q, z1 ≈ q̇ and z2 + a ≈ q̈.  With a = 0 this is exactly Levant (2003) (the paper's (52)
+with its sign and argument typos corrected, see docs/paper-notes.md).  In the hybrid observer
+a = f + d̂ (nominal model acceleration plus the disturbance estimate): z2 then only has to
+track the residual q̈ − f − d̂, whose derivative is far smaller than that of q̈, so a much
+smaller Lipschitz constant L — and a much smaller chattering floor — suffices.  This is how the
+disturbance estimate enters the state observer in (11).
+
+``smooth=True`` replaces sgn(x) by tanh(x/ε) and |x|^p sgn(x) by x (x² + ε²)^((p−1)/2) for
+gradient work; the exact form uses the double-where trick so its gradient is finite at 0.
+
+Multi-rate: when positions arrive every ``sample_every`` control steps, the model prediction
+runs every step and the correction terms act only on fresh samples, weighted by
+``sample_every`` (i.e. the differentiator is run at the sampling period).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class LevantParams(NamedTuple):
+    l1: jax.Array  # (n,)
+    l2: jax.Array  # (n,)
+    l3: jax.Array  # (n,)
+    lipschitz: jax.Array  # (n,) L, a bound on |d/dt (q̈ − a)|
+    eps: jax.Array  # () smoothing width (only with smooth=True)
+
+
+class LevantState(NamedTuple):
+    z0: jax.Array
+    z1: jax.Array
+    z2: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class LevantConfig:
+    dt: float
+    smooth: bool = False
+    sample_every: int = 1
+
+
+def sgn(x, eps, smooth: bool):
+    return jnp.tanh(x / eps) if smooth else jnp.sign(x)
+
+
+def spow(x, p: float, eps, smooth: bool):
+    """|x|^p sgn(x); smooth: x (x² + ε²)^((p − 1)/2); exact: finite (zero) gradient at x = 0."""
+    if smooth:
+        return x * (x * x + eps * eps) ** (0.5 * (p - 1.0))
+    nz = x != 0
+    safe = jnp.where(nz, x, 1.0)
+    return jnp.where(nz, jnp.sign(safe) * jnp.abs(safe) ** p, 0.0)
+
+
+def init(params: LevantParams, y0) -> LevantState:
+    z = jnp.zeros_like(y0)
+    return LevantState(z0=y0, z1=z, z2=z)
+
+
+def step(cfg: LevantConfig, params: LevantParams, state: LevantState, y, a, fresh):
+    """One Euler step.  Returns (state, (q̂, q̂̇, q̂̈))."""
+    h = cfg.dt
+    L = params.lipschitz
+    w = fresh * cfg.sample_every if cfg.sample_every > 1 else 1.0
+    z0, z1, z2 = state
+    c0 = -params.l1 * L ** (1.0 / 3.0) * spow(z0 - y, 2.0 / 3.0, params.eps, cfg.smooth)
+    v0 = w * c0 + z1
+    c1 = -params.l2 * jnp.sqrt(L) * spow(z1 - v0, 0.5, params.eps, cfg.smooth)
+    v1 = w * c1 + z2 + a
+    dz2 = -w * params.l3 * L * sgn(z2 - (v1 - a), params.eps, cfg.smooth)
+    new = LevantState(z0 + h * v0, z1 + h * v1, z2 + h * dz2)
+    return new, (new.z0, new.z1, new.z2 + a)

@@ -1,0 +1,1 @@
+"""Plants: the true arm the controller acts on (analytic 2-DOF; MJX JAKA Zu 7)."""

@@ -1,0 +1,153 @@
+"""The paper's 2-DOF planar arm, Eq. (46) with Table 1, and its plant component.
+
+Point masses m1, m2 at the tips of links of length l1, l2; q measured from the horizontal.
+The paper prints two typos in (46), corrected here (docs/paper-notes.md):
+
+* C21 = **+** m2 l1 l2 q̇1 sin q2 (the printed minus makes Ṁ − 2C non-skew and the free arm
+  gain energy);
+* G1 = (m1 + m2) l1 g cos q1 + m2 l2 g cos(q1 + q2) (the printed (m1 l2 + m2 l1) does not fit
+  the point-mass M).
+
+The true plant (Eq. (47)–(49)) is (1 + δ)·(M q̈ + C q̇ + G) + b q̇ = τ + τ_d(t), with δ = 0.2 in
+the paper, an optional viscous friction b and the external disturbance τ_d of Eq. (48).
+Controllers and observers only see the nominal model (δ = 0, no τ_d, no friction).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from diffctrl.core import Component, PlantOutput
+from diffctrl.disturbances import DisturbanceParams, external_torque
+from diffctrl.plants.common import RigidBodyModel, rk4_step, solve_spd
+
+N_JOINTS = 2
+
+
+class TwoLinkParams(NamedTuple):
+    """Table 1 of the paper (SI units)."""
+
+    m1: jax.Array
+    m2: jax.Array
+    l1: jax.Array
+    l2: jax.Array
+    g: jax.Array
+
+
+def default_params(dtype=None) -> TwoLinkParams:
+    """Table 1: m1 = 1.950 kg, m2 = 1.835 kg, l1 = 303.5 mm, l2 = 208 mm; g = 9.81 m/s²."""
+    f = lambda x: jnp.asarray(x, dtype)
+    return TwoLinkParams(m1=f(1.950), m2=f(1.835), l1=f(0.3035), l2=f(0.208), g=f(9.81))
+
+
+def _terms(p: TwoLinkParams, q, qd, v):
+    """(M(q), C(q, q̇) v, G(q)) of Eq. (46), sharing the trigonometry."""
+    c1, c2, s2 = jnp.cos(q[0]), jnp.cos(q[1]), jnp.sin(q[1])
+    c12 = jnp.cos(q[0] + q[1])
+    l1l2 = p.l1 * p.l2
+    m22 = p.m2 * p.l2 * p.l2
+    m12 = m22 + p.m2 * l1l2 * c2
+    m11 = p.m1 * p.l1 * p.l1 + p.m2 * (p.l1 * p.l1 + p.l2 * p.l2 + 2.0 * l1l2 * c2)
+    M = jnp.stack([jnp.stack([m11, m12]), jnp.stack([m12, m22])])
+    h = p.m2 * l1l2 * s2
+    # C = h [[-q̇2, -(q̇1 + q̇2)], [q̇1, 0]]
+    Cv = jnp.stack([-h * (qd[1] * v[0] + (qd[0] + qd[1]) * v[1]), h * qd[0] * v[0]])
+    g2 = p.m2 * p.l2 * p.g * c12
+    G = jnp.stack([(p.m1 + p.m2) * p.l1 * p.g * c1 + g2, g2])
+    return M, Cv, G
+
+
+def mass_matrix(params: TwoLinkParams, q) -> jax.Array:
+    """M(q) of Eq. (46), (2, 2), symmetric positive definite."""
+    return _terms(params, q, jnp.zeros_like(q), jnp.zeros_like(q))[0]
+
+
+def coriolis_matrix(params: TwoLinkParams, q, qd) -> jax.Array:
+    """C(q, q̇) of Eq. (46) with the corrected sign of C21, (2, 2)."""
+    h = params.m2 * params.l1 * params.l2 * jnp.sin(q[1])
+    return jnp.stack([jnp.stack([-h * qd[1], -h * (qd[0] + qd[1])]),
+                      jnp.stack([h * qd[0], jnp.zeros_like(h)])])
+
+
+def gravity(params: TwoLinkParams, q) -> jax.Array:
+    """G(q) of Eq. (46) with the corrected G1, (2,)."""
+    return _terms(params, q, jnp.zeros_like(q), jnp.zeros_like(q))[2]
+
+
+def potential_energy(params: TwoLinkParams, q) -> jax.Array:
+    """V(q) with ∂V/∂q = G(q): (m1 + m2) g l1 sin q1 + m2 g l2 sin(q1 + q2)."""
+    return ((params.m1 + params.m2) * params.g * params.l1 * jnp.sin(q[0])
+            + params.m2 * params.g * params.l2 * jnp.sin(q[0] + q[1]))
+
+
+def energy(params: TwoLinkParams, q, qd) -> jax.Array:
+    """Total mechanical energy ½ q̇ᵀ M q̇ + V(q)."""
+    return 0.5 * qd @ mass_matrix(params, q) @ qd + potential_energy(params, q)
+
+
+MODEL = RigidBodyModel(
+    n=N_JOINTS,
+    mass_matrix=mass_matrix,
+    coriolis=lambda p, q, qd, v: _terms(p, q, qd, v)[1],
+    gravity=gravity,
+    terms=_terms,
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# The plant component.
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantConfig:
+    dt: float  # control period: the plant advances this much per step
+    substeps: int = 1  # RK4 steps per control period
+
+
+class PlantParams(NamedTuple):
+    model: TwoLinkParams  # the true arm's Table-1 parameters
+    delta: jax.Array  # () relative model error of Eq. (47): true = (1 + delta) × nominal
+    viscous: jax.Array  # (2,) viscous joint friction, N·m·s/rad
+    disturbance: DisturbanceParams  # Eq. (48)
+    q0: jax.Array  # (2,) initial position
+    qd0: jax.Array  # (2,) initial velocity
+
+
+class PlantState(NamedTuple):
+    q: jax.Array
+    qd: jax.Array
+
+
+def acceleration(p: PlantParams, q, qd, tau, t) -> jax.Array:
+    """q̈ of the true plant (Eq. (46)–(49)) under applied torque tau at time t."""
+    M, Cqd, G = _terms(p.model, q, qd, qd)
+    ext = external_torque(p.disturbance, t)
+    rhs = (tau + ext - p.viscous * qd) / (1.0 + p.delta) - Cqd - G
+    return solve_spd(M, rhs)
+
+
+def make_plant(config: PlantConfig) -> Component:
+    """Plant component: fixed-step RK4 with the torque held over the control period."""
+    h = config.dt / config.substeps
+
+    def init(params: PlantParams) -> PlantState:
+        return PlantState(q=params.q0, qd=params.qd0)
+
+    def step(params: PlantParams, state: PlantState, inputs):
+        def f(t, x):
+            q, qd = x
+            return (qd, acceleration(params, q, qd, inputs.tau, t))
+
+        x = (state.q, state.qd)
+        qdd0 = None
+        for i in range(config.substeps):
+            x, k1 = rk4_step(f, inputs.t + i * h, x, h)
+            if qdd0 is None:
+                qdd0 = k1[1]
+        out = PlantOutput(q=state.q, qd=state.qd, qdd=qdd0)
+        return PlantState(q=x[0], qd=x[1]), out
+
+    return Component(init, step)
