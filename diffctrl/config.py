@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib
 import importlib.resources
 import math
 import tomllib
@@ -185,28 +186,42 @@ TASK = {"constraint": Field("vec", [], doc="output bound |q_i| < constraint_i (d
 
 
 class BuildContext(NamedTuple):
+    """What a plant/controller builder gets besides its own section."""
+
     n: int
     dtype: Any
     dt: float
     substeps: int
     sample_every: int
-    model: Any  # RigidBodyModel (nominal dynamics)
-    nominal: Any  # nominal model params
-    disturbance: DisturbanceParams
-    cfg: dict  # the whole validated config
+    model: Any  # RigidBodyModel (nominal dynamics); None while the plant itself is built
+    nominal: Any  # nominal model params; None while the plant itself is built
+    cfg: dict  # the whole validated config (values may be traced arrays in build_params)
 
 
 class PlantKind(NamedTuple):
+    """A plant kind: schema, joint count, and two builders.
+
+    ``make(sec, ctx) -> (component, model)`` is static (called once per config);
+    ``params(sec, ctx, disturbance) -> (plant_params, nominal_model_params)`` must be traceable:
+    it may only combine the section's values with jnp operations, because sweeps and the tuner
+    call it with traced values.
+    """
+
     schema: dict
     n_joints: Callable[[dict], int]
-    # build(section, ctx_without_model) -> (component, params, model, nominal params)
-    build: Callable
+    make: Callable
+    params: Callable
+    check: Callable[[dict], None] = lambda sec: None  # extra host-side validation
 
 
 class ControllerKind(NamedTuple):
+    """A controller kind: ``make(sec, ctx) -> component`` (static), ``params(sec, ctx)``
+    (traceable), and ``k_a(sec)``: the barrier bound the controller enforces, or None."""
+
     schema: dict
-    build: Callable  # build(section, ctx) -> (component, params)
-    k_a: Callable[[dict], list | None]  # the barrier bound the controller enforces, if any
+    make: Callable
+    params: Callable
+    k_a: Callable[[dict], list | None] = lambda sec: None
 
 
 TWO_LINK = {
@@ -215,24 +230,38 @@ TWO_LINK = {
     "l1": Field("float", 0.3035, positive=True), "l2": Field("float", 0.208, positive=True),
     "g": Field("float", 9.81, nonneg=True),
     "delta": Field("float", 0.2, doc="true = (1 + delta) nominal, Eq. (47)"),
+    "err_m1": Field("float", 0.0, doc="relative error of the true m1 against the nominal"),
+    "err_m2": Field("float", 0.0), "err_l1": Field("float", 0.0), "err_l2": Field("float", 0.0),
     "viscous": Field("vec", 0.0, nonneg=True),
     "q0": Field("vec", 0.0), "qd0": Field("vec", 0.0),
 }
 
 
-def _build_two_link(sec: dict, ctx: BuildContext):
+def _check_two_link(sec: dict):
+    for key in ("delta", "err_m1", "err_m2", "err_l1", "err_l2"):
+        if sec[key] <= -1.0:
+            raise ConfigError(f"plant.{key} must be > -1 (true = (1 + {key}) nominal), got {sec[key]}")
+
+
+def _two_link_params(sec: dict, ctx: BuildContext, disturbance: DisturbanceParams):
     a = lambda x: jnp.asarray(x, ctx.dtype)
     nominal = two_link.TwoLinkParams(m1=a(sec["m1"]), m2=a(sec["m2"]), l1=a(sec["l1"]),
                                      l2=a(sec["l2"]), g=a(sec["g"]))
-    if sec["delta"] <= -1.0:
-        raise ConfigError(f"plant.delta must be > -1 (true = (1 + delta) nominal), got {sec['delta']}")
-    params = two_link.PlantParams(model=nominal, delta=a(sec["delta"]), viscous=a(sec["viscous"]),
-                                  disturbance=ctx.disturbance, q0=a(sec["q0"]), qd0=a(sec["qd0"]))
-    comp = two_link.make_plant(two_link.PlantConfig(dt=ctx.dt, substeps=ctx.substeps))
-    return comp, params, two_link.MODEL, nominal
+    true = two_link.TwoLinkParams(m1=nominal.m1 * (1 + a(sec["err_m1"])), m2=nominal.m2 * (1 + a(sec["err_m2"])),
+                                  l1=nominal.l1 * (1 + a(sec["err_l1"])), l2=nominal.l2 * (1 + a(sec["err_l2"])),
+                                  g=nominal.g)
+    params = two_link.PlantParams(model=true, delta=a(sec["delta"]), viscous=a(sec["viscous"]),
+                                  disturbance=disturbance, q0=a(sec["q0"]), qd0=a(sec["qd0"]))
+    return params, nominal
 
 
-PLANTS: dict[str, PlantKind] = {"two_link": PlantKind(TWO_LINK, lambda sec: 2, _build_two_link)}
+PLANTS: dict[str, PlantKind] = {
+    "two_link": PlantKind(
+        schema=TWO_LINK, n_joints=lambda sec: 2,
+        make=lambda sec, ctx: (two_link.make_plant(two_link.PlantConfig(dt=ctx.dt, substeps=ctx.substeps)),
+                               two_link.MODEL),
+        params=_two_link_params, check=_check_two_link),
+}
 
 BLF = {
     "kind": Field("str", "blf"),
@@ -242,15 +271,38 @@ BLF = {
     "compensate_disturbance": Field("bool", True),
 }
 
-
-def _build_blf(sec: dict, ctx: BuildContext):
-    a = lambda x: jnp.asarray(x, ctx.dtype)
-    params = blf.BLFParams(k_a=a(sec["k_a"]), k_1=a(sec["k_1"]), K=a(sec["K"]), model=ctx.nominal)
-    comp = blf.make_blf_controller(blf.BLFConfig(sec["compensate_disturbance"]), ctx.model)
-    return comp, params
+# Kinds that live in their own module (imported on first use, so e.g. a 2-DOF run never imports
+# mujoco): the module defines PLANT_KIND / CONTROLLER_KIND.
+PLANT_MODULES: dict[str, str] = {}
+CONTROLLER_MODULES: dict[str, str] = {}
 
 
-CONTROLLERS: dict[str, ControllerKind] = {"blf": ControllerKind(BLF, _build_blf, lambda sec: sec["k_a"])}
+def plant_kind(name) -> PlantKind:
+    if name not in PLANTS and name in PLANT_MODULES:
+        PLANTS[name] = importlib.import_module(PLANT_MODULES[name]).PLANT_KIND
+    if name not in PLANTS:
+        raise ConfigError(f"plant.kind must be one of {', '.join(sorted({*PLANTS, *PLANT_MODULES}))}, got {_fmt(name)}")
+    return PLANTS[name]
+
+
+def controller_kind(name) -> ControllerKind:
+    if name not in CONTROLLERS and name in CONTROLLER_MODULES:
+        CONTROLLERS[name] = importlib.import_module(CONTROLLER_MODULES[name]).CONTROLLER_KIND
+    if name not in CONTROLLERS:
+        raise ConfigError(f"controller.kind must be one of "
+                          f"{', '.join(sorted({*CONTROLLERS, *CONTROLLER_MODULES}))}, got {_fmt(name)}")
+    return CONTROLLERS[name]
+
+
+CONTROLLERS: dict[str, ControllerKind] = {
+    "blf": ControllerKind(
+        schema=BLF,
+        make=lambda sec, ctx: blf.make_blf_controller(blf.BLFConfig(sec["compensate_disturbance"]), ctx.model),
+        params=lambda sec, ctx: blf.BLFParams(k_a=jnp.asarray(sec["k_a"], ctx.dtype),
+                                              k_1=jnp.asarray(sec["k_1"], ctx.dtype),
+                                              K=jnp.asarray(sec["K"], ctx.dtype), model=ctx.nominal),
+        k_a=lambda sec: sec["k_a"]),
+}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -324,12 +376,10 @@ def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
         raise ConfigError(f"run.save_every = {run['save_every']} must divide the {steps} steps of the horizon")
 
     plant_raw = raw.get("plant", {})
-    kind = plant_raw.get("kind", "two_link")
-    if kind not in PLANTS:
-        raise ConfigError(f"plant.kind must be one of {', '.join(PLANTS)}, got {_fmt(kind)}")
-    pk = PLANTS[kind]
+    pk = plant_kind(plant_raw.get("kind", "two_link"))
     n = pk.n_joints(plant_raw)
     cfg["plant"] = validate_section("plant", plant_raw, pk.schema, n)
+    pk.check(cfg["plant"])
     cfg["disturbance"] = validate_section("disturbance", raw.get("disturbance", {}), DISTURBANCE, n)
     cfg["noise"] = validate_section("noise", raw.get("noise", {}), NOISE, n)
     cfg["actuator"] = validate_section("actuator", raw.get("actuator", {}), ACTUATOR, n)
@@ -342,9 +392,7 @@ def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
 
     ctrl_raw = raw.get("controller", {})
     ckind = ctrl_raw.get("kind", "blf")
-    if ckind not in CONTROLLERS:
-        raise ConfigError(f"controller.kind must be one of {', '.join(CONTROLLERS)}, got {_fmt(ckind)}")
-    ck = CONTROLLERS[ckind]
+    ck = controller_kind(ckind)
     cfg["controller"] = validate_section("controller", ctrl_raw, ck.schema, n)
 
     ref = validate_section("reference", raw.get("reference", {}), REFERENCE, None)
@@ -398,57 +446,112 @@ class Sim(NamedTuple):
     seed: int
 
 
-def build(cfg: dict) -> Sim:
-    """Build the loop and its parameter pytree from a *validated* config."""
-    run = cfg["run"]
-    if run["dtype"] == "float64" and not jax.config.jax_enable_x64:
+def _dtype(cfg: dict):
+    if cfg["run"]["dtype"] == "float64" and not jax.config.jax_enable_x64:
         raise ConfigError('run.dtype = "float64" needs jax_enable_x64: call '
                           'jax.config.update("jax_enable_x64", True) first (the CLI does this)')
-    dtype = jnp.float64 if run["dtype"] == "float64" else jnp.float32
-    a = lambda x: jnp.asarray(x, dtype)
-    dt = run["dt"]
-    n_steps = int(round(run["horizon"] / dt))
-    dist = DisturbanceParams(amplitude=a(cfg["disturbance"]["amplitude"]),
-                             rise_rate=a(cfg["disturbance"]["rise_rate"]),
-                             omega=a(cfg["disturbance"]["omega"]), phase=a(cfg["disturbance"]["phase"]))
-    pk = PLANTS[cfg["plant"]["kind"]]
-    n = pk.n_joints(cfg["plant"])
-    ctx = BuildContext(n=n, dtype=dtype, dt=dt, substeps=run["substeps"], sample_every=run["sample_every"],
-                       model=None, nominal=None, disturbance=dist, cfg=cfg)
-    plant, plant_params, model, nominal = pk.build(cfg["plant"], ctx)
-    ctx = ctx._replace(model=model, nominal=nominal)
+    return jnp.float64 if cfg["run"]["dtype"] == "float64" else jnp.float32
 
+
+def _context(cfg: dict) -> BuildContext:
+    run = cfg["run"]
+    return BuildContext(n=plant_kind(cfg["plant"]["kind"]).n_joints(cfg["plant"]), dtype=_dtype(cfg),
+                        dt=run["dt"], substeps=run["substeps"], sample_every=run["sample_every"],
+                        model=None, nominal=None, cfg=cfg)
+
+
+def build_loop(cfg: dict) -> core.Loop:
+    """The static part: components and run config (no numbers that can be swept or tuned)."""
+    run = cfg["run"]
+    ctx = _context(cfg)
+    plant, model = plant_kind(cfg["plant"]["kind"]).make(cfg["plant"], ctx)
+    ctx = ctx._replace(model=model)
     act = cfg["actuator"]
     acfg = actuators.ActuatorConfig(deadzone=act["deadzone"], compensate=act["compensate"],
                                     hysteresis=act["hysteresis"], saturation=act["saturation"],
                                     inverse_span=_inverse_span(act))
+    ob = cfg["observer"]
+    ocfg = hybrid.HybridConfig(dt=ctx.dt, smooth=ob["smooth"], use_ndo=ob["use_ndo"],
+                               model_input=ob["model_input"], sample_every=run["sample_every"])
+    controller = controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx)
+    loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
+                               sample_every=run["sample_every"], steady_start=run["steady_start"],
+                               save_every=run["save_every"], noise=cfg["noise"]["position_std"] > 0,
+                               unroll=run["unroll"])
+    return core.make_loop(loop_cfg, plant=plant, actuator=actuators.make_actuator(acfg),
+                          observer=hybrid.make_hybrid_observer(ocfg, model), controller=controller,
+                          reference=references.sum_of_sines)
+
+
+def build_params(cfg: dict) -> core.LoopParams:
+    """The numbers: a LoopParams pytree.  Traceable: ``cfg`` values may be jax arrays."""
+    ctx = _context(cfg)
+    a = lambda x: jnp.asarray(x, ctx.dtype)
+    d = cfg["disturbance"]
+    dist = DisturbanceParams(amplitude=a(d["amplitude"]), rise_rate=a(d["rise_rate"]),
+                             omega=a(d["omega"]), phase=a(d["phase"]))
+    plant_params, nominal = plant_kind(cfg["plant"]["kind"]).params(cfg["plant"], ctx, dist)
+    ctx = ctx._replace(model=None, nominal=nominal)
+    act = cfg["actuator"]
     dz = lambda br, bl: actuators.DeadzoneParams(b_r=a(br), b_l=a(bl), m_r=a(act["m_r"]), m_l=a(act["m_l"]))
     aparams = actuators.ActuatorParams(
         deadzone=dz(act["b_r"], act["b_l"]), deadzone_nominal=dz(act["nominal_b_r"], act["nominal_b_l"]),
         hysteresis=actuators.HysteresisParams(a=a(act["hysteresis_a"]), c=a(act["hysteresis_c"]),
                                               b=a(act["hysteresis_b"])),
         tau_max=a(act["tau_max"]))
-
     ob = cfg["observer"]
-    ocfg = hybrid.HybridConfig(dt=dt, smooth=ob["smooth"], use_ndo=ob["use_ndo"],
-                               model_input=ob["model_input"], sample_every=run["sample_every"])
     oparams = hybrid.HybridParams(
         levant=levant.LevantParams(l1=a(ob["l1"]), l2=a(ob["l2"]), l3=a(ob["l3"]),
                                    lipschitz=a(ob["lipschitz"]), eps=a(ob["eps"])),
         ndo=ndo.NDOParams(c1=a(ob["ndo_c1"]), c2=a(ob["ndo_c2"])), model=nominal)
+    cparams = controller_kind(cfg["controller"]["kind"]).params(cfg["controller"], ctx)
+    return core.LoopParams(plant=plant_params, actuator=aparams, observer=oparams, controller=cparams,
+                           reference=_reference_params(cfg["reference"], ctx.dtype),
+                           constraint=a(cfg["task"]["constraint"]),
+                           noise_std=a(cfg["noise"]["position_std"]))
 
-    controller, cparams = CONTROLLERS[cfg["controller"]["kind"]].build(cfg["controller"], ctx)
-    loop_cfg = core.LoopConfig(n_joints=n, dt=dt, n_steps=n_steps, sample_every=run["sample_every"],
-                               steady_start=run["steady_start"], save_every=run["save_every"],
-                               noise=cfg["noise"]["position_std"] > 0, unroll=run["unroll"])
-    loop = core.make_loop(loop_cfg, plant=plant, actuator=actuators.make_actuator(acfg),
-                          observer=hybrid.make_hybrid_observer(ocfg, model), controller=controller,
-                          reference=references.sum_of_sines)
-    params = core.LoopParams(plant=plant_params, actuator=aparams, observer=oparams, controller=cparams,
-                             reference=_reference_params(cfg["reference"], dtype),
-                             constraint=a(cfg["task"]["constraint"]),
-                             noise_std=a(cfg["noise"]["position_std"]))
-    return Sim(loop=loop, params=params, config=cfg, seed=run["seed"])
+
+def get_field(cfg: dict, path: str):
+    """The value at ``section.key`` (e.g. ``"controller.k_1"``) of a validated config."""
+    sec, _, key = path.partition(".")
+    if sec not in cfg or not isinstance(cfg[sec], dict) or key not in cfg[sec]:
+        raise ConfigError(f"unknown field {path!r}")
+    return cfg[sec][key]
+
+
+def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[dict], core.LoopParams]:
+    """A traceable map {"section.key": value} -> LoopParams with those fields replaced.
+
+    The values may be traced (under jit / vmap / grad), so sweeps and the tuner can draw or
+    optimise any numeric field.  Per-joint fields take shape (n,) (or a scalar, broadcast).
+    Fields that change the code path (kinds, flags, rates) cannot be set this way.
+    """
+    for path in fields:
+        v = get_field(cfg, path)
+        if isinstance(v, (bool, str)) or (isinstance(v, list) and v and isinstance(v[0], list)):
+            raise ConfigError(f"{path} is not a numeric per-joint or scalar field")
+    ctx = _context(cfg)
+
+    def make(values: dict) -> core.LoopParams:
+        c = copy.copy(cfg)
+        for path, v in values.items():
+            if path not in fields:
+                raise ConfigError(f"param_builder: {path!r} was not declared")
+            sec, _, key = path.partition(".")
+            c[sec] = dict(c[sec])
+            base = cfg[sec][key]
+            v = jnp.asarray(v, ctx.dtype)
+            if isinstance(base, list) and v.ndim == 0:
+                v = jnp.broadcast_to(v, (len(base),))
+            c[sec][key] = v
+        return build_params(c)
+
+    return make
+
+
+def build(cfg: dict) -> Sim:
+    """Build the loop and its parameter pytree from a *validated* config."""
+    return Sim(loop=build_loop(cfg), params=build_params(cfg), config=cfg, seed=cfg["run"]["seed"])
 
 
 def _inverse_span(act: dict) -> float:
