@@ -1,0 +1,58 @@
+"""The ``diffctrl`` command.  Each sub-command is a module in :mod:`diffctrl.jobs` exposing
+``HELP`` (one line), ``add_arguments(parser)`` and ``main(args) -> int``.
+
+A user mistake (bad config, bad flag value, missing file) prints one line ``error: ...`` and
+exits with status 2; it never shows a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+JOBS = {
+    "reproduce": "diffctrl.jobs.reproduce",
+    "simulate": "diffctrl.jobs.simulate",
+}
+
+
+class UserError(Exception):
+    """A mistake in the user's input that is not a config field (exit 2, one line)."""
+
+
+def _setup_jax(argv):
+    # Measured on 2-core CPUs: the legacy CPU emitters are 1.5x (closed loop) to 30x (vmapped
+    # MJX) faster.  Must be set before jax is imported; never overrides a user's XLA_FLAGS.
+    if "XLA_FLAGS" not in os.environ and os.environ.get("DIFFCTRL_XLA_DEFAULTS", "1") == "1":
+        os.environ["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=false"
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    _setup_jax(argv)
+    parser = argparse.ArgumentParser(prog="diffctrl", description="Differentiable robot control and gain tuning.")
+    sub = parser.add_subparsers(dest="job", metavar="JOB")
+    sub.required = True
+    modules = {}
+    for name, path in JOBS.items():
+        mod = importlib.import_module(path)
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        modules[name] = mod
+    args = parser.parse_args(argv)
+
+    from diffctrl.config import ConfigError
+
+    try:
+        return int(modules[args.job].main(args) or 0)
+    except (ConfigError, UserError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
