@@ -6,7 +6,8 @@ disturbance under the given states, repeat") is realised once per control step:
 
 1. f = M0⁻¹(τ_{k−1} − C0(q̂, q̂̇) q̂̇ − G0(q̂)) from the nominal model;
 2. the state observer advances with the latest d̂ (model input a = f + d̂);
-3. the NDO advances with the latest velocity estimate q̂̇ and f, giving the new d̂.
+3. the NDO advances over the same step (with q̂̇ and f at t_k) and its new d̂ is read with the
+   latest velocity estimate q̂̇(t_{k+1}).
 """
 from __future__ import annotations
 
@@ -60,7 +61,8 @@ def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
         ls, (q_new, qd_new, qdd_new) = levant.step(lcfg, params.levant, state.levant, inputs.y, a,
                                                     inputs.fresh)
         if cfg.use_ndo:
-            ns, d_new = ndo.step(cfg.dt, params.ndo, state.ndo, qd_new, f)
+            ns = ndo.step(cfg.dt, params.ndo, state.ndo, qd_hat, f)
+            d_new = ndo.estimate(params.ndo, ns, qd_new)
         else:
             ns, d_new = state.ndo, d_hat
         out = ObserverOutput(q_hat=q_new, qd_hat=qd_new, qdd_hat=qdd_new, d_hat=d_new, f=f)

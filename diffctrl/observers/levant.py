@@ -1,13 +1,16 @@
 """Finite-time state observer, Eq. (11)/(52): Levant's recursive second-order robust exact
 differentiator on the measured position, optionally driven by a known model acceleration.
 
-Per joint, with e0 = z0 − y (explicit Euler, step h):
+Per joint, with e0 = z0 − y (step h):
 
     v0 = −l1 L^(1/3) |e0|^(2/3) sgn(e0) + z1
     v1 = −l2 L^(1/2) |z1 − v0|^(1/2) sgn(z1 − v0) + z2 + a
     ż2 = −l3 L sgn(z2 − (v1 − a))
 
-z0 ≈ q, z1 ≈ q̇ and z2 + a ≈ q̈.  With a = 0 this is exactly Levant (2003) (the paper's (52)
+and the update z0 += h v0 + h²/2 (z2 + a), z1 += h v1, z2 += h ż2 — the Taylor term of
+Livne & Levant's discrete differentiator (2014), which keeps the continuous-time accuracy
+orders |z0 − q| ~ L h³, |z1 − q̇| ~ L h², |z2 + a − q̈| ~ L h (plain Euler loses one order in
+z1: it lags half a step).  z0 ≈ q, z1 ≈ q̇ and z2 + a ≈ q̈.  With a = 0 this is exactly Levant (2003) (the paper's (52)
 with its sign and argument typos corrected, see docs/paper-notes.md).  In the hybrid observer
 a = f + d̂ (nominal model acceleration plus the disturbance estimate): z2 then only has to
 track the residual q̈ − f − d̂, whose derivative is far smaller than that of q̈, so a much
@@ -80,5 +83,5 @@ def step(cfg: LevantConfig, params: LevantParams, state: LevantState, y, a, fres
     c1 = -params.l2 * jnp.sqrt(L) * spow(z1 - v0, 0.5, params.eps, cfg.smooth)
     v1 = w * c1 + z2 + a
     dz2 = -w * params.l3 * L * sgn(z2 - (v1 - a), params.eps, cfg.smooth)
-    new = LevantState(z0 + h * v0, z1 + h * v1, z2 + h * dz2)
+    new = LevantState(z0 + h * v0 + 0.5 * h * h * (z2 + a), z1 + h * v1, z2 + h * dz2)
     return new, (new.z0, new.z1, new.z2 + a)

@@ -39,10 +39,11 @@ def estimate(params: NDOParams, state: NDOState, x2):
     return state.oa + params.c1 * x2
 
 
-def step(dt: float, params: NDOParams, state: NDOState, x2, f):
-    """One Euler step of Eq. (19) with velocity x2 and model acceleration f; returns (state, d̂)."""
+def step(dt: float, params: NDOParams, state: NDOState, x2, f) -> NDOState:
+    """One explicit-Euler step of Eq. (19) from time t_k: x2 and f must both be at t_k (mixing
+    time levels here would leak f into d̂ at O(dt c1²)).  Read d̂ at t_{k+1} with
+    :func:`estimate` and the latest velocity estimate."""
     wa = state.oa + params.c1 * x2
     wb = state.ob + params.c2 * x2
     innov = f + wa
-    new = NDOState(oa=state.oa + dt * (wb - params.c1 * innov), ob=state.ob - dt * params.c2 * innov)
-    return new, estimate(params, new, x2)
+    return NDOState(oa=state.oa + dt * (wb - params.c1 * innov), ob=state.ob - dt * params.c2 * innov)

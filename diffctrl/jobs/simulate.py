@@ -1,0 +1,75 @@
+"""``diffctrl simulate --config FILE [--set key=value ...] [--out DIR]``: run any config once,
+write ``metrics.json`` (with config, seed and versions) and the paper's Figures 2–6."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from diffctrl import config as config_lib
+from diffctrl.jobs import common
+
+HELP = "run one closed-loop rollout of a config; write metrics.json and figures"
+
+
+def add_config_arguments(p, default_out: str):
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's 2-DOF case)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override a config field, e.g. --set controller.k_1=50 (repeatable)")
+    p.add_argument("--out", metavar="DIR", default=default_out, help=f"output folder (default {default_out})")
+
+
+def add_arguments(p):
+    add_config_arguments(p, "results/simulate")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+
+def summary(sim, m: dict) -> dict:
+    """The metrics.json payload: the headline metrics, all metrics, and provenance."""
+    rep = common.metrics_report(m)
+    k_a = getattr(sim.params.controller, "k_a", None)
+    head = {key: rep[key] for key in ("mae_deg", "mae_steady_deg", "rmse_deg", "rmse_steady_deg",
+                                       "max_abs_q", "constraint_violated", "tau_peak", "status")}
+    head["k_a"] = common.to_jsonable(k_a if k_a is not None else sim.params.constraint)
+    head["steady_window"] = [sim.config["run"]["steady_start"], sim.config["run"]["horizon"]]
+    return {**head, "metrics": rep, **common.provenance(sim)}
+
+
+def simulate(sim, out_dir, *, plots: bool = True) -> dict:
+    """Run ``sim`` with its trajectory recorded; write metrics.json and Figures 2–6."""
+    t0 = time.perf_counter()
+    result = common.run(sim, trajectory=True)
+    wall = time.perf_counter() - t0
+    out = Path(out_dir)
+    payload = summary(sim, result.metrics)
+    payload["wall_time_s"] = wall
+    common.write_json(out / "metrics.json", payload)
+    if plots:
+        from diffctrl.plots import paper
+
+        traj = type(result.trajectory)(*(np.asarray(x) for x in result.trajectory))
+        payload["figures"] = paper.paper_figures(traj, out, tau_max=sim.config["actuator"]["tau_max"],
+                                                 steady_start=sim.config["run"]["steady_start"])
+    return payload
+
+
+def print_metrics(p: dict):
+    n = len(p["mae_deg"])
+    print(f"{'':28s}" + "".join(f"{'joint ' + str(j + 1):>14s}" for j in range(n)))
+    for key, label in [("mae_deg", "MAE (deg)"), ("mae_steady_deg", "MAE steady (deg)"),
+                       ("rmse_deg", "RMSE (deg)"), ("max_abs_q", "max |q| (rad)"),
+                       ("k_a", "bound k_a (rad)"), ("tau_peak", "peak |tau| (N.m)")]:
+        print(f"{label:28s}" + "".join(f"{v:14.6g}" for v in p[key]))
+    print(f"status: {p['status']}   constraint violated: {p['constraint_violated']}   "
+          f"wall time: {p['wall_time_s']:.1f} s")
+
+
+def main(args) -> int:
+    from diffctrl import setup
+
+    sim = setup.load_for_cli(args.config, args.overrides)
+    p = simulate(sim, args.out, plots=not args.no_plots)
+    print_metrics(p)
+    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    return 0
