@@ -1,0 +1,129 @@
+"""The closed loop as a whole: the paper's target, batching, gradients, precision, compiles."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffctrl import config, core, references
+from diffctrl.jobs import common
+from tests.conftest import short_sim
+
+GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
+         "observer.ndo_c2", "controller.k_a", "controller.k_1", "controller.K"]
+
+
+def test_paper_case_meets_table3():
+    """`diffctrl reproduce`'s case: steady-state MAE at or below Table 3's Proposed row."""
+    sim = config.load()
+    m = common.run(sim).metrics
+    assert int(m["status"]) == 0 and not bool(m["constraint_violated"])
+    mae = np.asarray(m["mae_steady_deg"])
+    assert mae[0] <= 0.0114 and mae[1] <= 0.0087, mae
+    assert np.all(np.asarray(m["tau_peak"]) <= 50.0 + 1e-4)
+    assert np.all(np.asarray(m["max_abs_q"]) < 100.0)
+
+
+def test_float32_matches_float64(x64):
+    """float32 (the default) stays within 5% of float64 on the metrics and 5e-4 rad on q."""
+    runs = {}
+    for dtype in ("float32", "float64"):
+        sim = config.load(overrides=[f"run.dtype='{dtype}'", "run.horizon=8.0"])
+        runs[dtype] = common.run(sim, trajectory=True)
+    m32, m64 = runs["float32"].metrics, runs["float64"].metrics
+    assert runs["float32"].trajectory.q.dtype == jnp.float32
+    np.testing.assert_allclose(m32["mae_steady_deg"], m64["mae_steady_deg"], rtol=0.05)
+    np.testing.assert_allclose(m32["mae_deg"], m64["mae_deg"], rtol=0.01)
+    np.testing.assert_allclose(runs["float32"].trajectory.q, runs["float64"].trajectory.q, atol=5e-4)
+
+
+def test_vmap_equals_python_loop():
+    sim = short_sim()
+    build = config.param_builder(sim.config, ["controller.k_1", "disturbance.amplitude", "plant.err_m2"])
+    values = {"controller.k_1": jnp.array([30.0, 100.0, 300.0]),
+              "disturbance.amplitude": jnp.array([[10.0, 10.0], [5.0, 12.0], [0.0, 3.0]]),
+              "plant.err_m2": jnp.array([0.0, 0.1, -0.2])}
+    batched = jax.vmap(build)(values)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    out = common.jitted_batch(sim.loop)(batched, keys).metrics
+    one = common.jitted_rollout(sim.loop, False)
+    for i in range(3):
+        m = one(build({k: v[i] for k, v in values.items()}), keys[i]).metrics
+        for key in ("mae_deg", "rmse_deg", "tau_peak", "d_err_rms", "status"):
+            np.testing.assert_allclose(out[key][i], m[key], rtol=2e-5, atol=1e-7, err_msg=key)
+    assert len({float(x) for x in out["mae_deg"][:, 0]}) == 3  # the scenarios really differ
+
+
+def test_a_bad_rollout_does_not_poison_the_batch():
+    sim = short_sim()
+    build = config.param_builder(sim.config, ["observer.lipschitz"])
+    batched = jax.vmap(build)({"observer.lipschitz": jnp.array([100.0, 1e12])})
+    m = common.jitted_batch(sim.loop)(batched, jax.random.split(jax.random.PRNGKey(0), 2)).metrics
+    assert int(m["status"][1]) != 0
+    good = common.jitted_rollout(sim.loop, False)(build({"observer.lipschitz": 100.0}), jax.random.PRNGKey(0))
+    assert int(m["status"][0]) == 0
+    np.testing.assert_allclose(m["mae_deg"][0], good.metrics["mae_deg"], rtol=1e-6)
+
+
+def test_second_call_does_not_recompile():
+    sim = short_sim()
+    fn = common.jitted_rollout(sim.loop, False)
+    build = config.param_builder(sim.config, ["controller.K"])
+    key = jax.random.PRNGKey(0)
+    fn(build({"controller.K": 5.0}), key)
+    n0 = fn._cache_size()
+    fn(build({"controller.K": 7.0}), key)
+    fn(sim.params, key)
+    assert fn._cache_size() == n0 == 1
+
+
+@pytest.mark.parametrize("field", GAINS)
+def test_grad_matches_central_differences(x64, field):
+    """d(tracking MSE)/d(gain) by reverse mode equals central differences (float64, smooth sign)."""
+    sim = short_sim("run.dtype='float64'", "observer.smooth=true", "observer.eps=1e-2",
+                    "actuator.deadzone='linear'", "actuator.tau_max=1e4", "plant.q0=[1.9, 2.1]",
+                    "controller.k_a=[2.6, 2.4]",  # close enough to bind, so d/dk_a is not ~0
+                    base=["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.0", "run.save_every=1"])
+    build = config.param_builder(sim.config, [field])
+    x0 = jnp.asarray(config.get_field(sim.config, field), jnp.float64)
+    loss = jax.jit(lambda x: core.rollout(sim.loop, build({field: x})).metrics["mse"])
+    g = jax.grad(loss)(x0)
+    for j in range(x0.shape[0]):
+        h = 1e-5 * float(x0[j])
+        e = jnp.zeros_like(x0).at[j].set(h)
+        fd = (loss(x0 + e) - loss(x0 - e)) / (2 * h)
+        assert np.isfinite(g[j])
+        np.testing.assert_allclose(g[j], fd, rtol=2e-4, atol=1e-12 * abs(float(loss(x0))), err_msg=f"{field}[{j}]")
+
+
+def test_noise_is_reproducible_and_keyed():
+    sim = short_sim("noise.position_std=1e-4")
+    fn = common.jitted_rollout(sim.loop, False)
+    a = fn(sim.params, jax.random.PRNGKey(1)).metrics["mae_deg"]
+    b = fn(sim.params, jax.random.PRNGKey(1)).metrics["mae_deg"]
+    c = fn(sim.params, jax.random.PRNGKey(2)).metrics["mae_deg"]
+    np.testing.assert_array_equal(a, b)
+    assert np.all(a != c)
+
+
+def test_reference_derivatives_are_exact(x64):
+    p = config.build_params(config.validate({"run": {"dtype": "float64"}})).reference
+    for t in np.linspace(0.0, 20.0, 7):
+        r = references.sum_of_sines(p, t)
+        d1 = jax.jacfwd(lambda s: references.sum_of_sines(p, s).xd)(jnp.asarray(t))
+        d2 = jax.jacfwd(lambda s: references.sum_of_sines(p, s).xd_dot)(jnp.asarray(t))
+        np.testing.assert_allclose(r.xd_dot, d1, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(r.xd_ddot, d2, rtol=1e-12, atol=1e-12)
+    # Eq. (51) itself, including the corrected second derivative of joint 2
+    t = 1.3
+    r = references.sum_of_sines(p, t)
+    np.testing.assert_allclose(r.xd, [np.sin(0.5 * t) + 2 * np.cos(t), 2 * np.cos(0.5 * t)], rtol=1e-12)
+    np.testing.assert_allclose(r.xd_ddot, [-0.25 * np.sin(0.5 * t) - 2 * np.cos(t), -0.5 * np.cos(0.5 * t)],
+                               rtol=1e-12)
+
+
+def test_multirate_sampling_holds_the_measurement():
+    """Position sampled every 5th control step: still tracks, and worse than every step."""
+    fast = common.run(short_sim()).metrics
+    slow = common.run(short_sim("run.sample_every=5")).metrics
+    assert int(slow["status"]) == 0
+    assert np.all(np.asarray(slow["mae_steady_deg"]) > np.asarray(fast["mae_steady_deg"]))
