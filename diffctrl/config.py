@@ -420,7 +420,7 @@ def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
                           f"{[round(float(x), 4) for x in xd_max]} (BLF infeasible from the start)")
     q0 = np.asarray(cfg["plant"].get("q0", [0.0] * n))
     if np.any(np.abs(q0) >= bound):
-        raise ConfigError(f"plant.q0 = {list(q0)} must lie inside {field} = {list(map(float, bound))}")
+        raise ConfigError(f"plant.q0 = {q0.tolist()} must lie inside {field} = {bound.tolist()}")
     for name in extra_sections:
         if name in raw:
             cfg[name] = raw[name]

@@ -1,0 +1,22 @@
+"""The NumPy closed loop used as the benchmarks' baseline is the same loop as the JAX one."""
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from diffctrl.jobs import common
+from tests.conftest import short_sim
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import numpy_loop  # noqa: E402
+
+
+def test_numpy_loop_matches_jax_loop(x64):
+    base = ["run.horizon=0.5", "run.dt=1e-4", "run.steady_start=0.1", "run.save_every=1"]
+    sim = short_sim("run.dtype='float64'", base=base)
+    traj = common.run(sim, trajectory=True).trajectory
+    qs, mae = numpy_loop.run(numpy_loop.Paper(sim.config), B=2)
+    np.testing.assert_allclose(qs[:, 0], np.asarray(traj.q), atol=1e-7)
+    np.testing.assert_allclose(qs[:, 1], qs[:, 0])
+    m = common.run(sim).metrics
+    np.testing.assert_allclose(mae[0], m["mae_steady_deg"], rtol=1e-6)
