@@ -12,8 +12,8 @@ Deadzone forms (Eq. (8): U(u) = D_r(u) for u ≥ b_r, 0 for b_l < u < b_r, D_l(u
 
 * ``"paper"``: Eq. (50), D_r(u) = 2 (u − b_r)(sin u + 1), D_l(u) = (u − b_l)³.  D_r is not
   monotone (zero again at u = 3π/2 + 2πk); its compensation takes the *smallest* root of
-  D_r(u) = w, which lies on a rising branch (found on a table of the running maximum of D_r
-  and refined by Newton steps).  D_l is inverted exactly, u = b_l + cbrt(w).
+  D_r(u) = w, which lies on the rising branch of the first hump of D_r whose peak reaches w
+  (humps located once per rollout, root by safeguarded Newton).  D_l is inverted exactly, u = b_l + cbrt(w).
 * ``"linear"``: the standard slope form, D_r(u) = m_r (u − b_r), D_l(u) = m_l (u − b_l).
 * ``"none"``.
 
@@ -58,6 +58,7 @@ class ActuatorParams(NamedTuple):
 class ActuatorState(NamedTuple):
     phi: jax.Array  # (n,) hysteresis output
     v_prev: jax.Array  # (n,) hysteresis input at the previous step
+    humps: tuple  # paper-form inverse: rising branches of the nominal D_r (see paper_humps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,9 +67,9 @@ class ActuatorConfig:
     compensate: bool = True  # controller-side inverse of the nominal deadzone
     hysteresis: bool = False
     saturation: bool = True
-    inverse_span: float = 30.0  # paper form: the inverse table covers u in [b_r, b_r + span]
-    inverse_table: int = 256  # paper form: table size for the smallest-root search
-    newton_steps: int = 3
+    inverse_humps: int = 4  # paper form: humps of D_r searched for the smallest root (covers
+    # w up to the 4th peak, about 4 (3π/2 + 6π − b_r) N·m: ~70 N·m for b_r = 2.5)
+    newton_steps: int = 12  # safeguarded Newton steps of the paper-form inverse
 
     def __post_init__(self):
         if self.deadzone not in DEADZONE_FORMS:
@@ -98,30 +99,64 @@ def _cbrt_neg(w):
     return jnp.where(w < 0, -jnp.abs(safe) ** (1.0 / 3.0), 0.0)
 
 
-def _paper_right_inverse(cfg: ActuatorConfig, b_r, w):
-    """Smallest u >= b_r with 2 (u - b_r)(sin u + 1) = w, for w > 0 (one joint, scalars)."""
-    D = lambda u: 2.0 * (u - b_r) * (jnp.sin(u) + 1.0)
-    dD = lambda u: 2.0 * (jnp.sin(u) + 1.0) + 2.0 * (u - b_r) * jnp.cos(u)
-    grid = b_r + jnp.linspace(0.0, cfg.inverse_span, cfg.inverse_table, dtype=w.dtype)
-    run_max = jax.lax.cummax(D(grid))
-    j = jnp.clip(jnp.searchsorted(run_max, w, side="left"), 1, cfg.inverse_table - 1)
-    lo, hi = grid[j - 1], grid[j]
-    d_lo, d_hi = D(lo), D(hi)
-    # D(lo) < w <= D(hi) on a rising stretch: secant start, then bracketed Newton.
-    u = lo + (hi - lo) * jnp.clip((w - d_lo) / jnp.maximum(d_hi - d_lo, 1e-12), 0.0, 1.0)
+def _D_r(u, b_r):
+    return 2.0 * (u - b_r) * (jnp.sin(u) + 1.0)
+
+
+def _dD_r(u, b_r):
+    return 2.0 * (jnp.sin(u) + 1.0) + 2.0 * (u - b_r) * jnp.cos(u)
+
+
+def paper_humps(cfg: "ActuatorConfig", b_r):
+    """The rising branches of D_r(u) = 2(u − b_r)(sin u + 1), per joint.
+
+    D_r >= 0 on u >= b_r and vanishes at b_r and at the zeros 3π/2 + 2πm of sin u + 1; between
+    consecutive zeros it is one hump.  Returns (start, peak_u, peak_value), each (n, K) for the
+    first K = ``cfg.inverse_humps`` humps: the smallest root of D_r(u) = w lies on the rising
+    branch [start_k, peak_u_k] of the first hump whose peak reaches w.  Depends only on params,
+    so the actuator computes it once, in ``init``.
+    """
+    K = cfg.inverse_humps
+    m0 = jnp.ceil((b_r - 1.5 * jnp.pi) / (2.0 * jnp.pi))
+    zeros = 1.5 * jnp.pi + 2.0 * jnp.pi * (m0[:, None] + jnp.arange(K, dtype=b_r.dtype))  # (n, K)
+    start = jnp.concatenate([b_r[:, None], zeros[:, :-1]], axis=1)
+    lo, hi = start, zeros
+    for _ in range(48):  # bisection on the sign of D_r' (positive rising, negative falling)
+        mid = 0.5 * (lo + hi)
+        rising = _dD_r(mid, b_r[:, None]) > 0
+        lo, hi = jnp.where(rising, mid, lo), jnp.where(rising, hi, mid)
+    peak_u = 0.5 * (lo + hi)
+    peak = jax.lax.cummax(_D_r(peak_u, b_r[:, None]), axis=1)
+    return start, peak_u, peak
+
+
+def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w):
+    """Smallest u >= b_r with D_r(u) = w, for w > 0 (all joints): safeguarded Newton on the
+    rising branch of the first hump whose peak reaches w."""
+    start, peak_u, peak = humps
+    k = jnp.clip(jnp.sum(peak < w[:, None], axis=1), 0, cfg.inverse_humps - 1)
+    pick = lambda a: jnp.take_along_axis(a, k[:, None], axis=1)[:, 0]
+    lo, hi, top = pick(start), pick(peak_u), pick(peak)
+    w = jnp.minimum(w, top)
+    u = lo + (hi - lo) * w / jnp.maximum(top, 1e-12)
     for _ in range(cfg.newton_steps):
-        u = jnp.clip(u - (D(u) - w) / jnp.maximum(dD(u), 1e-6), lo, hi)
+        r = _D_r(u, b_r) - w
+        lo, hi = jnp.where(r < 0, u, lo), jnp.where(r < 0, hi, u)
+        nxt = u - r / jnp.where(jnp.abs(_dD_r(u, b_r)) > 1e-9, _dD_r(u, b_r), 1e-9)
+        u = jnp.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi))
     return u
 
 
-def deadzone_inverse(cfg: ActuatorConfig, p: DeadzoneParams, w):
-    """Command u with U(u) = w (the smallest-magnitude root); u = 0 for w = 0."""
+def deadzone_inverse(cfg: ActuatorConfig, p: DeadzoneParams, w, humps=None):
+    """Command u with U(u) = w (the smallest-magnitude root); u = 0 for w = 0.
+
+    For the paper form pass ``humps = paper_humps(cfg, p.b_r)`` (computed if omitted)."""
     if cfg.deadzone == "none":
         return w
     pos, neg = w > 0, w < 0
     if cfg.deadzone == "paper":
-        w_pos = jnp.where(pos, w, 1.0)
-        right = jax.vmap(lambda b, x: _paper_right_inverse(cfg, b, x))(p.b_r, w_pos)
+        humps = paper_humps(cfg, p.b_r) if humps is None else humps
+        right = _paper_right_inverse(cfg, p.b_r, humps, jnp.where(pos, w, 1.0))
         left = p.b_l + _cbrt_neg(w)
     else:
         right = p.b_r + w / p.m_r
@@ -138,13 +173,15 @@ def make_actuator(cfg: ActuatorConfig) -> Component:
 
     def init(params: ActuatorParams) -> ActuatorState:
         z = jnp.zeros_like(params.tau_max)
-        return ActuatorState(phi=z, v_prev=z)
+        paper_comp = cfg.compensate and cfg.deadzone == "paper"
+        humps = paper_humps(cfg, params.deadzone_nominal.b_r) if paper_comp else ()
+        return ActuatorState(phi=z, v_prev=z, humps=humps)
 
     def step(params: ActuatorParams, state: ActuatorState, w):
         tau_max = params.tau_max
         w_model = jnp.clip(w, -tau_max, tau_max) if cfg.saturation else w
         if cfg.compensate and cfg.deadzone != "none":
-            u = deadzone_inverse(cfg, params.deadzone_nominal, w_model)
+            u = deadzone_inverse(cfg, params.deadzone_nominal, w_model, state.humps or None)
         else:
             u = w
         v = deadzone(cfg.deadzone, params.deadzone, u)
@@ -153,7 +190,7 @@ def make_actuator(cfg: ActuatorConfig) -> Component:
             dv = v - state.v_prev
             adv = h.a * jnp.abs(dv)
             phi = (state.phi + adv * h.c * v + h.b * dv) / (1.0 + adv)
-            state = ActuatorState(phi=phi, v_prev=v)
+            state = state._replace(phi=phi, v_prev=v)
             v = phi
         if cfg.saturation:
             applied = jnp.clip(v, -tau_max, tau_max)

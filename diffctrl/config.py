@@ -469,7 +469,7 @@ def build_loop(cfg: dict) -> core.Loop:
     act = cfg["actuator"]
     acfg = actuators.ActuatorConfig(deadzone=act["deadzone"], compensate=act["compensate"],
                                     hysteresis=act["hysteresis"], saturation=act["saturation"],
-                                    inverse_span=_inverse_span(act))
+                                    inverse_humps=_inverse_humps(act))
     ob = cfg["observer"]
     ocfg = hybrid.HybridConfig(dt=ctx.dt, smooth=ob["smooth"], use_ndo=ob["use_ndo"],
                                model_input=ob["model_input"], sample_every=run["sample_every"])
@@ -554,12 +554,16 @@ def build(cfg: dict) -> Sim:
     return Sim(loop=build_loop(cfg), params=build_params(cfg), config=cfg, seed=cfg["run"]["seed"])
 
 
-def _inverse_span(act: dict) -> float:
-    """Paper deadzone: the inverse table must reach D_r(u) >= 1.2 tau_max (peaks at π/2 + 2πk)."""
+def _inverse_humps(act: dict) -> int:
+    """Paper deadzone: humps of D_r needed to reach 1.2 tau_max (hump k peaks near
+    4 (3π/2 + 2πk − b_r))."""
     need = 1.2 * max(act["tau_max"])
-    b_r = max(act["nominal_b_r"])
-    k = math.ceil((b_r + need / 4.0 - math.pi / 2) / (2 * math.pi))
-    return max(math.pi / 2 + 2 * math.pi * k - b_r, 0.0) + math.pi
+    b_r = min(act["nominal_b_r"])
+    k = 0
+    while 4.0 * (math.pi / 2 + 2 * math.pi * (k + math.ceil((b_r - 1.5 * math.pi) / (2 * math.pi)))
+                 - b_r) < need:
+        k += 1
+    return k + 2
 
 
 def load(path: str | Path | None = None, overrides: list[str] | None = None,

@@ -1,7 +1,7 @@
 """The 2-DOF closed loop of diffctrl written in plain NumPy, for the benchmarks' baselines.
 
 Same equations, same discretisation, same order of operations as ``diffctrl.core.rollout`` with
-the paper config (paper deadzone with compensation, saturation, hybrid observer, BLF; no noise,
+the paper config (paper deadzone with its hump-wise compensation, saturation, hybrid observer, BLF; no noise,
 sample_every = 1): plant RK4 with the torque held, Levant differentiator (with the h²/2 term),
 Euler NDO, BLF with α̇ written out by hand.  Arrays are (B, 2): ``run(cfg, B)`` steps a batch
 in one Python loop over time (what a NumPy user writes for a sweep); with B = 1 it is what a
@@ -34,16 +34,35 @@ class Paper:
         self.w, self.phase = np.array(r["omega"]), np.array(r["phase"])
         self.dt, self.n_steps = cfg["run"]["dt"], int(round(cfg["run"]["horizon"] / cfg["run"]["dt"]))
         self.steady = cfg["run"]["steady_start"]
-        span = _inverse_span(a)
-        self.grid = self.b_r[:, None] + np.linspace(0.0, span, 256)[None, :]  # (2, 256)
-        self.run_max = np.maximum.accumulate(2 * (self.grid - self.b_r[:, None]) * (np.sin(self.grid) + 1), axis=1)
+        self.humps = _humps(self.b_r, _n_humps(a))  # (start, peak_u, peak), each (2, K)
 
 
-def _inverse_span(act):
-    need = 1.2 * max(act["tau_max"])
-    b_r = max(act["nominal_b_r"])
-    k = math.ceil((b_r + need / 4.0 - math.pi / 2) / (2 * math.pi))
-    return max(math.pi / 2 + 2 * math.pi * k - b_r, 0.0) + math.pi
+def _n_humps(act):
+    need, b_r, k = 1.2 * max(act["tau_max"]), min(act["nominal_b_r"]), 0
+    while 4.0 * (math.pi / 2 + 2 * math.pi * (k + math.ceil((b_r - 1.5 * math.pi) / (2 * math.pi))) - b_r) < need:
+        k += 1
+    return k + 2
+
+
+def _D(u, b):
+    return 2 * (u - b) * (np.sin(u) + 1)
+
+
+def _dD(u, b):
+    return 2 * (np.sin(u) + 1) + 2 * (u - b) * np.cos(u)
+
+
+def _humps(b_r, K):
+    m0 = np.ceil((b_r - 1.5 * np.pi) / (2 * np.pi))
+    zeros = 1.5 * np.pi + 2 * np.pi * (m0[:, None] + np.arange(K))
+    start = np.concatenate([b_r[:, None], zeros[:, :-1]], axis=1)
+    lo, hi = start.copy(), zeros.copy()
+    for _ in range(48):
+        mid = 0.5 * (lo + hi)
+        rising = _dD(mid, b_r[:, None]) > 0
+        lo, hi = np.where(rising, mid, lo), np.where(rising, hi, mid)
+    peak_u = 0.5 * (lo + hi)
+    return start, peak_u, np.maximum.accumulate(_D(peak_u, b_r[:, None]), axis=1)
 
 
 def terms(P, m1, m2, l1, l2, g, q, qd, v):
@@ -74,26 +93,24 @@ def reference(P, t):
     return (P.off + (P.amp * s).sum(-1), (P.amp * P.w * c).sum(-1), -(P.amp * P.w * P.w * s).sum(-1))
 
 
-def deadzone_inverse(P, w):
-    """Smallest-root inverse of the paper deadzone (table + bracketed Newton), (B, 2)."""
-    B = w.shape[0]
-    out = np.zeros_like(w)
-    for j in range(2):
-        wj = w[:, j]
-        pos = wj > 0
-        idx = np.clip(np.searchsorted(P.run_max[j], np.where(pos, wj, 1.0), side="left"), 1, 255)
-        lo, hi = P.grid[j][idx - 1], P.grid[j][idx]
-        b = P.b_r[j]
-        D = lambda u: 2 * (u - b) * (np.sin(u) + 1)
-        dD = lambda u: 2 * (np.sin(u) + 1) + 2 * (u - b) * np.cos(u)
-        ww = np.where(pos, wj, 1.0)
-        u = lo + (hi - lo) * np.clip((ww - D(lo)) / np.maximum(D(hi) - D(lo), 1e-12), 0, 1)
-        for _ in range(3):
-            u = np.clip(u - (D(u) - ww) / np.maximum(dD(u), 1e-6), lo, hi)
-        left = P.b_l[j] - np.abs(np.minimum(wj, 0.0)) ** (1 / 3)
-        out[:, j] = np.where(pos, u, np.where(wj < 0, left, 0.0))
-    del B
-    return out
+def deadzone_inverse(P, w, newton_steps=12):
+    """Smallest-root inverse of the paper deadzone (hump + safeguarded Newton), (B, 2)."""
+    start, peak_u, peak = P.humps
+    pos = w > 0
+    ww = np.where(pos, w, 1.0)
+    k = np.clip((peak[None] < ww[..., None]).sum(-1), 0, peak.shape[1] - 1)  # (B, 2)
+    j = np.arange(2)[None, :]
+    lo, hi, top = start[j, k], peak_u[j, k], peak[j, k]
+    ww = np.minimum(ww, top)
+    u = lo + (hi - lo) * ww / np.maximum(top, 1e-12)
+    for _ in range(newton_steps):
+        r = _D(u, P.b_r) - ww
+        lo, hi = np.where(r < 0, u, lo), np.where(r < 0, hi, u)
+        d = _dD(u, P.b_r)
+        nxt = u - r / np.where(np.abs(d) > 1e-9, d, 1e-9)
+        u = np.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi))
+    left = P.b_l - np.abs(np.minimum(w, 0.0)) ** (1 / 3)
+    return np.where(pos, u, np.where(w < 0, left, 0.0))
 
 
 def deadzone(P, u):
