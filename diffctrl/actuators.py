@@ -69,7 +69,7 @@ class ActuatorConfig:
     saturation: bool = True
     inverse_humps: int = 4  # paper form: humps of D_r searched for the smallest root (covers
     # w up to the 4th peak, about 4 (3π/2 + 6π − b_r) N·m: ~70 N·m for b_r = 2.5)
-    newton_steps: int = 12  # safeguarded Newton steps of the paper-form inverse
+    newton_steps: int = 6  # safeguarded Newton steps of the paper-form inverse
 
     def __post_init__(self):
         if self.deadzone not in DEADZONE_FORMS:
@@ -127,18 +127,23 @@ def paper_humps(cfg: "ActuatorConfig", b_r):
         lo, hi = jnp.where(rising, mid, lo), jnp.where(rising, hi, mid)
     peak_u = 0.5 * (lo + hi)
     peak = jax.lax.cummax(_D_r(peak_u, b_r[:, None]), axis=1)
-    return start, peak_u, peak
+    curv = -(4.0 * jnp.cos(peak_u) - 2.0 * (peak_u - b_r[:, None]) * jnp.sin(peak_u))
+    return start, peak_u, peak, jnp.maximum(curv, 1e-6)
 
 
 def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w):
     """Smallest u >= b_r with D_r(u) = w, for w > 0 (all joints): safeguarded Newton on the
     rising branch of the first hump whose peak reaches w."""
-    start, peak_u, peak = humps
+    start, peak_u, peak, curv = humps
     k = jnp.clip(jnp.sum(peak < w[:, None], axis=1), 0, cfg.inverse_humps - 1)
     pick = lambda a: jnp.take_along_axis(a, k[:, None], axis=1)[:, 0]
-    lo, hi, top = pick(start), pick(peak_u), pick(peak)
+    lo, hi, top, c = pick(start), pick(peak_u), pick(peak), pick(curv)
     w = jnp.minimum(w, top)
-    u = lo + (hi - lo) * w / jnp.maximum(top, 1e-12)
+    # start: the secant on the lower part of the branch, the quadratic peak model near the top
+    # (where D_r' -> 0 and plain Newton would crawl)
+    secant = lo + (hi - lo) * w / jnp.maximum(top, 1e-12)
+    quad = jnp.clip(hi - jnp.sqrt(2.0 * (top - w) / c), lo, hi)
+    u = jnp.where(w > 0.5 * top, quad, secant)
     for _ in range(cfg.newton_steps):
         r = _D_r(u, b_r) - w
         lo, hi = jnp.where(r < 0, u, lo), jnp.where(r < 0, hi, u)

@@ -62,7 +62,8 @@ def _humps(b_r, K):
         rising = _dD(mid, b_r[:, None]) > 0
         lo, hi = np.where(rising, mid, lo), np.where(rising, hi, mid)
     peak_u = 0.5 * (lo + hi)
-    return start, peak_u, np.maximum.accumulate(_D(peak_u, b_r[:, None]), axis=1)
+    curv = -(4 * np.cos(peak_u) - 2 * (peak_u - b_r[:, None]) * np.sin(peak_u))
+    return start, peak_u, np.maximum.accumulate(_D(peak_u, b_r[:, None]), axis=1), np.maximum(curv, 1e-6)
 
 
 def terms(P, m1, m2, l1, l2, g, q, qd, v):
@@ -93,16 +94,18 @@ def reference(P, t):
     return (P.off + (P.amp * s).sum(-1), (P.amp * P.w * c).sum(-1), -(P.amp * P.w * P.w * s).sum(-1))
 
 
-def deadzone_inverse(P, w, newton_steps=12):
+def deadzone_inverse(P, w, newton_steps=6):
     """Smallest-root inverse of the paper deadzone (hump + safeguarded Newton), (B, 2)."""
-    start, peak_u, peak = P.humps
+    start, peak_u, peak, curv = P.humps
     pos = w > 0
     ww = np.where(pos, w, 1.0)
     k = np.clip((peak[None] < ww[..., None]).sum(-1), 0, peak.shape[1] - 1)  # (B, 2)
     j = np.arange(2)[None, :]
-    lo, hi, top = start[j, k], peak_u[j, k], peak[j, k]
+    lo, hi, top, c = start[j, k], peak_u[j, k], peak[j, k], curv[j, k]
     ww = np.minimum(ww, top)
-    u = lo + (hi - lo) * ww / np.maximum(top, 1e-12)
+    secant = lo + (hi - lo) * ww / np.maximum(top, 1e-12)
+    quad = np.clip(hi - np.sqrt(2 * (top - ww) / c), lo, hi)
+    u = np.where(ww > 0.5 * top, quad, secant)
     for _ in range(newton_steps):
         r = _D(u, P.b_r) - ww
         lo, hi = np.where(r < 0, u, lo), np.where(r < 0, hi, u)
