@@ -13,7 +13,8 @@ Deadzone forms (Eq. (8): U(u) = D_r(u) for u ≥ b_r, 0 for b_l < u < b_r, D_l(u
 * ``"paper"``: Eq. (50), D_r(u) = 2 (u − b_r)(sin u + 1), D_l(u) = (u − b_l)³.  D_r is not
   monotone (zero again at u = 3π/2 + 2πk); its compensation takes the *smallest* root of
   D_r(u) = w, which lies on the rising branch of the first hump of D_r whose peak reaches w
-  (humps located once per rollout, root by safeguarded Newton).  D_l is inverted exactly, u = b_l + cbrt(w).
+  (humps located once per rollout; root by safeguarded Newton, warm-started from the
+  previous step's root when it lies on the same branch).  D_l is inverted exactly, u = b_l + cbrt(w).
 * ``"linear"``: the standard slope form, D_r(u) = m_r (u − b_r), D_l(u) = m_l (u − b_l).
 * ``"none"``.
 
@@ -58,6 +59,7 @@ class ActuatorParams(NamedTuple):
 class ActuatorState(NamedTuple):
     phi: jax.Array  # (n,) hysteresis output
     v_prev: jax.Array  # (n,) hysteresis input at the previous step
+    u_prev: jax.Array  # (n,) previous command (warm start of the paper-form inverse)
     humps: tuple  # paper-form inverse: rising branches of the nominal D_r (see paper_humps)
 
 
@@ -69,7 +71,8 @@ class ActuatorConfig:
     saturation: bool = True
     inverse_humps: int = 4  # paper form: humps of D_r searched for the smallest root (covers
     # w up to the 4th peak, about 4 (3π/2 + 6π − b_r) N·m: ~70 N·m for b_r = 2.5)
-    newton_steps: int = 6  # safeguarded Newton steps of the paper-form inverse
+    newton_steps: int = 3  # paper-form inverse: safeguarded Newton steps from the previous root
+    newton_steps_cold: int = 6  # ... and from the secant / peak-model start
 
     def __post_init__(self):
         if self.deadzone not in DEADZONE_FORMS:
@@ -131,20 +134,32 @@ def paper_humps(cfg: "ActuatorConfig", b_r):
     return start, peak_u, peak, jnp.maximum(curv, 1e-6)
 
 
-def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w):
+def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w, u_warm=None):
     """Smallest u >= b_r with D_r(u) = w, for w > 0 (all joints): safeguarded Newton on the
-    rising branch of the first hump whose peak reaches w."""
+    rising branch of the first hump whose peak reaches w.
+
+    With ``u_warm`` (the previous step's root) Newton starts there when it lies on the same
+    branch and runs ``cfg.newton_steps`` steps; otherwise it starts from the secant / peak model
+    and runs ``cfg.newton_steps_cold`` steps when no warm start is given at all."""
     start, peak_u, peak, curv = humps
-    k = jnp.clip(jnp.sum(peak < w[:, None], axis=1), 0, cfg.inverse_humps - 1)
-    pick = lambda a: jnp.take_along_axis(a, k[:, None], axis=1)[:, 0]
-    lo, hi, top, c = pick(start), pick(peak_u), pick(peak), pick(curv)
+    # the first hump whose peak reaches w (select chain, not a gather: it vectorises and fuses)
+    lo, hi, top, c = start[:, -1], peak_u[:, -1], peak[:, -1], curv[:, -1]
+    for i in range(cfg.inverse_humps - 2, -1, -1):
+        here = w <= peak[:, i]
+        lo, hi = jnp.where(here, start[:, i], lo), jnp.where(here, peak_u[:, i], hi)
+        top, c = jnp.where(here, peak[:, i], top), jnp.where(here, curv[:, i], c)
     w = jnp.minimum(w, top)
     # start: the secant on the lower part of the branch, the quadratic peak model near the top
     # (where D_r' -> 0 and plain Newton would crawl)
     secant = lo + (hi - lo) * w / jnp.maximum(top, 1e-12)
     quad = jnp.clip(hi - jnp.sqrt(2.0 * (top - w) / c), lo, hi)
     u = jnp.where(w > 0.5 * top, quad, secant)
-    for _ in range(cfg.newton_steps):
+    if u_warm is None:
+        steps = cfg.newton_steps_cold
+    else:
+        steps = cfg.newton_steps
+        u = jnp.where((u_warm >= lo) & (u_warm <= hi), u_warm, u)
+    for _ in range(steps):
         r = _D_r(u, b_r) - w
         lo, hi = jnp.where(r < 0, u, lo), jnp.where(r < 0, hi, u)
         nxt = u - r / jnp.where(jnp.abs(_dD_r(u, b_r)) > 1e-9, _dD_r(u, b_r), 1e-9)
@@ -152,16 +167,17 @@ def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w):
     return u
 
 
-def deadzone_inverse(cfg: ActuatorConfig, p: DeadzoneParams, w, humps=None):
+def deadzone_inverse(cfg: ActuatorConfig, p: DeadzoneParams, w, humps=None, u_warm=None):
     """Command u with U(u) = w (the smallest-magnitude root); u = 0 for w = 0.
 
-    For the paper form pass ``humps = paper_humps(cfg, p.b_r)`` (computed if omitted)."""
+    For the paper form pass ``humps = paper_humps(cfg, p.b_r)`` (computed if omitted) and,
+    inside a loop, the previous command as ``u_warm``."""
     if cfg.deadzone == "none":
         return w
     pos, neg = w > 0, w < 0
     if cfg.deadzone == "paper":
         humps = paper_humps(cfg, p.b_r) if humps is None else humps
-        right = _paper_right_inverse(cfg, p.b_r, humps, jnp.where(pos, w, 1.0))
+        right = _paper_right_inverse(cfg, p.b_r, humps, jnp.where(pos, w, 1.0), u_warm)
         left = p.b_l + _cbrt_neg(w)
     else:
         right = p.b_r + w / p.m_r
@@ -180,13 +196,14 @@ def make_actuator(cfg: ActuatorConfig) -> Component:
         z = jnp.zeros_like(params.tau_max)
         paper_comp = cfg.compensate and cfg.deadzone == "paper"
         humps = paper_humps(cfg, params.deadzone_nominal.b_r) if paper_comp else ()
-        return ActuatorState(phi=z, v_prev=z, humps=humps)
+        return ActuatorState(phi=z, v_prev=z, u_prev=z, humps=humps)
 
     def step(params: ActuatorParams, state: ActuatorState, w):
         tau_max = params.tau_max
         w_model = jnp.clip(w, -tau_max, tau_max) if cfg.saturation else w
         if cfg.compensate and cfg.deadzone != "none":
-            u = deadzone_inverse(cfg, params.deadzone_nominal, w_model, state.humps or None)
+            u = deadzone_inverse(cfg, params.deadzone_nominal, w_model, state.humps or None, state.u_prev)
+            state = state._replace(u_prev=u)
         else:
             u = w
         v = deadzone(cfg.deadzone, params.deadzone, u)

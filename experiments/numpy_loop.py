@@ -94,8 +94,9 @@ def reference(P, t):
     return (P.off + (P.amp * s).sum(-1), (P.amp * P.w * c).sum(-1), -(P.amp * P.w * P.w * s).sum(-1))
 
 
-def deadzone_inverse(P, w, newton_steps=6):
-    """Smallest-root inverse of the paper deadzone (hump + safeguarded Newton), (B, 2)."""
+def deadzone_inverse(P, w, u_warm, newton_steps=3):
+    """Smallest-root inverse of the paper deadzone (hump + safeguarded Newton warm-started from
+    the previous command), (B, 2)."""
     start, peak_u, peak, curv = P.humps
     pos = w > 0
     ww = np.where(pos, w, 1.0)
@@ -106,6 +107,7 @@ def deadzone_inverse(P, w, newton_steps=6):
     secant = lo + (hi - lo) * ww / np.maximum(top, 1e-12)
     quad = np.clip(hi - np.sqrt(2 * (top - ww) / c), lo, hi)
     u = np.where(ww > 0.5 * top, quad, secant)
+    u = np.where((u_warm >= lo) & (u_warm <= hi), u_warm, u)
     for _ in range(newton_steps):
         r = _D(u, P.b_r) - ww
         lo, hi = np.where(r < 0, u, lo), np.where(r < 0, hi, u)
@@ -166,6 +168,7 @@ def run(P: Paper, B: int = 1, n_steps: int | None = None):
     z0, z1, z2 = q.copy(), np.zeros_like(q), np.zeros_like(q)
     oa, ob = -P.c1 * z1, -P.c2 * z1
     tau_model = np.zeros_like(q)
+    u_cmd = np.zeros_like(q)
     L3, L2 = P.L ** (1 / 3), np.sqrt(P.L)
     sum_abs, n_ss = np.zeros_like(q), 0
     qs = np.empty((n, B, 2))
@@ -196,7 +199,8 @@ def run(P: Paper, B: int = 1, n_steps: int | None = None):
                + np.stack([m11 * acc[:, 0] + m12 * acc[:, 1], m12 * acc[:, 0] + m22 * acc[:, 1]], 1))
         # actuator
         w_model = np.clip(tau, -P.tau_max, P.tau_max)
-        applied = np.clip(deadzone(P, deadzone_inverse(P, w_model)), -P.tau_max, P.tau_max)
+        u_cmd = deadzone_inverse(P, w_model, u_cmd)
+        applied = np.clip(deadzone(P, u_cmd), -P.tau_max, P.tau_max)
         # metrics (true state at t_k)
         if t >= P.steady:
             sum_abs += np.abs(q - xd)

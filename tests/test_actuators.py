@@ -72,3 +72,17 @@ def test_hysteresis_loop_is_rate_independent_and_encloses_area(x64):
     u2, phi2 = run(16000)
     np.testing.assert_allclose(phi2[::4][-4000:], phi[-4000:], atol=5e-3 * np.max(np.abs(phi)))
     assert np.all(np.isfinite(phi)) and np.max(np.abs(phi)) < 20.0
+
+
+def test_warm_started_compensation_in_a_loop(x64):
+    """Stepping a torque demand that crosses hump peaks: applied = demanded, exactly except for
+    one or two steps at each switch to another hump of D_r (cold start, < 0.1 N·m)."""
+    act = actuators.make_actuator(actuators.ActuatorConfig(deadzone="paper", inverse_humps=5))
+    p = params(n=1)
+    t = jnp.arange(0.0, 1.0, 1e-4)
+    w = (30 * jnp.sin(2 * np.pi * t) + 20 * jnp.sin(7 * t))[:, None]
+    _, applied = jax.lax.scan(lambda s, x: (lambda r: (r[0], r[1].applied))(act.step(p, s, x)), act.init(p), w)
+    err = np.abs(np.asarray(applied - w))[:, 0]
+    assert err.max() < 0.1
+    bad = np.flatnonzero(err > 1e-6)
+    assert len(bad) <= 8, bad  # 5 hump switches of this demand, at most 2 steps each
