@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
+
+import diffctrl  # noqa: F401  (applies the default XLA flags before jax is imported)
 
 JOBS = {
     "reproduce": "diffctrl.jobs.reproduce",
@@ -21,16 +22,8 @@ class UserError(Exception):
     """A mistake in the user's input that is not a config field (exit 2, one line)."""
 
 
-def _setup_jax(argv):
-    # Measured on 2-core CPUs: the legacy CPU emitters are 1.5x (closed loop) to 30x (vmapped
-    # MJX) faster.  Must be set before jax is imported; never overrides a user's XLA_FLAGS.
-    if "XLA_FLAGS" not in os.environ and os.environ.get("DIFFCTRL_XLA_DEFAULTS", "1") == "1":
-        os.environ["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=false"
-
-
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    _setup_jax(argv)
     parser = argparse.ArgumentParser(prog="diffctrl", description="Differentiable robot control and gain tuning.")
     sub = parser.add_subparsers(dest="job", metavar="JOB")
     sub.required = True

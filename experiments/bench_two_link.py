@@ -15,7 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import diffctrl  # noqa: E402,F401  (first: applies the default XLA flags before jax is imported)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

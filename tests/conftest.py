@@ -1,8 +1,4 @@
-import os
-
-# Faster XLA CPU code for the closed loop (see README); must precede the jax import.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-
+import diffctrl  # noqa: F401  (first: applies the default XLA flags before jax is imported)
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
