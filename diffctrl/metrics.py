@@ -8,8 +8,9 @@ All sums are per joint, shape (n,).  :func:`finalize` turns them into the report
 * ``tau_peak``, ``tau_rms`` (applied torque), ``sat_frac`` (fraction of steps at the limit);
 * ``qd_err_rms``, ``qdd_err_rms``, ``d_err_rms`` (observer errors, steady window);
 * loss ingredients for tuning: ``mse_steady`` (rad^2), ``effort`` (mean tau_cmd^2),
-  ``chatter`` (mean (Delta tau_cmd)^2), ``overload`` (mean squared excess of the demanded
-  torque over the actuator limit), ``breach`` (mean squared excess of |q| over the bound);
+  ``chatter`` (mean (Delta tau_cmd)^2), ``chatter_steady`` (the same over the steady window),
+  ``overload`` (mean squared excess of the demanded torque over the actuator limit),
+  ``breach`` (mean squared excess of |q| over the bound);
 * ``status``: 0 ok, 1 non-finite, 2 barrier breached (non-finite wins).
 """
 from __future__ import annotations
@@ -43,12 +44,13 @@ class Accumulator(NamedTuple):
     sum_sq_qdd_err: jax.Array
     sum_sq_d_err: jax.Array
     finite: jax.Array
+    sum_sq_dtau_ss: jax.Array
 
 
 def init(n: int, dtype) -> Accumulator:
     z = jnp.zeros((n,), dtype)
     return Accumulator(z, z, z, z, jnp.zeros((), dtype), z, z, z, z, z, z, z, z, z, z, z, z,
-                       jnp.ones((), bool))
+                       jnp.ones((), bool), z)
 
 
 def update(acc: Accumulator, *, t, steady_start, e, q, constraint, qd_err, qdd_err, d_err,
@@ -76,6 +78,7 @@ def update(acc: Accumulator, *, t, steady_start, e, q, constraint, qd_err, qdd_e
         sum_sq_qdd_err=acc.sum_sq_qdd_err + ss * qdd_err * qdd_err,
         sum_sq_d_err=acc.sum_sq_d_err + ss * d_err * d_err,
         finite=finite,
+        sum_sq_dtau_ss=acc.sum_sq_dtau_ss + ss * dtau * dtau,
     )
 
 
@@ -102,6 +105,7 @@ def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, 
         "tau_rms": jnp.sqrt(acc.sum_sq_tau / n),
         "effort": jnp.mean(acc.sum_sq_cmd / n),
         "chatter": jnp.mean(acc.sum_sq_dtau / n),
+        "chatter_steady": jnp.mean(acc.sum_sq_dtau_ss / n_ss),
         "sat_frac": acc.sum_sat / n,
         "overload": jnp.mean(acc.sum_sq_excess / n),
         "qd_err_rms": jnp.sqrt(acc.sum_sq_qd_err / n_ss),
