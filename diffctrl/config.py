@@ -274,7 +274,14 @@ BLF = {
 # Kinds that live in their own module (imported on first use, so e.g. a 2-DOF run never imports
 # mujoco): the module defines PLANT_KIND / CONTROLLER_KIND.
 PLANT_MODULES: dict[str, str] = {}
-CONTROLLER_MODULES: dict[str, str] = {}
+CONTROLLER_MODULES: dict[str, str] = {
+    # baselines of the paper's comparison (Table 3) and classical references
+    "nn_adaptive": "diffctrl.controllers.nn_adaptive",
+    "robust_adaptive": "diffctrl.controllers.robust_adaptive",
+    "fuzzy_adaptive": "diffctrl.controllers.fuzzy_adaptive",
+    "pd_gravity": "diffctrl.controllers.pd_gravity",
+    "computed_torque": "diffctrl.controllers.computed_torque",
+}
 
 
 def plant_kind(name) -> PlantKind:

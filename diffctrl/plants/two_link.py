@@ -151,3 +151,30 @@ def make_plant(config: PlantConfig) -> Component:
         return PlantState(q=x[0], qd=x[1]), out
 
     return Component(init, step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Linear parameterisation (for adaptive controllers).
+
+
+def theta(p: TwoLinkParams) -> jax.Array:
+    """The arm's dynamics are linear in θ = [(m1 + m2) l1², m2 l2², m2 l1 l2, (m1 + m2) l1 g, m2 l2 g].
+
+    (M11 contains (m1 + m2) l1², so m1 l1² alone does not parameterise Eq. (46).)  The true plant
+    of Eq. (47) is (1 + δ) θ.
+    """
+    return jnp.stack([(p.m1 + p.m2) * p.l1 * p.l1, p.m2 * p.l2 * p.l2, p.m2 * p.l1 * p.l2,
+                      (p.m1 + p.m2) * p.l1 * p.g, p.m2 * p.l2 * p.g])
+
+
+def regressor(q, qd, v, a) -> jax.Array:
+    """Y(q, q̇, v, a), (2, 5), with Y θ = M(q) a + C(q, q̇) v + G(q) for Eq. (46) (Slotine–Li form,
+    v = q̇_r, a = q̈_r)."""
+    c1, c2, s2 = jnp.cos(q[0]), jnp.cos(q[1]), jnp.sin(q[1])
+    c12 = jnp.cos(q[0] + q[1])
+    a12 = a[0] + a[1]
+    zero = jnp.zeros_like(c1)
+    y13 = c2 * (2.0 * a[0] + a[1]) - s2 * (qd[1] * v[0] + (qd[0] + qd[1]) * v[1])
+    y23 = c2 * a[0] + s2 * qd[0] * v[0]
+    return jnp.stack([jnp.stack([a[0], a12, y13, c1, c12]),
+                      jnp.stack([zero, a12, y23, zero, c12])])

@@ -1,0 +1,122 @@
+"""RBF neural-network adaptive control with the filtered tracking error and e-/σ-modification.
+
+With s = ė + Λ e, q̇_r = ẋ_d − Λ e, q̈_r = ẍ_d − Λ ė (:func:`diffctrl.controllers.common.tracking`)
+and a Gaussian RBF network over the joint states z = [q̂, q̂̇] (2n inputs),
+
+    φ_j(z) = exp(−½ Σ_i ((z_i − c_ji) / b_i)²),   j = 1..N   (centres on a grid),
+    τ  = τ0 + Ŵᵀ φ(z) − K_v s,      τ0 = M0 q̈_r + C0 q̇_r + G0  (or 0, see below),
+    Ŵ̇  = −F φ sᵀ − κ F ‖s‖ Ŵ      (e-modification)   or   − κ F Ŵ   (σ-modification),
+
+Lewis, Yeşildirek & Liu, "Multilayer neural-net robot controller with guaranteed tracking
+performance", IEEE Trans. Neural Networks 7(2), 1996 (one-layer / RBF case: Lewis, Jagannathan &
+Yeşildirek, *Neural Network Control of Robot Manipulators and Nonlinear Systems*, 1999;
+Ge, Lee & Harris, *Adaptive Neural Network Control of Robotic Manipulators*, 1998).  The network
+learns the part of M q̈_r + C q̇_r + G − d that τ0 does not supply; with V = ½ sᵀ M s +
+½ tr(W̃ᵀ F⁻¹ W̃) the modification term keeps s and Ŵ uniformly ultimately bounded (e-modification:
+Narendra & Annaswamy, IEEE TAC 32(2), 1987; σ-modification: Ioannou & Kokotović, 1984).
+F = gamma · I; gamma = 0 switches learning off (Ŵ = 0).
+
+``model_feedforward = true`` (default) gives the network the nominal model τ0 as a known part, as
+every other method here has M0, C0, G0 (the "NN compensation of a nominal model" form of Ge et
+al. 1998); ``false`` is the model-free controller of Lewis et al., where Ŵᵀφ learns all of it.
+
+Discrete time: Ŵ⁺ = Proj((Ŵ − dt F φ sᵀ) / (1 + dt · leak)), the leakage implicit (so it never
+overshoots), then the projection onto ‖Ŵ‖_F ≤ w_max (a hard bound on top of the modification,
+needed because the 2 rad initial error of the paper case drives ‖s‖ far outside the region where
+the continuous-time UUB argument is quantitative).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from diffctrl import config
+from diffctrl.controllers.common import (gaussian, grid_centers, grid_spacing, leaky_step, model_torque,
+                                         project_ball, tracking)
+from diffctrl.core import Component
+from diffctrl.plants.common import RigidBodyModel
+
+MODIFICATIONS = ("e", "sigma")
+
+
+class NNParams(NamedTuple):
+    lam: jax.Array  # (n,) Λ, 1/s
+    K_v: jax.Array  # (n,) N·m·s/rad
+    gamma: jax.Array  # () learning rate F = gamma I
+    kappa: jax.Array  # () e-/σ-modification gain
+    w_max: jax.Array  # () bound on ‖Ŵ‖_F
+    centers: jax.Array  # (N, 2n) RBF centres over [q, q̇]
+    widths: jax.Array  # (2n,) RBF widths b_i
+    model: Any  # nominal model params
+
+
+class NNState(NamedTuple):
+    W: jax.Array  # (N, n) output weights Ŵ
+
+
+@dataclasses.dataclass(frozen=True)
+class NNConfig:
+    dt: float
+    n_basis: int
+    modification: str = "e"  # "e" | "sigma"
+    model_feedforward: bool = True
+
+
+def basis(params: NNParams, q, qd):
+    """φ(z) at z = [q, q̇], (N,)."""
+    return gaussian(jnp.concatenate([q, qd]), params.centers, params.widths)
+
+
+def make_nn_adaptive_controller(cfg: NNConfig, model: RigidBodyModel) -> Component:
+    def init(params: NNParams) -> NNState:
+        return NNState(W=jnp.zeros((cfg.n_basis, params.lam.shape[0]), params.lam.dtype))
+
+    def step(params: NNParams, state: NNState, inputs):
+        q, qd = inputs.obs.q_hat, inputs.obs.qd_hat
+        tr = tracking(inputs, params.lam)
+        phi = basis(params, q, qd)
+        tau = state.W.T @ phi - params.K_v * tr.s
+        if cfg.model_feedforward:
+            tau = tau + model_torque(model, params.model, q, qd, tr.qd_r, tr.qdd_r)
+        s_norm = jnp.sqrt(jnp.sum(tr.s * tr.s) + 1e-30)
+        leak = params.gamma * params.kappa * (s_norm if cfg.modification == "e" else 1.0)
+        W = leaky_step(state.W, -params.gamma * jnp.outer(phi, tr.s), leak, cfg.dt)
+        return NNState(W=project_ball(W, params.w_max)), tau
+
+    return Component(init, step)
+
+
+def _make(sec, ctx):
+    n_basis = sec["centers"] ** (2 * ctx.n)
+    return make_nn_adaptive_controller(NNConfig(dt=ctx.dt, n_basis=n_basis, modification=sec["modification"],
+                                                model_feedforward=sec["model_feedforward"]), ctx.model)
+
+
+def _params(sec, ctx) -> NNParams:
+    a = lambda x: jnp.asarray(x, ctx.dtype)
+    spans = [*a(sec["q_span"]), *a(sec["qd_span"])]
+    widths = grid_spacing(spans, sec["centers"]) * a(sec["width"])
+    return NNParams(lam=a(sec["lam"]), K_v=a(sec["K_v"]), gamma=a(sec["gamma"]), kappa=a(sec["kappa"]),
+                    w_max=a(sec["w_max"]), centers=grid_centers(spans, sec["centers"]), widths=widths,
+                    model=ctx.nominal)
+
+
+SCHEMA = {
+    "kind": config.Field("str", "nn_adaptive"),
+    "lam": config.Field("vec", 10.0, positive=True, doc="Λ of s = ė + Λ e, 1/s"),
+    "K_v": config.Field("vec", 10.0, nonneg=True, doc="gain on s, N·m·s/rad"),
+    "gamma": config.Field("float", 100.0, nonneg=True, doc="learning rate F = gamma I; 0 = off"),
+    "kappa": config.Field("float", 0.01, nonneg=True, doc="e-/σ-modification gain"),
+    "modification": config.Field("str", "e", choices=MODIFICATIONS),
+    "w_max": config.Field("float", 100.0, positive=True, doc="projection bound on ‖Ŵ‖_F"),
+    "centers": config.Field("int", 5, positive=True, doc="centres per input on the grid (N = centers^(2n))"),
+    "q_span": config.Field("vec", 3.0, positive=True, doc="grid covers q_i in [-span, span], rad"),
+    "qd_span": config.Field("vec", 3.0, positive=True, doc="grid covers q̇_i in [-span, span], rad/s"),
+    "width": config.Field("float", 1.0, positive=True, doc="RBF width b_i in units of the grid spacing"),
+    "model_feedforward": config.Field("bool", True, doc="add the nominal M0 q̈_r + C0 q̇_r + G0"),
+}
+
+CONTROLLER_KIND = config.ControllerKind(schema=SCHEMA, make=_make, params=_params)
