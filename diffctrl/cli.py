@@ -14,6 +14,7 @@ import sys
 JOBS = {
     "reproduce": "diffctrl.jobs.reproduce",
     "simulate": "diffctrl.jobs.simulate",
+    "compare": "diffctrl.jobs.compare",
 }
 
 
