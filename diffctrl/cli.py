@@ -15,6 +15,7 @@ import diffctrl  # noqa: F401  (applies the default XLA flags before jax is impo
 JOBS = {
     "reproduce": "diffctrl.jobs.reproduce",
     "simulate": "diffctrl.jobs.simulate",
+    "compare": "diffctrl.jobs.compare",
 }
 
 
