@@ -1,7 +1,7 @@
 """How the baseline gains of configs/compare_two_link.toml were chosen: a grid search per
 baseline on the comparison case itself, every grid run as one vmapped batch.
 
-Protocol (docs/baselines-notes.md): for each baseline, over the grid below, pick the gains with
+Protocol (docs/paper-notes.md (section "Baselines")): for each baseline, over the grid below, pick the gains with
 the lowest steady-state MAE (mean over joints) among rollouts that finish with status ok and
 whose torque in the steady window is no rougher than the proposed method's (chatter_steady, the
 mean squared per-step change of the commanded torque for t >= run.steady_start, <= the proposed
