@@ -273,7 +273,7 @@ BLF = {
 
 # Kinds that live in their own module (imported on first use, so e.g. a 2-DOF run never imports
 # mujoco): the module defines PLANT_KIND / CONTROLLER_KIND.
-PLANT_MODULES: dict[str, str] = {}
+PLANT_MODULES: dict[str, str] = {"jaka": "diffctrl.plants.mjx_arm"}
 CONTROLLER_MODULES: dict[str, str] = {}
 
 

@@ -1,0 +1,243 @@
+"""The JAKA Zu 7 (paper section 4.2, Table 2) as an MJX plant, and its nominal rigid-body model.
+
+The arm is ``diffctrl/models/jaka_zu7.xml`` (the URDF's kinematic and inertial data, see the
+XML's header and docs/jaka-notes.md).  Its masses and inertias are the URDF's steel-density CAD
+figures (91.9 kg in all); both the nominal model and the true plant scale them uniformly so the
+arm weighs ``total_mass`` (22 kg by default), keeping the centres of mass.  The scale and every
+other number enter as traced params: the mjx.Model is closed over and its ``body_mass`` /
+``body_inertia`` fields are replaced inside the functions.
+
+Nominal model (what the observer and controller see), M(q) q̈ + C(q, q̇) q̇ + G(q) = τ (Eq. (1)):
+
+* M(q) is MJX's composite-rigid-body mass matrix (``kinematics``, ``com_pos``, ``crb``, ``full_m``);
+* G(q) is MJX's bias force (recursive Newton–Euler) at q̇ = 0;
+* C(q, q̇) v with the Christoffel C (the choice that makes Ṁ − 2C skew-symmetric): the
+  velocity part of the bias, c(q, a) = C(q, a) a = Σ_jk Γ_ijk a_j a_k, is a quadratic form with
+  Γ symmetric in (j, k), so by polarisation C(q, q̇) v = ¼ [c(q, q̇ + v) − c(q, q̇ − v)].  Three
+  Newton–Euler passes (velocities 0, q̇ + v, q̇ − v) share one kinematics pass.
+
+True plant (what the controller acts on): the same arm with link masses and inertias
+(1 + error) × nominal, joint friction τ_f = b q̇ + f_c tanh(q̇ / v_c) (viscous and smoothed
+Coulomb) and the external disturbance τ_d(t) of Eq. (48), stepped by ``mjx.step`` (MuJoCo's
+semi-implicit Euler) ``substeps`` times per control period with the torque held.  The torque
+enters through the model's motors (gear 1), friction and τ_d through ``qfrc_applied``, both
+evaluated at the start of each physics step.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import importlib.resources
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from diffctrl import config
+from diffctrl.core import Component, PlantOutput
+from diffctrl.disturbances import DisturbanceParams, external_torque
+from diffctrl.plants.common import RigidBodyModel
+
+N_JOINTS = 6
+MODEL_FILE = "jaka_zu7.xml"
+
+
+@functools.cache
+def load_mj_model() -> mujoco.MjModel:
+    """The packaged JAKA Zu 7 MJCF with the URDF's (unscaled) inertial figures."""
+    with importlib.resources.as_file(importlib.resources.files("diffctrl.models") / MODEL_FILE) as path:
+        return mujoco.MjModel.from_xml_path(str(path))
+
+
+def effort_limits() -> np.ndarray:
+    """The motors' torque limits (N·m), the upper end of the model's ctrlrange, (6,)."""
+    return load_mj_model().actuator_ctrlrange[:, 1].copy()
+
+
+class ArmInertia(NamedTuple):
+    """The arm's inertial parameters, the params of :func:`make_model`; principal axes and
+    centres of mass stay those of the MJCF."""
+
+    mass: jax.Array  # (nbody,) body masses, kg (world and fixed base included)
+    inertia: jax.Array  # (nbody, 3) principal moments of inertia, kg·m²
+
+
+def scaled_inertia(total_mass, dtype) -> ArmInertia:
+    """The MJCF's inertial figures scaled uniformly so that all bodies weigh ``total_mass``."""
+    mj = load_mj_model()
+    s = jnp.asarray(total_mass, dtype) / float(mj.body_mass.sum())
+    return ArmInertia(mass=s * jnp.asarray(mj.body_mass, dtype), inertia=s * jnp.asarray(mj.body_inertia, dtype))
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def put(mj: mujoco.MjModel, dtype) -> tuple[mjx.Model, mjx.Data]:
+    """mjx.Model and a template mjx.Data with float leaves in ``dtype``."""
+    m = mjx.put_model(mj)
+    return _cast(m, dtype), _cast(mjx.make_data(m), dtype)
+
+
+def _with(m: mjx.Model, p: ArmInertia) -> mjx.Model:
+    return m.replace(body_mass=p.mass, body_inertia=p.inertia)
+
+
+def make_model(m: mjx.Model, d0: mjx.Data) -> RigidBodyModel:
+    """The nominal rigid-body model of ``m`` (no friction, no disturbance) as a RigidBodyModel.
+
+    Params: :class:`ArmInertia`.  ``terms`` shares one kinematics pass between M, C v and G.
+    """
+
+    def position_pass(p: ArmInertia, q):
+        mp = _with(m, p)
+        d = mjx.com_pos(mp, mjx.kinematics(mp, d0.replace(qpos=q)))
+        return mp, d
+
+    def bias(mp, d, qvel):
+        """qfrc_bias = C(q, q̇) q̇ + G(q) at velocity qvel (batched over leading axes of qvel)."""
+        f = lambda v: mjx.rne(mp, mjx.com_vel(mp, d.replace(qvel=v))).qfrc_bias
+        return jax.vmap(f)(qvel)
+
+    def mass_matrix(p, q):
+        mp, d = position_pass(p, q)
+        return mjx.full_m(mp, mjx.crb(mp, d))
+
+    def gravity(p, q):
+        mp, d = position_pass(p, q)
+        return bias(mp, d, jnp.zeros_like(q)[None])[0]
+
+    def coriolis(p, q, qd, v):
+        mp, d = position_pass(p, q)
+        b = bias(mp, d, jnp.stack([qd + v, qd - v]))
+        return 0.25 * (b[0] - b[1])
+
+    def terms(p, q, qd, v):
+        mp, d = position_pass(p, q)
+        M = mjx.full_m(mp, mjx.crb(mp, d))
+        b = bias(mp, d, jnp.stack([jnp.zeros_like(q), qd + v, qd - v]))
+        return M, 0.25 * (b[1] - b[2]), b[0]
+
+    return RigidBodyModel(n=m.nv, mass_matrix=mass_matrix, coriolis=coriolis, gravity=gravity, terms=terms)
+
+
+# ----------------------------------------------------------------------------------------------
+# The plant component.
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantConfig:
+    dt: float  # control period: the plant advances this much per step
+    substeps: int = 1  # physics steps per control period (timestep dt / substeps)
+    joint_limits: bool = True  # MuJoCo joint-limit constraints (one Newton solver iteration)
+
+
+class PlantParams(NamedTuple):
+    inertia: ArmInertia  # the true arm's masses and inertias
+    viscous: jax.Array  # (6,) viscous joint friction b, N·m·s/rad
+    coulomb: jax.Array  # (6,) Coulomb joint friction f_c, N·m
+    coulomb_vel: jax.Array  # () velocity scale v_c of the tanh, rad/s
+    disturbance: DisturbanceParams  # Eq. (48)
+    q0: jax.Array  # (6,) initial position
+    qd0: jax.Array  # (6,) initial velocity
+
+
+class PlantState(NamedTuple):
+    q: jax.Array
+    qd: jax.Array
+
+
+def physics_model(cfg: PlantConfig, dtype) -> tuple[mjx.Model, mjx.Data]:
+    """The true plant's mjx.Model: timestep dt / substeps; joint limits solved by one Newton
+    iteration (``while_loop``-free, so reverse-mode differentiable) or switched off."""
+    mj = copy.copy(load_mj_model())
+    mj.opt.timestep = cfg.dt / cfg.substeps
+    mj.opt.iterations = 1
+    mj.opt.ls_iterations = 4
+    if not cfg.joint_limits:
+        mj.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_LIMIT
+    return put(mj, dtype)
+
+
+def friction(p: PlantParams, qd) -> jax.Array:
+    """τ_f = b q̇ + f_c tanh(q̇ / v_c), (6,)."""
+    return p.viscous * qd + p.coulomb * jnp.tanh(qd / p.coulomb_vel)
+
+
+def make_plant(cfg: PlantConfig, dtype) -> Component:
+    """Plant component: ``substeps`` ``mjx.step`` calls per control period, torque held."""
+    m, d0 = physics_model(cfg, dtype)
+    h = cfg.dt / cfg.substeps
+
+    def init(params: PlantParams) -> PlantState:
+        return PlantState(q=params.q0, qd=params.qd0)
+
+    def step(params: PlantParams, state: PlantState, inputs):
+        mp = _with(m, params.inertia)
+
+        def physics_step(x, i):
+            q, qd = x
+            t = inputs.t + i.astype(q.dtype) * h
+            qfrc = external_torque(params.disturbance, t) - friction(params, qd)
+            d = mjx.step(mp, d0.replace(qpos=q, qvel=qd, ctrl=inputs.tau, qfrc_applied=qfrc))
+            return (d.qpos, d.qvel), d.qacc
+
+        (q, qd), qacc = jax.lax.scan(physics_step, (state.q, state.qd), jnp.arange(cfg.substeps))
+        return PlantState(q=q, qd=qd), PlantOutput(q=state.q, qd=state.qd, qdd=qacc[0])
+
+    return Component(init, step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Registration as plant kind "jaka" (diffctrl.config.PLANT_MODULES).
+
+F = config.Field
+SCHEMA = {
+    "kind": F("str", "jaka"),
+    "total_mass": F("float", 22.0, positive=True,
+                    doc="kg; the URDF's masses and inertias are scaled uniformly to this total"),
+    "mass_error": F("vec", 0.0, doc="true link masses = (1 + mass_error) nominal, per moving link"),
+    "inertia_error": F("vec", 0.0, doc="true link inertias = (1 + inertia_error) nominal"),
+    "viscous": F("vec", 0.0, nonneg=True, doc="N·m·s/rad"),
+    "coulomb": F("vec", 0.0, nonneg=True, doc="N·m"),
+    "coulomb_vel": F("float", 0.01, positive=True, doc="rad/s, width of the tanh Coulomb term"),
+    "joint_limits": F("bool", True, doc="MuJoCo joint-limit constraints in the true plant"),
+    "q0": F("vec", 0.0), "qd0": F("vec", 0.0),
+}
+
+
+def _check(sec: dict):
+    for key in ("mass_error", "inertia_error"):
+        if min(sec[key]) <= -1.0:
+            raise config.ConfigError(f"plant.{key} must be > -1 (true = (1 + {key}) nominal), got {sec[key]}")
+
+
+def _make(sec: dict, ctx: config.BuildContext):
+    act = ctx.cfg["actuator"]
+    limit = effort_limits()
+    if not act["saturation"] or np.any(np.asarray(act["tau_max"]) > limit):
+        raise config.ConfigError(
+            f"actuator.tau_max = {act['tau_max'] if act['saturation'] else 'off'} must be on and within "
+            f"the JAKA motors' effort limits {limit.tolist()} (the model's drives clamp there)")
+    plant = make_plant(PlantConfig(dt=ctx.dt, substeps=ctx.substeps, joint_limits=sec["joint_limits"]), ctx.dtype)
+    return plant, make_model(*put(load_mj_model(), ctx.dtype))
+
+
+def _params(sec: dict, ctx: config.BuildContext, disturbance: DisturbanceParams):
+    a = lambda x: jnp.asarray(x, ctx.dtype)
+    nominal = scaled_inertia(sec["total_mass"], ctx.dtype)
+    one = jnp.ones((2,), ctx.dtype)  # world and fixed base: no error (they do not move)
+    true = ArmInertia(mass=nominal.mass * jnp.concatenate([one, 1.0 + a(sec["mass_error"])]),
+                      inertia=nominal.inertia * jnp.concatenate([one, 1.0 + a(sec["inertia_error"])])[:, None])
+    params = PlantParams(inertia=true, viscous=a(sec["viscous"]), coulomb=a(sec["coulomb"]),
+                         coulomb_vel=a(sec["coulomb_vel"]), disturbance=disturbance,
+                         q0=a(sec["q0"]), qd0=a(sec["qd0"]))
+    return params, nominal
+
+
+PLANT_KIND = config.PlantKind(schema=SCHEMA, n_joints=lambda sec: N_JOINTS, make=_make, params=_params,
+                              check=_check)

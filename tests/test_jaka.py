@@ -1,0 +1,214 @@
+"""JAKA Zu 7: MJCF kinematics vs the paper's Table 2, MJX dynamics vs plain MuJoCo, the MJX
+plant, and the closed loop (tracking, vmap, grad) on short horizons."""
+import copy
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from diffctrl import config, core
+from diffctrl.core import PlantInput
+from diffctrl.disturbances import DisturbanceParams
+from diffctrl.plants import mjx_arm
+
+CONFIG_1KHZ = "configs/jaka_1khz.toml"
+CONFIG_PAPER = "configs/jaka_paper.toml"
+SEED = 20240611
+
+# Table 2 (modified D-H, Craig): a_{i-1} (mm), alpha_{i-1} (deg), d_i (mm); theta_i = q_i.
+TABLE_2 = [(0.0, 0.0, 143.4), (0.0, 90.0, 0.0), (360.0, 0.0, 0.0), (303.5, 0.0, -115.0),
+           (0.0, 90.0, 113.5), (0.0, -90.0, 107.0)]
+D1_SHIFT = 0.1434 - 0.12015  # the URDF's d1 is 23.25 mm shorter (a shift along the J1 axis)
+
+
+def craig_fk(q):
+    """Frames 1..6 of Table 2: T_i = RotX(alpha_{i-1}) TransX(a_{i-1}) RotZ(q_i) TransZ(d_i)."""
+    T, frames = np.eye(4), []
+    for (a, alpha, d), th in zip(TABLE_2, q):
+        a, d, al = a / 1000.0, d / 1000.0, np.deg2rad(alpha)
+        ca, sa, ct, st = np.cos(al), np.sin(al), np.cos(th), np.sin(th)
+        T = T @ np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d],
+                          [st * sa, ct * sa, ca, ca * d], [0, 0, 0, 1]])
+        frames.append(T.copy())
+    return frames
+
+
+def random_states(n, rng):
+    mj = mjx_arm.load_mj_model()
+    lo, hi = mj.jnt_range[:, 0], mj.jnt_range[:, 1]
+    return [(rng.uniform(lo, hi), rng.uniform(-2, 2, 6), rng.uniform(-2, 2, 6)) for _ in range(n)]
+
+
+def full_m(mj, d, q):
+    d.qpos[:] = q
+    mujoco.mj_forward(mj, d)
+    M = np.zeros((mj.nv, mj.nv))
+    mujoco.mj_fullM(mj, d, M)
+    return M
+
+
+def christoffel_cv(mj, q, qd, v, h=1e-6):
+    """C(q, q̇) v with C_ij = Σ_k ½(∂_k M_ij + ∂_j M_ik − ∂_i M_jk) q̇_k, from central
+    differences of plain MuJoCo's mass matrix (float64)."""
+    d = mujoco.MjData(mj)
+    dM = np.stack([(full_m(mj, d, q + h * e) - full_m(mj, d, q - h * e)) / (2 * h) for e in np.eye(len(q))])
+    # dM[k, i, j] = ∂M_ij / ∂q_k
+    return 0.5 * (np.einsum("kij,k,j->i", dM, qd, v) + np.einsum("jik,k,j->i", dM, qd, v)
+                  - np.einsum("ijk,j,k->i", dM, v, qd))
+
+
+def scaled_mujoco(total_mass=22.0):
+    """Plain MuJoCo with the same uniform scaling as the MJX model (derived constants redone)."""
+    mj = copy.copy(mjx_arm.load_mj_model())
+    p = mjx_arm.scaled_inertia(total_mass, jnp.float32)
+    mj.body_mass[:] = np.asarray(p.mass, np.float64)
+    mj.body_inertia[:] = np.asarray(p.inertia, np.float64)
+    mujoco.mj_setConst(mj, mujoco.MjData(mj))
+    return mj, p
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return mjx_arm.make_model(*mjx_arm.put(mjx_arm.load_mj_model(), jnp.float32))
+
+
+def test_model_data():
+    mj = mjx_arm.load_mj_model()
+    assert (mj.nq, mj.nv, mj.nu, mj.ngeom) == (6, 6, 6, 0)
+    np.testing.assert_allclose(mj.body_mass.sum(), 91.9115, rtol=1e-6)  # the URDF's figures
+    p = mjx_arm.scaled_inertia(22.0, jnp.float32)
+    np.testing.assert_allclose(float(p.mass.sum()), 22.0, rtol=1e-6)
+    assert np.all(mj.dof_armature == 0) and np.all(mj.dof_damping == 0) and np.all(mj.dof_frictionloss == 0)
+    np.testing.assert_array_equal(mjx_arm.effort_limits(), [150, 150, 150, 28, 28, 28])
+
+
+def test_forward_kinematics_matches_table_2():
+    mj = mjx_arm.load_mj_model()
+    d = mujoco.MjData(mj)
+    for q, _, _ in random_states(20, np.random.default_rng(SEED)):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(mj, d)
+        for i, T in enumerate(craig_fk(q)):
+            body = i + 2  # world, Link_0, then Link_1..Link_6
+            # positions to 0.1 mm: the URDF writes a3 = 303.53 mm, d4 = -115.01 mm
+            np.testing.assert_allclose(d.xpos[body] + [0, 0, D1_SHIFT], T[:3, 3], atol=1e-4)
+            np.testing.assert_allclose(d.xmat[body].reshape(3, 3), T[:3, :3], atol=1e-9)
+
+
+def test_mass_matrix_and_bias_match_mujoco(nominal):
+    mj, p = scaled_mujoco()
+    d = mujoco.MjData(mj)
+    terms = jax.jit(nominal.terms)
+    for q, qd, v in random_states(5, np.random.default_rng(SEED)):
+        d.qpos[:], d.qvel[:] = q, qd
+        mujoco.mj_forward(mj, d)
+        M_ref = full_m(mj, d, q)
+        f32 = lambda x: jnp.asarray(x, jnp.float32)
+        M, Cqd, G = terms(p, f32(q), f32(qd), f32(qd))
+        np.testing.assert_allclose(M, M_ref, rtol=1e-4, atol=1e-5 * np.abs(M_ref).max())
+        bias = np.asarray(Cqd + G)
+        np.testing.assert_allclose(bias, d.qfrc_bias, atol=1e-4 * np.abs(d.qfrc_bias).max())
+        # the polarised C v is the Christoffel C (the one with M' - 2C skew-symmetric)
+        _, Cv, _ = terms(p, f32(q), f32(qd), f32(v))
+        Cv_ref = christoffel_cv(mj, q, qd, v)
+        np.testing.assert_allclose(Cv, Cv_ref, atol=2e-4 * np.abs(Cv_ref).max())
+        assert np.abs(Cv).max() > 1e-2  # not trivially zero
+        np.testing.assert_allclose(nominal.gravity(p, f32(q)), G, rtol=1e-6, atol=1e-6)
+
+
+def _plant(dt=1e-3, substeps=1, **errors):
+    plant = mjx_arm.make_plant(mjx_arm.PlantConfig(dt=dt, substeps=substeps), jnp.float32)
+    a = lambda x: jnp.asarray(x, jnp.float32)
+    sec = {"total_mass": 22.0, "mass_error": [0.1] * 6, "inertia_error": [-0.1] * 6, "viscous": [0.0] * 6,
+           "coulomb": [0.0] * 6, "coulomb_vel": 0.01, "q0": [0.3, 0.5, -0.4, 0.2, 0.6, 0.1], "qd0": [0.0] * 6,
+           **errors}
+    z = jnp.zeros(6)
+    dist = DisturbanceParams(amplitude=z, rise_rate=a(0.0), omega=z, phase=z)
+    ctx = config.BuildContext(n=6, dtype=jnp.float32, dt=dt, substeps=substeps, sample_every=1,
+                              model=None, nominal=None, cfg={})
+    params, _ = mjx_arm.PLANT_KIND.params(sec, ctx, dist)
+    return plant, params
+
+
+def test_gravity_compensated_true_plant_holds_still(nominal):
+    plant, params = _plant()
+    gravity = jax.jit(nominal.gravity)  # the true arm's G: the nominal model with the true inertia
+
+    def run(compensate, n=200):
+        step = jax.jit(plant.step)
+        s = plant.init(params)
+        for k in range(n):
+            tau = gravity(params.inertia, s.q) if compensate else jnp.zeros(6)
+            s, out = step(params, s, PlantInput(tau=tau, t=jnp.float32(k * 1e-3)))
+        return s, out
+
+    s, out = run(True)
+    np.testing.assert_allclose(s.q, params.q0, atol=2e-5)
+    assert np.abs(s.qd).max() < 2e-4 and np.abs(out.qdd).max() < 2e-3
+    s_free, _ = run(False)
+    assert np.abs(s_free.q - params.q0).max() > 1e-2  # without it the arm falls
+
+
+def test_plant_friction_and_disturbance_enter_the_acceleration(nominal):
+    """qdd at the start of the step = M^-1 (tau + tau_d - tau_f - C qd - G) of the true arm."""
+    plant, params = _plant(coulomb=[2.0, 1.0, 0.5, 0.1, 0.05, 0.01], viscous=[1.0] * 6,
+                           qd0=[0.2, -0.1, 0.3, -0.2, 0.1, 0.05])
+    amp = jnp.asarray([3.0, -2.0, 1.0, 0.5, 0.2, 0.1])
+    params = params._replace(disturbance=params.disturbance._replace(amplitude=amp, rise_rate=jnp.float32(1.0),
+                                                                     omega=jnp.ones(6), phase=jnp.ones(6)))
+    tau, t = jnp.asarray([1.0, 40.0, 10.0, 0.5, 0.1, 0.01]), jnp.float32(0.7)
+    _, out = jax.jit(plant.step)(params, plant.init(params), PlantInput(tau=tau, t=t))
+    M, Cqd, G = nominal.terms(params.inertia, params.q0, params.qd0, params.qd0)
+    tau_d = amp * (1 - jnp.exp(-t)) * jnp.sin(t + 1.0)
+    rhs = tau + tau_d - mjx_arm.friction(params, params.qd0) - Cqd - G
+    np.testing.assert_allclose(M @ out.qdd, rhs, atol=1e-3 * float(jnp.abs(rhs).max()))
+
+
+@pytest.mark.parametrize("path, tol_deg", [(CONFIG_1KHZ, 0.03), (CONFIG_PAPER, 0.6)])
+def test_closed_loop_tracks_reference(path, tol_deg):
+    sim = config.load(path, ["run.horizon=0.5", "run.steady_start=0.2", "run.save_every=1"])
+    m = jax.jit(lambda p: core.rollout(sim.loop, p).metrics)(sim.params)
+    assert int(m["status"]) == 0
+    assert np.all(np.asarray(m["mae_steady_deg"]) < tol_deg), m["mae_steady_deg"]
+    assert np.all(np.asarray(m["constraint_ratio"]) < 1.0)
+    assert np.all(np.asarray(m["tau_peak"]) <= mjx_arm.effort_limits() + 1e-3)
+
+
+SHORT = ["run.horizon=0.2", "run.steady_start=0.05", "run.save_every=1"]
+
+
+def test_vmap_over_scenarios_matches_single_runs():
+    cfg = config.validate(config.load_raw(CONFIG_1KHZ, SHORT))
+    loop = config.build_loop(cfg)
+    make = config.param_builder(cfg, ["plant.mass_error", "controller.k_1"])
+    values = {"plant.mass_error": jnp.asarray([0.0, 0.1, 0.2]), "controller.k_1": jnp.asarray([30.0, 50.0, 80.0])}
+    run = lambda v: core.rollout(loop, make(v)).metrics["mae_steady_deg"]
+    batch = np.asarray(jax.jit(jax.vmap(run))(values))
+    assert batch.shape == (3, 6) and np.all(np.isfinite(batch))
+    assert np.abs(batch[0] - batch[2]).max() > 1e-6  # the scenarios differ
+    single = np.asarray(jax.jit(run)({k: v[1] for k, v in values.items()}))
+    # the sign-driven observer turns float32 round-off (different fusion under vmap) into
+    # differences of ~1e-4 deg, two orders below the errors themselves
+    np.testing.assert_allclose(batch[1], single, atol=3e-4)
+
+
+def test_grad_of_tracking_loss_wrt_controller_gain_is_finite():
+    cfg = config.validate(config.load_raw(CONFIG_1KHZ, SHORT))
+    loop = config.build_loop(cfg)
+    make = config.param_builder(cfg, ["controller.k_1"])
+    loss = lambda k1: core.rollout(loop, make({"controller.k_1": k1})).metrics["mse_steady"]
+    g = jax.jit(jax.grad(loss))(jnp.float32(50.0))
+    assert np.isfinite(float(g)) and float(g) != 0.0
+
+
+@pytest.mark.parametrize("override, field", [
+    ("plant.mass_error=-1.5", "plant.mass_error"),
+    ("actuator.tau_max=200.0", "actuator.tau_max"),
+    ("actuator.saturation=false", "actuator.tau_max"),
+    ("plant.coulomb=-1.0", "plant.coulomb"),
+])
+def test_bad_config_is_a_config_error(override, field):
+    with pytest.raises(config.ConfigError, match=field):
+        config.load(CONFIG_1KHZ, SHORT + [override])
