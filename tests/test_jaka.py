@@ -118,15 +118,15 @@ def test_mass_matrix_and_bias_match_mujoco(nominal):
         np.testing.assert_allclose(nominal.gravity(p, f32(q)), G, rtol=1e-6, atol=1e-6)
 
 
-def _plant(dt=1e-3, substeps=1, **errors):
-    plant = mjx_arm.make_plant(mjx_arm.PlantConfig(dt=dt, substeps=substeps), jnp.float32)
-    a = lambda x: jnp.asarray(x, jnp.float32)
-    sec = {"total_mass": 22.0, "mass_error": [0.1] * 6, "inertia_error": [-0.1] * 6, "viscous": [0.0] * 6,
-           "coulomb": [0.0] * 6, "coulomb_vel": 0.01, "q0": [0.3, 0.5, -0.4, 0.2, 0.6, 0.1], "qd0": [0.0] * 6,
-           **errors}
+def _plant(**overrides):
+    """A 1 kHz true plant (masses +10 %, inertias -10 %) without friction or disturbance."""
+    plant = mjx_arm.make_plant(mjx_arm.PlantConfig(dt=1e-3), jnp.float32)
+    sec = config.validate_section("plant", {"kind": "jaka", "mass_error": 0.1, "inertia_error": -0.1,
+                                            "q0": [0.3, 0.5, -0.4, 0.2, 0.6, 0.1], **overrides},
+                                  mjx_arm.SCHEMA, 6)
     z = jnp.zeros(6)
-    dist = DisturbanceParams(amplitude=z, rise_rate=a(0.0), omega=z, phase=z)
-    ctx = config.BuildContext(n=6, dtype=jnp.float32, dt=dt, substeps=substeps, sample_every=1,
+    dist = DisturbanceParams(amplitude=z, rise_rate=jnp.float32(0.0), omega=z, phase=z)
+    ctx = config.BuildContext(n=6, dtype=jnp.float32, dt=1e-3, substeps=1, sample_every=1,
                               model=None, nominal=None, cfg={})
     params, _ = mjx_arm.PLANT_KIND.params(sec, ctx, dist)
     return plant, params
@@ -206,7 +206,7 @@ def test_grad_of_tracking_loss_wrt_controller_gain_is_finite():
 @pytest.mark.parametrize("override, field", [
     ("plant.mass_error=-1.5", "plant.mass_error"),
     ("actuator.tau_max=200.0", "actuator.tau_max"),
-    ("actuator.saturation=false", "actuator.tau_max"),
+    ("actuator.saturation=false", "actuator.saturation"),
     ("plant.coulomb=-1.0", "plant.coulomb"),
 ])
 def test_bad_config_is_a_config_error(override, field):

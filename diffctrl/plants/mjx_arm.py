@@ -217,12 +217,13 @@ def _check(sec: dict):
 
 
 def _make(sec: dict, ctx: config.BuildContext):
-    act = ctx.cfg["actuator"]
-    limit = effort_limits()
-    if not act["saturation"] or np.any(np.asarray(act["tau_max"]) > limit):
-        raise config.ConfigError(
-            f"actuator.tau_max = {act['tau_max'] if act['saturation'] else 'off'} must be on and within "
-            f"the JAKA motors' effort limits {limit.tolist()} (the model's drives clamp there)")
+    act, limit = ctx.cfg["actuator"], effort_limits()  # the model's motors clamp at these limits
+    if not act["saturation"]:
+        raise config.ConfigError(f"actuator.saturation must be true for plant.kind = 'jaka' "
+                                 f"(its motors clamp at {limit.tolist()} N·m), got false")
+    if np.any(np.asarray(act["tau_max"]) > limit):
+        raise config.ConfigError(f"actuator.tau_max must not exceed the JAKA motors' effort limits "
+                                 f"{limit.tolist()} N·m, got {act['tau_max']}")
     plant = make_plant(PlantConfig(dt=ctx.dt, substeps=ctx.substeps, joint_limits=sec["joint_limits"]), ctx.dtype)
     return plant, make_model(*put(load_mj_model(), ctx.dtype))
 
