@@ -1,6 +1,7 @@
 """JAKA Zu 7: MJCF kinematics vs the paper's Table 2, MJX dynamics vs plain MuJoCo, the MJX
 plant, and the closed loop (tracking, vmap, grad) on short horizons."""
 import copy
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -13,8 +14,9 @@ from diffctrl.core import PlantInput
 from diffctrl.disturbances import DisturbanceParams
 from diffctrl.plants import mjx_arm
 
-CONFIG_1KHZ = "configs/jaka_1khz.toml"
-CONFIG_PAPER = "configs/jaka_paper.toml"
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_1KHZ = ROOT / "configs/jaka_1khz.toml"
+CONFIG_PAPER = ROOT / "configs/jaka_paper.toml"
 SEED = 20240611
 
 # Table 2 (modified D-H, Craig): a_{i-1} (mm), alpha_{i-1} (deg), d_i (mm); theta_i = q_i.
@@ -166,7 +168,7 @@ def test_plant_friction_and_disturbance_enter_the_acceleration(nominal):
     np.testing.assert_allclose(M @ out.qdd, rhs, atol=1e-3 * float(jnp.abs(rhs).max()))
 
 
-@pytest.mark.parametrize("path, tol_deg", [(CONFIG_1KHZ, 0.03), (CONFIG_PAPER, 0.6)])
+@pytest.mark.parametrize("path, tol_deg", [(CONFIG_1KHZ, 0.03), (CONFIG_PAPER, 0.6)], ids=["1kHz", "100Hz-20Hz"])
 def test_closed_loop_tracks_reference(path, tol_deg):
     sim = config.load(path, ["run.horizon=0.5", "run.steady_start=0.2", "run.save_every=1"])
     m = jax.jit(lambda p: core.rollout(sim.loop, p).metrics)(sim.params)
@@ -190,7 +192,7 @@ def test_vmap_over_scenarios_matches_single_runs():
     assert np.abs(batch[0] - batch[2]).max() > 1e-6  # the scenarios differ
     single = np.asarray(jax.jit(run)({k: v[1] for k, v in values.items()}))
     # the sign-driven observer turns float32 round-off (different fusion under vmap) into
-    # differences of ~1e-4 deg, two orders below the errors themselves
+    # differences of ~1e-4 deg, an order below the errors themselves
     np.testing.assert_allclose(batch[1], single, atol=3e-4)
 
 
