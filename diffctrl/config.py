@@ -273,7 +273,7 @@ BLF = {
 
 # Kinds that live in their own module (imported on first use, so e.g. a 2-DOF run never imports
 # mujoco): the module defines PLANT_KIND / CONTROLLER_KIND.
-PLANT_MODULES: dict[str, str] = {}
+PLANT_MODULES: dict[str, str] = {"jaka": "diffctrl.plants.mjx_arm"}
 CONTROLLER_MODULES: dict[str, str] = {
     # baselines of the paper's comparison (Table 3) and classical references
     "nn_adaptive": "diffctrl.controllers.nn_adaptive",
@@ -319,8 +319,13 @@ SECTIONS = ("run", "plant", "disturbance", "noise", "actuator", "observer", "con
             "reference", "task")
 
 
+def packaged_config(name: str) -> Path:
+    """Path of a config shipped inside the package (``diffctrl/configs/NAME``)."""
+    return Path(str(importlib.resources.files("diffctrl.configs").joinpath(name)))
+
+
 def default_config_text() -> str:
-    return importlib.resources.files("diffctrl.configs").joinpath(DEFAULT_CONFIG).read_text()
+    return packaged_config(DEFAULT_CONFIG).read_text()
 
 
 def parse_value(text: str):

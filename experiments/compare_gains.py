@@ -23,7 +23,7 @@ import itertools
 import os
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+import diffctrl  # noqa: E402,F401  (first: applies the default XLA flags before jax is imported)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -1,5 +1,11 @@
-"""``diffctrl reproduce [two_link]``: the paper's 2-DOF simulation (section 4.1): Figures 2–6,
-``metrics.json`` and a table against Table 3's "Proposed" row."""
+"""``diffctrl reproduce [CASE]``: the paper's experiments.
+
+* ``two_link`` (default): the 2-DOF simulation of section 4.1 — Figures 2–6, ``metrics.json``
+  and a table against Table 3's "Proposed" row;
+* ``jaka``: the JAKA Zu 7 experiment of section 4.2 in MJX at the paper's rates (controller
+  100 Hz, position sampling 20 Hz) — Figure 9 and ``metrics.json``;
+* ``jaka_1khz``: the same at 1 kHz control and sampling.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,11 +16,14 @@ HELP = "reproduce the paper's simulation (default: the 2-DOF case, Figures 2-6, 
 
 # Table 3 of the paper, "Proposed Control" row: MAE in degrees (its "q3, q4" are joints 1, 2).
 TABLE3_PROPOSED = (0.0114, 0.0087)
-CASES = {"two_link": None}  # case -> packaged config (None: the default paper case)
+# case -> packaged config (None: the default paper case)
+CASES = {"two_link": None, "jaka": "jaka_paper.toml", "jaka_1khz": "jaka_1khz.toml"}
+JAKA_CLAIM_DEG = 0.01  # section 4.2: "for all joints, the average tracking error is within 0.01 degree"
 
 
 def add_arguments(p):
-    p.add_argument("case", nargs="?", default="two_link", help="which experiment (default two_link)")
+    p.add_argument("case", nargs="?", default="two_link",
+                   help="which experiment: two_link (default), jaka (100 Hz / 20 Hz), jaka_1khz")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                    help="override a config field (repeatable)")
     p.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/CASE)")
@@ -30,16 +39,31 @@ def print_table3(p: dict):
               f"{'yes' if got <= target else 'no':>6s}")
 
 
+def print_jaka_claim(p: dict):
+    print(f"\nAgainst section 4.2's claim (mean absolute error within {JAKA_CLAIM_DEG} deg on every joint):")
+    for j, (full, steady) in enumerate(zip(p["mae_deg"], p["mae_steady_deg"])):
+        print(f"  q{j + 1}: MAE {full:.5f} deg, steady {steady:.5f} deg  "
+              f"{'within' if full <= JAKA_CLAIM_DEG else 'above'}")
+
+
 def main(args) -> int:
-    from diffctrl import cli, setup
+    from diffctrl import cli, config, setup
 
     if args.case not in CASES:
         raise cli.UserError(f"reproduce: unknown case {args.case!r} (known: {', '.join(CASES)})")
     out = Path(args.out or f"results/{args.case}")
-    sim = setup.load_for_cli(CASES[args.case], args.overrides)
-    p = sim_job.simulate(sim, out)
+    path = CASES[args.case] and config.packaged_config(CASES[args.case])
+    sim = setup.load_for_cli(path, args.overrides)
+    if args.case == "two_link":
+        p = sim_job.simulate(sim, out)
+    else:
+        from diffctrl.plots import jaka
+
+        p = sim_job.simulate(sim, out, figures=lambda traj, d: [jaka.figure_9(traj, Path(d) / "figure9_jaka.png").name])
     sim_job.print_metrics(p)
     if args.case == "two_link":
         print_table3(p)
+    else:
+        print_jaka_claim(p)
     print(f"\nwrote {out}/metrics.json and {len(p.get('figures', []))} figures")
     return 0

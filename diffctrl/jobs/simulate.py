@@ -36,8 +36,9 @@ def summary(sim, m: dict) -> dict:
     return {**head, "metrics": rep, **common.provenance(sim)}
 
 
-def simulate(sim, out_dir, *, plots: bool = True) -> dict:
-    """Run ``sim`` with its trajectory recorded; write metrics.json and Figures 2–6."""
+def simulate(sim, out_dir, *, plots: bool = True, figures=None) -> dict:
+    """Run ``sim`` with its trajectory recorded; write metrics.json and figures
+    (``figures(traj, out_dir) -> [names]``; default the paper's Figures 2–6)."""
     t0 = time.perf_counter()
     result = common.run(sim, trajectory=True)
     wall = time.perf_counter() - t0
@@ -49,8 +50,11 @@ def simulate(sim, out_dir, *, plots: bool = True) -> dict:
         from diffctrl.plots import paper
 
         traj = type(result.trajectory)(*(np.asarray(x) for x in result.trajectory))
-        payload["figures"] = paper.paper_figures(traj, out, tau_max=sim.config["actuator"]["tau_max"],
-                                                 steady_start=sim.config["run"]["steady_start"])
+        if figures is None:
+            payload["figures"] = paper.paper_figures(traj, out, tau_max=sim.config["actuator"]["tau_max"],
+                                                     steady_start=sim.config["run"]["steady_start"])
+        else:
+            payload["figures"] = figures(traj, out)
     return payload
 
 
