@@ -185,17 +185,17 @@ def run(P: Paper, B: int = 1, n_steps: int | None = None):
         dz2 = -P.l3g * P.L * np.sign(z2 - (v1 - a))
         wa, wb = oa + P.c1 * z1, ob + P.c2 * z1
         innov = f + wa
+        q_hat, qd_hat = z0, z1  # the estimates at t_k go to the controller
         oa, ob = oa + h * (wb - P.c1 * innov), ob - h * P.c2 * innov
         z0, z1, z2 = z0 + h * v0 + 0.5 * h * h * (z2 + a), z1 + h * v1, z2 + h * dz2
-        d_hat = oa + P.c1 * z1
         # BLF controller
         xd, xdd, xddd = reference(P, t)
-        al, al_dot = alpha_and_dot(P, z0, z1, xd, xdd, xddd)
-        z = z1 - al
+        al, al_dot = alpha_and_dot(P, q_hat, qd_hat, xd, xdd, xddd)
+        z = qd_hat - al
         k2 = P.k_a ** 2
-        m11, m12, m22, Ca, G0 = terms(P, P.m1, P.m2, P.l1, P.l2, P.g, z0, z1, al)
+        m11, m12, m22, Ca, G0 = terms(P, P.m1, P.m2, P.l1, P.l2, P.g, q_hat, qd_hat, al)
         acc = al_dot - d_hat
-        tau = (-k2 * (z0 - xd) / np.maximum(k2 - z0 * z0, 1e-6 * k2) - P.K * z + Ca + G0
+        tau = (-k2 * (q_hat - xd) / np.maximum(k2 - q_hat * q_hat, 1e-6 * k2) - P.K * z + Ca + G0
                + np.stack([m11 * acc[:, 0] + m12 * acc[:, 1], m12 * acc[:, 0] + m22 * acc[:, 1]], 1))
         # actuator
         w_model = np.clip(tau, -P.tau_max, P.tau_max)

@@ -192,8 +192,8 @@ def _moved(kind, params, state):
 @pytest.mark.parametrize("kind", ADAPTIVE)
 def test_adaptation_moves_parameters_and_lowers_the_error(kind):
     """Tuned gains of the compare config, paper case (plant, Eq. (47)-(48) disturbance, deadzone)
-    at dt = 5e-4 over 4 s (steady window t >= 2 s): adaptation on vs gamma = 0, one vmapped batch."""
-    m = compare_method(kind, ["run.dt=5e-4", "run.horizon=4.0", "run.steady_start=2.0", "run.save_every=1"])
+    at dt = 2e-4 over 3 s (steady window t >= 1.5 s): adaptation on vs gamma = 0, one vmapped batch."""
+    m = compare_method(kind, ["run.dt=2e-4", "run.horizon=3.0", "run.steady_start=1.5", "run.save_every=1"])
     cfg = m.sim.config
     build = config.param_builder(cfg, ["controller.gamma"])
     params = jax.vmap(lambda g: build({"controller.gamma": g}))(jnp.asarray([cfg["controller"]["gamma"], 0.0]))

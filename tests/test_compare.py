@@ -48,7 +48,8 @@ def test_base_case_is_the_paper_case():
     base = config.validate({k: v for k, v in raw.items() if k != "compare"})
     assert base == config.validate(config.load_raw(None))
     for name, table in raw["compare"].items():
-        assert set(table.get("observer", {})) <= {"use_ndo"}, name  # same observer gains for all
+        # the same state observer for all; only the disturbance observer is a method's own
+        assert set(table.get("observer", {})) <= {"use_ndo", "ndo_c1", "ndo_c2"}, name
 
 
 def direct_rollout(name, table):

@@ -4,10 +4,13 @@ and the disturbance observer of Eq. (14)–(19)/(53), coupled online.
 The paper's two-step iteration ("estimate the states under the given disturbance, then the
 disturbance under the given states, repeat") is realised once per control step:
 
-1. f = M0⁻¹(τ_{k−1} − C0(q̂, q̂̇) q̂̇ − G0(q̂)) from the nominal model;
-2. the state observer advances with the latest d̂ (model input a = f + d̂);
-3. the NDO advances over the same step (with q̂̇ and f at t_k) and its new d̂ is read with the
-   latest velocity estimate q̂̇(t_{k+1}).
+1. f = M0⁻¹(τ_{k−1} − C0(q̂, q̂̇) q̂̇ − G0(q̂)) from the nominal model and the estimates at t_k;
+2. the state observer advances with the latest d̂ (model input a = f + d̂) and y_k;
+3. the NDO advances over the same step with q̂̇ and f at t_k.
+
+The output is the estimate *at t_k* (q̂, q̂̇, q̂̈ = z2 + a, d̂), the state after the step is the
+estimate at t_{k+1}: handing the controller the advanced state would compare q̂(t_{k+1}) with
+x_d(t_k), a systematic dt·q̇ error (0.01° on the paper case at dt = 1e-4).
 """
 from __future__ import annotations
 
@@ -58,14 +61,10 @@ def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
         else:
             d_hat = jnp.zeros_like(f)
         a = f + d_hat if cfg.model_input else jnp.zeros_like(f)
-        ls, (q_new, qd_new, qdd_new) = levant.step(lcfg, params.levant, state.levant, inputs.y, a,
-                                                    inputs.fresh)
-        if cfg.use_ndo:
-            ns = ndo.step(cfg.dt, params.ndo, state.ndo, qd_hat, f)
-            d_new = ndo.estimate(params.ndo, ns, qd_new)
-        else:
-            ns, d_new = state.ndo, d_hat
-        out = ObserverOutput(q_hat=q_new, qd_hat=qd_new, qdd_hat=qdd_new, d_hat=d_new, f=f)
+        # the estimates *at t_k* go to the controller; the state advances to t_{k+1}
+        out = ObserverOutput(q_hat=q_hat, qd_hat=qd_hat, qdd_hat=state.levant.z2 + a, d_hat=d_hat, f=f)
+        ls, _ = levant.step(lcfg, params.levant, state.levant, inputs.y, a, inputs.fresh)
+        ns = ndo.step(cfg.dt, params.ndo, state.ndo, qd_hat, f) if cfg.use_ndo else state.ndo
         return HybridState(levant=ls, ndo=ns), out
 
     return Component(init, step)
