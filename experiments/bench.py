@@ -145,12 +145,42 @@ def bench_grad(args, rows):
 
 
 def bench_jaka(args, rows):
-    try:
-        from jaka_bench import bench as jaka_bench  # provided with the MJX plant
-    except ImportError as exc:
-        print(f"jaka part skipped: {exc}")
-        return
-    rows.extend(jaka_bench(args))
+    """JAKA MJX closed loop (jaka_1khz: one 1 ms physics step per control step) against batch,
+    and MuJoCo's native multithreaded ``mujoco.rollout`` of the same model, open loop."""
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
+    from diffctrl.plants import mjx_arm
+
+    steps = args.jaka_steps
+    cfg = config.validate(config.load_raw(config.packaged_config("jaka_1khz.toml"),
+                                          [f"run.horizon={steps * 1e-3}", "run.steady_start=0.0", "run.save_every=1"]))
+    sim = config.build(cfg)
+    for lg in range(0, args.jaka_max_batch_log2 + 1, 2):
+        B = 2 ** lg
+        fn = jax.jit(jax.vmap(lambda p: core.rollout(sim.loop, p).metrics))
+        p = batched(sim, B)
+        m, first, best = timed(lambda: fn(p), args.repeat)
+        assert np.all(np.asarray(m["status"]) == 0)
+        rows.append({"part": "jaka", "mode": "mjx closed loop", "batch": B, "steps": steps, "seconds": best,
+                     "first_call_s": first, "env_steps_per_s": B * steps / best})
+        print(f"jaka mjx B={B:6d}: {B * steps / best:.4g} env-steps/s (first call {first:.1f} s)", flush=True)
+
+    mj = mjx_arm.load_mj_model()
+    mj.opt.timestep = 1e-3
+    nthread = os.cpu_count()
+    B = max(nthread * 64, 1024)
+    data = [mujoco.MjData(mj) for _ in range(nthread)]
+    state0 = np.zeros((B, mujoco.mj_stateSize(mj, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
+    ctrl = np.zeros((B, steps, mj.nu))
+    with mj_rollout.Rollout(nthread=nthread) as r:
+        r.rollout(mj, data, state0, ctrl)  # warm-up
+        t0 = time.perf_counter()
+        r.rollout(mj, data, state0, ctrl)
+        sec = time.perf_counter() - t0
+    rows.append({"part": "jaka", "mode": f"mujoco.rollout {nthread} thr", "batch": B, "steps": steps,
+                 "seconds": sec, "env_steps_per_s": B * steps / sec})
+    print(f"mujoco.rollout ({nthread} threads, open loop) B={B}: {B * steps / sec:.4g} steps/s", flush=True)
 
 
 def print_table(rows, meta):
@@ -171,6 +201,8 @@ def main():
     ap.add_argument("--max-traj-batch-log2", type=int, default=12)
     ap.add_argument("--batch-step", type=int, default=2)
     ap.add_argument("--grad-batch-log2", type=int, default=8)
+    ap.add_argument("--jaka-steps", type=int, default=100)
+    ap.add_argument("--jaka-max-batch-log2", type=int, default=8)
     ap.add_argument("--save-every", type=int, default=10)
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=2)
