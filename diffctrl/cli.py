@@ -14,6 +14,7 @@ import sys
 JOBS = {
     "reproduce": "diffctrl.jobs.reproduce",
     "simulate": "diffctrl.jobs.simulate",
+    "sweep": "diffctrl.jobs.sweep",
 }
 
 
@@ -36,7 +37,12 @@ def main(argv=None) -> int:
     sub.required = True
     modules = {}
     for name, path in JOBS.items():
-        mod = importlib.import_module(path)
+        try:
+            mod = importlib.import_module(path)
+        except ModuleNotFoundError as exc:  # a job not (yet) in this checkout is not offered
+            if exc.name != path:
+                raise
+            continue
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
         modules[name] = mod

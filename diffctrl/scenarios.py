@@ -14,6 +14,10 @@ joints).  Grid fields enumerate their values by rollout index (several grids for
 Cartesian product, the first field varying slowest); random fields draw from
 ``fold_in(fold_in(key, index), field_number)``, so rollout ``index`` can be re-run alone and
 gives the same numbers.
+
+:func:`parse` refuses ``run.*`` fields (they shape the compiled loop, not its numbers) and
+distributions that can draw outside a field's sign constraint (a normal over a field that must
+be > 0, a uniform reaching below 0, ...); :func:`support` gives the range a field can draw.
 """
 from __future__ import annotations
 
@@ -69,6 +73,9 @@ def parse(cfg: dict, raw: dict, where: str = "vary") -> Spec:
             raise ConfigError(f"{loc}: unknown config field {path!r}") from None
         if isinstance(base, (bool, str)) or (isinstance(base, list) and base and isinstance(base[0], list)):
             raise ConfigError(f"{loc}: {path} is not a numeric field")
+        if path.startswith("run."):
+            raise ConfigError(f"{loc}: run.* fields (time step, horizon, rates) shape the compiled loop "
+                              f"and cannot vary per rollout; run one sweep per value")
         if not isinstance(d, dict) or "dist" not in d:
             raise ConfigError(f"{loc} must be a table with a 'dist' key, got {d!r}")
         dist = d["dist"]
@@ -100,8 +107,40 @@ def parse(cfg: dict, raw: dict, where: str = "vary") -> Spec:
             raise ConfigError(f"{loc}: log_uniform needs low > 0, got {d['low']}")
         if dist == "normal" and np.any(np.asarray(args["std"]) < 0):
             raise ConfigError(f"{loc}: std must be >= 0, got {d['std']}")
-        fields.append(Field(path, dist, args, shape, per_joint))
+        field = Field(path, dist, args, shape, per_joint)
+        _check_sign(cfg, loc, field)
+        fields.append(field)
     return Spec(tuple(fields))
+
+
+def support(f: Field) -> tuple[float, float]:
+    """(lowest, highest) value the field can draw, over all joints (infinite for a normal)."""
+    a = f.args
+    if f.dist in ("uniform", "log_uniform"):
+        return float(np.min(a["low"])), float(np.max(a["high"]))
+    if f.dist == "fixed":
+        return float(np.min(a["value"])), float(np.max(a["value"]))
+    if f.dist == "grid":
+        return float(min(np.min(v) for v in a["values"])), float(max(np.max(v) for v in a["values"]))
+    if np.all(np.asarray(a["std"]) == 0):
+        return float(np.min(a["mean"])), float(np.max(a["mean"]))
+    return -math.inf, math.inf
+
+
+def _check_sign(cfg: dict, loc: str, f: Field):
+    """A field the config schema requires > 0 (or >= 0) must not be drawn outside that range."""
+    sec, _, key = f.path.partition(".")
+    schemas = {"disturbance": config_lib.DISTURBANCE, "noise": config_lib.NOISE,
+               "actuator": config_lib.ACTUATOR, "observer": config_lib.OBSERVER,
+               "plant": config_lib.plant_kind(cfg["plant"]["kind"]).schema,
+               "controller": config_lib.controller_kind(cfg["controller"]["kind"]).schema}
+    sf = schemas.get(sec, {}).get(key)
+    if sf is None or not (sf.positive or sf.nonneg):
+        return
+    lo = support(f)[0]
+    if (sf.positive and not lo > 0) or (sf.nonneg and not lo >= 0):
+        bound = "> 0" if sf.positive else ">= 0"
+        raise ConfigError(f"{loc}: {f.path} must be {bound}, but dist = {f.dist!r} can draw {lo}")
 
 
 def _number_or_vec(loc, v, shape):

@@ -87,6 +87,11 @@ def write_text(path, text: str) -> None:
     _atomic_write(Path(path), lambda fh: fh.write(text.encode()))
 
 
+def write_bytes(path, data: bytes) -> None:
+    """Write bytes (e.g. a PNG rendered to memory) atomically."""
+    _atomic_write(Path(path), lambda fh: fh.write(data))
+
+
 def write_npz(path, **arrays) -> None:
     """Write an NPZ atomically; load it with ``np.load(path, allow_pickle=False)``."""
     _atomic_write(Path(path), lambda fh: np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()}))

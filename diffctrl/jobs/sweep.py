@@ -1,0 +1,96 @@
+"""``diffctrl sweep``: a Monte-Carlo sweep of the closed loop (library: :mod:`diffctrl.sweeps`).
+
+    diffctrl sweep --config configs/sweep_two_link.toml [--out DIR] [--resume] [--devices N]
+    diffctrl sweep --config configs/sweep_two_link.toml --rerun I     # rollout I alone
+
+Several hosts (one process per host, shared output folder): run the same command on each with
+``--distributed`` (cluster auto-detection: SLURM, Open MPI, TPU pods) or with
+``--distributed --coordinator HOST0:PORT --num-processes P --process-id K``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+HELP = "Monte-Carlo sweep of the closed loop: chunked, resumable, sharded over devices"
+
+
+def add_arguments(p):
+    p.add_argument("--config", required=True, help="sweep config: a TOML config with a [sweep] section")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value (TOML syntax), e.g. --set sweep.n=1000")
+    p.add_argument("--out", help="output folder (default: results/<config name>)")
+    p.add_argument("--resume", action="store_true", help="finish the sweep checkpointed in --out")
+    p.add_argument("--rerun", type=int, metavar="I",
+                   help="re-run rollout I alone (on as many devices as its stored row) and print it")
+    p.add_argument("--devices", type=int, metavar="N", help="use the first N local devices (default: all)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--distributed", action="store_true", help="multi-host: jax.distributed.initialize() first")
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="with --distributed: process 0's address")
+    p.add_argument("--num-processes", type=int, metavar="P", help="with --distributed")
+    p.add_argument("--process-id", type=int, metavar="K", help="with --distributed")
+
+
+def main(args) -> int:
+    from diffctrl.cli import UserError
+
+    if (args.coordinator or args.num_processes is not None or args.process_id is not None) and not args.distributed:
+        raise UserError("--coordinator, --num-processes and --process-id need --distributed")
+    import jax
+
+    if args.distributed:
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+
+    from diffctrl import config, sweeps
+    from diffctrl.jobs import common
+
+    raw = config.load_raw(args.config, args.set)
+    if raw.get("run", {}).get("dtype") == "float64":
+        jax.config.update("jax_enable_x64", True)
+    sw = sweeps.from_raw(raw)
+    out = Path(args.out) if args.out else Path("results") / Path(args.config).stem
+
+    if args.rerun is not None:
+        return _rerun(sw, args.rerun, out, args.devices, common)
+
+    res = sweeps.sweep(sw, out, resume=args.resume, devices=args.devices,
+                       progress=not args.no_progress, plots=not args.no_plots)
+    if res is None:  # not process 0
+        return 0
+    s, rank = res.summary, sw.options["rank_by"]
+    t = res.timing
+    if "run_s" in t:
+        print(f"{t['rollouts']} rollouts on {t['devices']} {t['platform']} device(s): compile {t['compile_s']:.1f} s, "
+              f"run {t['run_s']:.1f} s, {t['rollouts_per_s']:.1f} rollouts/s")
+    print("status: " + ", ".join(f"{k} {v}" for k, v in s["status"].items()))
+    for key in (k for k in s["metrics"] if k.startswith(rank)):
+        m = s["metrics"][key]
+        if m["n_finite"]:
+            print(f"{key}: median {m['q50']:.4g}, p99 {m['q99']:.4g}, max {m['max']:.4g} (rollout {m['argmax']})")
+    print(f"results in {out}")
+    return 0
+
+
+def _rerun(sw, index, out: Path, devices, common) -> int:
+    """Rollout ``index`` alone: JSON on stdout, compared with the stored row when ``out`` holds
+    this sweep (then also saved there as rerun_I.json / rerun_I.npz with the trajectory).  It
+    runs on as many devices as the stored row did (``devices``), unless told otherwise."""
+    from diffctrl import sweeps
+
+    stored = sweeps.stored_rollout(out, sw, index)
+    devices = devices or (int(stored["devices"]) if stored is not None else 1)
+    r = sweeps.rerun(sw, index, devices=devices, trajectory=True)
+    report = {"index": index, "devices": devices, "params": common.to_jsonable(r.values), "metrics": common.metrics_report(r.metrics),
+              "trajectory_run_metrics": common.metrics_report(r.trajectory_metrics)}
+    if stored is not None:
+        report["stored_max_abs_diff"] = max(
+            float(np.max(np.abs(np.asarray(r.metrics[k[7:]], np.float64) - np.asarray(v, np.float64))))
+            for k, v in stored.items() if k.startswith("metric/"))
+        common.write_json(out / f"rerun_{index}.json", {**report, **common.provenance(sw.sim)})
+        common.write_npz(out / f"rerun_{index}.npz",
+                         **{f"traj/{f}": getattr(r.trajectory, f) for f in r.trajectory._fields})
+    print(json.dumps(report, indent=2))
+    return 0

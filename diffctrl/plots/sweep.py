@@ -1,0 +1,153 @@
+"""Figures of a Monte-Carlo sweep: metric histograms and CDFs, the ranking metric against the
+most influential parameters, and the worst cases' tracking errors.
+
+Figures are built on :class:`matplotlib.figure.Figure` (the Agg canvas; no pyplot state) and
+written atomically.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from diffctrl import metrics as metrics_lib, sweeps
+from diffctrl.jobs import common
+
+MAX_POINTS = 20000  # scatter / CDF points drawn (a deterministic subsample beyond that)
+
+
+def _save(fig: Figure, path: Path):
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    common.write_bytes(path, buf.getvalue())
+
+
+def _grid(k: int, width: float = 3.6, height: float = 2.8):
+    cols = min(k, 4)
+    rows = -(-k // cols)
+    fig = Figure(figsize=(width * cols, height * rows), layout="constrained")
+    return fig, [fig.add_subplot(rows, cols, i + 1) for i in range(k)]
+
+
+def _log_scale(v: np.ndarray) -> bool:
+    """Positive data spanning more than two decades reads better on a log axis."""
+    return v.size > 1 and v.min() > 0 and v.max() / v.min() > 100
+
+
+def _thin(n: int) -> np.ndarray:
+    return np.arange(n) if n <= MAX_POINTS else np.linspace(0, n - 1, MAX_POINTS).astype(int)
+
+
+def _series(data: dict, prefix: str) -> dict[str, list[tuple[str, np.ndarray]]]:
+    """One panel per array under ``prefix`` (status excluded), one series per joint."""
+    out = {}
+    for key, v in data.items():
+        if key.startswith(prefix) and key != "metric/status":
+            v = np.asarray(v, np.float64).reshape(len(v), -1)
+            out[key[len(prefix):]] = [(f"joint {j + 1}" if v.shape[1] > 1 else "", v[:, j]) for j in range(v.shape[1])]
+    return out
+
+
+def histograms(panels: dict, path: Path, bins: int = 60):
+    fig, axes = _grid(len(panels))
+    for ax, (name, series) in zip(axes, panels.items()):
+        finite = [v[np.isfinite(v)] for _, v in series]
+        allv = np.concatenate(finite)
+        if allv.size == 0:
+            ax.set_title(f"{name}: no finite value", fontsize=9)
+            continue
+        log = _log_scale(allv)
+        edges = np.geomspace(allv.min(), allv.max(), bins) if log else np.linspace(allv.min(), allv.max(), bins)
+        for (label, _), v in zip(series, finite):
+            ax.hist(v, bins=edges, histtype="step", label=label or None)
+        if log:
+            ax.set_xscale("log")
+        ax.set_title(name, fontsize=9)
+        ax.set_ylabel("rollouts")
+        if len(series) > 1:
+            ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def cdfs(panels: dict, path: Path):
+    fig, axes = _grid(len(panels))
+    for ax, (name, series) in zip(axes, panels.items()):
+        log = False
+        for label, v in series:
+            v = np.sort(v[np.isfinite(v)])
+            if v.size == 0:
+                continue
+            keep = _thin(v.size)
+            ax.step(v[keep], (keep + 1) / v.size, where="post", label=label or None)
+            log = log or _log_scale(v)
+        if log:
+            ax.set_xscale("log")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.set_title(name, fontsize=9)
+        ax.set_ylabel("fraction of rollouts <= x")
+        if len(series) > 1:
+            ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def influence(params: dict[str, np.ndarray], y: np.ndarray, rho: dict, ylabel: str, status: np.ndarray,
+              path: Path, top: int = 4):
+    """The ranking metric against the ``top`` parameters of largest |Spearman rho|."""
+    names = [k for k, r in rho.items() if r is not None][:top]
+    if not names:
+        return
+    fig, axes = _grid(len(names), 4.0, 3.2)
+    keep = _thin(len(y))
+    finite = y[np.isfinite(y)]
+    top = 2.0 * finite.max() if finite.size else 1.0  # where non-finite rollouts are drawn
+    for ax, name in zip(axes, names):
+        x, yy, st = params[name][keep], y[keep], status[keep]
+        for s, color in ((metrics_lib.STATUS_OK, "C0"), (metrics_lib.STATUS_BREACHED, "C1")):
+            m = (st == s) & np.isfinite(yy)
+            if m.any():
+                ax.scatter(x[m], yy[m], s=3, alpha=0.4, color=color, rasterized=True,
+                           label=metrics_lib.STATUS_NAMES[s])
+        m = ~np.isfinite(yy)
+        if m.any():
+            ax.scatter(x[m], np.full(m.sum(), top), s=12, marker="x", color="C3",
+                       label="non-finite (drawn at top)")
+        if finite.size and np.all(finite > 0):
+            ax.set_yscale("log")
+        ax.set_xlabel(name)
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"Spearman rho = {rho[name]:+.2f}", fontsize=9)
+    axes[0].legend(fontsize=7, markerscale=3)
+    _save(fig, path)
+
+
+def worst_cases(traj: dict, path: Path):
+    """Tracking error q - x_d (degrees) of the worst rollouts, one panel per joint."""
+    t, q, xd = traj["traj/t"], traj["traj/q"], traj["traj/xd"]
+    n = q.shape[-1]
+    fig, axes = _grid(n, 5.0, 3.0)
+    for j, ax in enumerate(axes):
+        for c, i in enumerate(traj["index"]):
+            ax.plot(t[c], (q[c, :, j] - xd[c, :, j]) * metrics_lib.RAD2DEG, lw=0.8, label=f"rollout {i}")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(f"e_{j + 1} (deg)")
+        ax.set_yscale("symlog", linthresh=1e-2)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    _save(fig, path)
+
+
+def all_figures(out: Path, rollouts: dict, summary: dict, traj: dict, rank_by: str):
+    """metrics_hist.png, metrics_cdf.png, influence.png and (if any) worst_cases.png."""
+    out = Path(out)
+    panels = _series(rollouts, "metric/")
+    histograms(panels, out / "metrics_hist.png")
+    cdfs(panels, out / "metrics_cdf.png")
+    y = sweeps.rank_values(rollouts, rank_by)
+    influence(sweeps.columns(rollouts, "param/"), np.where(np.isinf(y), np.nan, y),
+              summary["influence"]["rho"], f"max_j {rank_by}", rollouts["metric/status"],
+              out / "influence.png")
+    if traj:
+        worst_cases(traj, out / "worst_cases.png")

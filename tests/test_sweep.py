@@ -1,0 +1,245 @@
+"""Monte-Carlo sweeps (diffctrl.sweeps, `diffctrl sweep`): reproducible per index, exact rerun,
+resume after SIGKILL, 1 vs 4 devices, one-line errors for malformed specs.
+
+Short horizons (0.5-1 s at dt = 1e-3): the cost is the compile, not the rollouts.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffctrl import cli, config, sweeps
+from diffctrl.jobs import common
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SPEC = """
+[run]
+horizon = {horizon}
+dt = 1.0e-3
+steady_start = 0.1
+save_every = 1
+seed = 7
+dtype = "{dtype}"
+
+[sweep]
+n = {n}
+batch = {batch}
+metrics = ["mae_deg", "mae_steady_deg", "constraint_ratio", "tau_peak"]
+worst = 3
+trajectories = {trajectories}
+
+[sweep.vary]
+"plant.delta"           = {{ dist = "uniform", low = 0.0, high = 0.4 }}
+"disturbance.amplitude" = {{ dist = "normal", mean = 10.0, std = 3.0 }}
+"observer.lipschitz"    = {{ dist = "log_uniform", low = 30.0, high = 300.0 }}
+"controller.k_a"        = {{ dist = "uniform", low = 2.3, high = 4.0, per_joint = false }}
+"controller.K"          = {{ dist = "grid", values = [3.0, 5.0] }}
+"noise.position_std"    = {{ dist = "log_uniform", low = 1e-6, high = 1e-4 }}
+"plant.q0"              = {{ dist = "fixed", value = [0.1, 0.0] }}
+"""
+
+
+def write_spec(path: Path, *, n=250, batch=64, horizon=0.5, dtype="float32", trajectories=1) -> Path:
+    path.write_text(SPEC.format(n=n, batch=batch, horizon=horizon, dtype=dtype, trajectories=trajectories))
+    return path
+
+
+def run_cli(*args, env_extra=None, **kw):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(env_extra or {})}
+    return subprocess.Popen([sys.executable, "-m", "diffctrl.cli", "sweep", *map(str, args)], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def finish(proc, timeout=600):
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err[-2000:]
+    return out
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """A float32 sweep of 250 rollouts (4 chunks of 64, the last one padded) on disk."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    spec = write_spec(tmp / "spec.toml")
+    sw = sweeps.load(spec)
+    res = sweeps.sweep(sw, tmp / "out", progress=False)
+    return spec, sw, res, tmp / "out"
+
+
+def test_outputs_count_every_rollout(swept):
+    spec, sw, res, out = swept
+    data = common.read_npz(out / "rollouts.npz")
+    assert np.array_equal(data["index"], np.arange(250))
+    for k, v in res.rollouts.items():
+        assert np.array_equal(data[k], v, equal_nan=True), k
+    s = json.loads((out / "summary.json").read_text())
+    assert sum(s["status"].values()) == 250
+    status = data["metric/status"]
+    assert s["status"]["barrier breached"] == np.sum(status == 2) > 0  # tight k_a: some breach
+    ratio = data["metric/constraint_ratio"].max(axis=1)
+    assert np.array_equal(status == 2, ratio >= 1.0)  # breached <=> |q| reached the bound
+    sat = data["metric/sat_frac"].max(axis=1)
+    assert s["saturation"]["rollouts_saturated_over"]["0.01"] == np.sum(sat > 0.01)
+    # worst cases: the largest max-over-joints steady MAE, in order
+    rank = data["metric/mae_steady_deg"].max(axis=1)
+    assert [w["index"] for w in s["worst"]] == list(np.argsort(-rank, kind="stable")[:3])
+    q = s["metrics"]["mae_deg[1]"]
+    assert q["min"] <= q["q05"] <= q["q50"] <= q["q95"] <= q["max"]
+    assert q["max"] == pytest.approx(float(data["metric/mae_deg"][q["argmax"], 1]))
+    # the grid field cycles with the index, the fixed one is fixed
+    assert np.all(data["param/controller.K"][:, 0] == np.where(np.arange(250) % 2, 5.0, 3.0))
+    assert np.all(data["param/plant.q0"] == np.float32([0.1, 0.0]))
+    for name in ("metrics_hist.png", "metrics_cdf.png", "influence.png", "worst_cases.png"):
+        assert (out / name).stat().st_size > 10_000
+    traj = common.read_npz(out / "trajectories.npz")
+    assert traj["index"][0] == s["worst"][0]["index"] and traj["traj/q"].shape == (1, 500, 2)
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["fingerprint"] == sw.fingerprint and manifest["versions"]["jax"] == jax.__version__
+
+
+def test_draws_follow_fold_in_of_the_index(swept):
+    """Documented rule: field f of rollout i is drawn from fold_in(fold_in(k_scenario, i), f)."""
+    _, sw, res, _ = swept
+    k_scenario, _ = jax.random.split(jax.random.PRNGKey(7))
+    for i in (0, 131, 249):
+        u = jax.random.uniform(jax.random.fold_in(jax.random.fold_in(k_scenario, i), 0), (), jnp.float32)
+        assert res.rollouts["param/plant.delta"][i] == np.float32(0.4) * u
+
+
+def test_rerun_alone_is_bit_identical(swept, capsys):
+    spec, sw, res, out = swept
+    i = int(np.argmax(res.rollouts["metric/status"] == 2))  # a breached one; 249 is in the padded chunk
+    for index in (i, 249):
+        assert cli.main(["sweep", "--config", str(spec), "--out", str(out), "--rerun", str(index)]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert report["stored_max_abs_diff"] == 0.0
+        assert report["metrics"]["status"] == sweeps.metrics_lib.STATUS_NAMES[int(res.rollouts["metric/status"][index])]
+        assert (out / f"rerun_{index}.npz").exists()
+
+
+def test_resume_refuses_another_config(swept, capsys):
+    spec, _, _, out = swept
+    rc = cli.main(["sweep", "--config", str(spec), "--out", str(out), "--resume", "--set", "plant.m1=2.0"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and "different config (plant.m1: 1.95 there, 2.0 here)" in err
+    rc = cli.main(["sweep", "--config", str(spec), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "--resume" in err
+
+
+def test_sweep_equals_rollouts_one_by_one(tmp_path):
+    """float64 (rounding not amplified): each row = the plain config path with the drawn values."""
+    with jax.enable_x64(True):
+        spec = write_spec(tmp_path / "spec.toml", n=256, dtype="float64", trajectories=0)
+        sw = sweeps.load(spec)
+        res = sweeps.sweep(sw, None, progress=False)
+        assert len(res.rollouts["index"]) == 256
+        _, k_noise = jax.random.split(jax.random.PRNGKey(7))
+        raw = config.load_raw(spec)
+        raw.pop("sweep")
+        for i in (0, 1, 77, 200, 255):
+            sim = config.build(config.validate(config.apply_overrides(raw, _stored_row_overrides(res, i))))
+            assert sim.config["task"]["constraint"] == sim.config["controller"]["k_a"]
+            one = common.run(sim, key=jax.random.fold_in(k_noise, i)).metrics
+            for name in sw.metrics:
+                np.testing.assert_allclose(one[name], res.rollouts[f"metric/{name}"][i], rtol=1e-8, atol=1e-12,
+                                           err_msg=f"rollout {i}: {name}")
+
+
+def _stored_row_overrides(res, i):
+    """--set overrides that put row i's drawn values into the base config."""
+    return [f"{k[6:]}={np.asarray(v[i]).tolist()}" for k, v in res.rollouts.items() if k.startswith("param/")]
+
+
+def test_kill_then_resume_equals_uninterrupted(tmp_path):
+    spec = write_spec(tmp_path / "spec.toml", n=1600, batch=16, horizon=1.0, trajectories=0)
+    args = ["--config", spec, "--no-plots", "--no-progress"]
+    ref = run_cli(*args, "--out", tmp_path / "ref")
+    victim = run_cli(*args, "--out", tmp_path / "cut")
+    chunks = tmp_path / "cut" / "chunks"
+    deadline = time.time() + 600
+    while time.time() < deadline and victim.poll() is None:
+        if chunks.is_dir() and len(list(chunks.glob("*.npz"))) >= 3:
+            break
+        time.sleep(0.05)
+    assert victim.poll() is None, "the sweep ended before it could be killed"
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    done = sorted(chunks.glob("*.npz"))
+    assert 3 <= len(done) < 100 and not (tmp_path / "cut" / "rollouts.npz").exists()
+    finish(ref)
+    finish(run_cli(*args, "--out", tmp_path / "cut", "--resume"))
+    a, b = common.read_npz(tmp_path / "ref" / "rollouts.npz"), common.read_npz(tmp_path / "cut" / "rollouts.npz")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+    sa, sb = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("ref", "cut"))
+    assert sa == sb
+    sessions = json.loads((tmp_path / "cut" / "sweep.json").read_text())["sessions"]
+    assert len(sessions) == 1 and 0 < sessions[0]["rollouts"] < 1600  # the resumed part only
+
+
+def test_one_and_four_devices_agree(tmp_path):
+    spec = write_spec(tmp_path / "spec.toml", n=200, batch=16, dtype="float64", trajectories=0)
+    args = ["--config", spec, "--no-plots", "--no-progress"]
+    flags = os.environ.get("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    four = run_cli(*args, "--out", tmp_path / "d4", "--devices", "4",
+                   env_extra={"XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=4"})
+    one = run_cli(*args, "--out", tmp_path / "d1")
+    assert "on 4 cpu device(s)" in finish(four)
+    assert "on 1 cpu device(s)" in finish(one)
+    a, b = common.read_npz(tmp_path / "d1" / "rollouts.npz"), common.read_npz(tmp_path / "d4" / "rollouts.npz")
+    assert np.all(a["devices"] == 1) and np.all(b["devices"] == 4)
+    for k in a:
+        if k.startswith("param/") or k in ("index", "metric/status"):
+            assert np.array_equal(a[k], b[k]), k
+        elif k.startswith("metric/"):
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-7, atol=1e-12, err_msg=k)
+
+
+BAD = [
+    ('"plant.delta" = { dist = "gauss", mean = 0.0, std = 1.0 }', "sweep.vary.'plant.delta'.dist must be one of"),
+    ('"plant.delta" = { dist = "uniform", low = 0.3, high = 0.1 }', "low must be <= high"),
+    ('"plant.mass" = { dist = "uniform", low = 0.3, high = 0.5 }', "unknown config field 'plant.mass'"),
+    ('"run.dt" = { dist = "grid", values = [1e-3, 2e-3] }', "run.* fields"),
+    ('"observer.lipschitz" = { dist = "normal", mean = 100.0, std = 10.0 }', "observer.lipschitz must be > 0"),
+    ('"plant.q0" = { dist = "uniform", low = [0.0, 0.0, 0.0], high = 0.1 }', "must be a number or a list of 2"),
+    ('"controller.K" = { dist = "grid", values = [1.0, 2.0, 3.0] }', "sweep.n = 10 must be a multiple of the grid size 3"),
+    ('"plant.delta" = { dist = "uniform", low = 0.0 }', "needs 'high'"),
+]
+
+
+@pytest.mark.parametrize("line, message", BAD)
+def test_malformed_vary_one_line_error(tmp_path, capsys, line, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'[run]\nhorizon = 0.5\nsteady_start = 0.1\n[sweep]\nn = 10\n[sweep.vary]\n{line}\n')
+    assert cli.main(["sweep", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and message in err, err
+
+
+@pytest.mark.parametrize("sweep_section, message", [
+    ("", "missing required key sweep.n"),
+    ("n = 0", "sweep.n must be > 0, got 0"),
+    ('n = 10\nmetrics = ["mae", "status"]', "unknown metric 'mae'"),
+    ('n = 10\nrank_by = "breach"', "sweep.rank_by = 'breach' must be one of the kept metrics"),
+    ("n = 10\nchunk = 5", "unknown key sweep.chunk"),
+    ("n = [10", "invalid TOML"),
+])
+def test_malformed_sweep_section_one_line_error(tmp_path, capsys, sweep_section, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(f"[run]\nhorizon = 0.5\nsteady_start = 0.1\n[sweep]\n{sweep_section}\n")
+    assert cli.main(["sweep", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and message in err, err
