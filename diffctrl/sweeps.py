@@ -8,6 +8,7 @@ A sweep is a config (the scenario every rollout starts from) plus a ``[sweep]`` 
                                 #   is batch x devices rollouts)
     metrics = ["mae_steady_deg", "tau_peak"]   # kept per rollout (+ status, sat_frac always)
     rank_by = "mae_steady_deg"  # worst = largest value over the joints
+    levels = [0.1, 1.0]         # count rollouts whose rank_by exceeds each level
     worst = 10                  # worst cases listed in summary.json
     trajectories = 3            # of those, re-run alone with their full trajectory
     [sweep.vary]                # distributions over config fields, see diffctrl.scenarios
@@ -23,8 +24,8 @@ config, the seed and i only -- not on n, the device count or on what ran before 
 
 **Same numbers, bit for bit.**  In float32 the sliding-mode loop amplifies rounding: one
 rollout compiled into another program (another batch width, which XLA vectorises differently,
-or the SPMD-partitioned program of a multi-device mesh) ends with metrics that differ by ~1e-3
-relative (median over rollouts; tens of % for chaotic ones; float64: ~1e-9).  So the programs
+or the SPMD-partitioned program of a multi-device mesh) ends with metrics that differ by
+1e-4..1e-3 relative (median over rollouts; tens of % for chaotic ones; float64: ~1e-9).  So the programs
 are pinned: every call is ``vmap`` over exactly ``sweep.batch`` lanes per device (the last
 chunk is padded), and each row records the mesh size it ran on (``devices``).  Lanes are
 independent, so a row does not depend on its lane, its neighbours, chunking or resuming, and
@@ -75,6 +76,7 @@ SWEEP = {
     "n": Field("int", None, positive=True, doc="number of rollouts"),
     "batch": Field("int", 64, positive=True, doc="rollouts per device per compiled call"),
     "rank_by": Field("str", "mae_steady_deg", doc="metric ranking the worst cases (max over joints)"),
+    "levels": Field("vec", [], nonneg=True, doc="count rollouts whose rank_by exceeds each level"),
     "worst": Field("int", 10, nonneg=True, doc="worst cases listed in summary.json"),
     "trajectories": Field("int", 3, nonneg=True, doc="worst cases re-run with the trajectory"),
 }
@@ -83,7 +85,7 @@ DEFAULT_METRICS = ("mae_deg", "mae_steady_deg", "rmse_steady_deg", "constraint_r
 ALWAYS_KEPT = ("status", "sat_frac")
 # [sweep] keys that only shape how the job runs or is summarised, not the per-rollout numbers:
 # left out of the fingerprint, so a resumed sweep may change them.
-RUNTIME_KEYS = ("rank_by", "worst", "trajectories")
+RUNTIME_KEYS = ("rank_by", "levels", "worst", "trajectories")
 # Fields that a varied value must also reach in the static loop: noise is compiled in when
 # position_std can be > 0, the paper-deadzone inverse table spans 1.2 x the largest tau_max.
 STATIC_FROM_MAX = ("noise.position_std", "actuator.tau_max")
@@ -136,7 +138,7 @@ def from_raw(raw: dict) -> Sweep:
     if spec.grid_size > 1 and sec["n"] % spec.grid_size:
         raise ConfigError(f"sweep.n = {sec['n']} must be a multiple of the grid size {spec.grid_size} "
                           f"(every grid point the same number of times)")
-    n_joints = plant_joints(cfg)
+    n_joints = config_lib.plant_kind(cfg["plant"]["kind"]).n_joints(cfg["plant"])
     shapes = jax.eval_shape(lambda: metrics_lib.finalize(
         metrics_lib.init(n_joints, jnp.float32), n_steps=1, dt=1.0, steady_start=0.0,
         constraint=jnp.ones(n_joints)))
@@ -154,11 +156,7 @@ def from_raw(raw: dict) -> Sweep:
     follows = "controller.k_a" in spec.paths and not raw.get("task", {}).get("constraint")
     sim = config_lib.Sim(loop=config_lib.build_loop(_static_config(cfg, spec)),
                          params=config_lib.build_params(cfg), config=cfg, seed=cfg["run"]["seed"])
-    return Sweep(sim, spec, kept, follows, fingerprint(cfg))
-
-
-def plant_joints(cfg: dict) -> int:
-    return config_lib.plant_kind(cfg["plant"]["kind"]).n_joints(cfg["plant"])
+    return Sweep(sim, spec, kept, follows, fingerprint(cfg, follows))
 
 
 def _static_config(cfg: dict, spec: scenarios.Spec) -> dict:
@@ -181,9 +179,10 @@ def _results_config(cfg: dict) -> dict:
     return out
 
 
-def fingerprint(cfg: dict) -> str:
+def fingerprint(cfg: dict, constraint_follows_k_a: bool) -> str:
     """sha256 of the validated config minus the runtime-only [sweep] keys."""
-    text = json.dumps({"format": FORMAT, "config": _results_config(cfg)}, sort_keys=True)
+    text = json.dumps({"format": FORMAT, "config": _results_config(cfg),
+                       "constraint_follows_k_a": constraint_follows_k_a}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -311,7 +310,8 @@ def sweep(sw: Sweep, out=None, *, resume: bool = False, devices=None, progress: 
           plots: bool = True) -> SweepResult | None:
     """Run (or, with ``resume``, finish) the sweep; results in memory and, with ``out``, on disk.
 
-    Returns None on processes other than 0 of a multi-process run.
+    Without ``out`` the rows are collected in memory (nothing to resume from).  ``devices``: see
+    :func:`device_mesh`.  Returns None on processes other than 0 of a multi-process run.
     """
     from tqdm import tqdm
 
@@ -510,16 +510,27 @@ def _ranks(x: np.ndarray) -> np.ndarray:
     return r
 
 
-def spearman(x: np.ndarray, y: np.ndarray) -> float | None:
-    """Spearman rank correlation over the rows where both are finite (None if undefined)."""
-    ok = np.isfinite(x) & np.isfinite(y)
+def influence(x: np.ndarray, y: np.ndarray, bins: int = 10) -> dict:
+    """How much parameter column ``x`` drives ``y`` (+inf allowed: a failure ranks worst).
+
+    ``spearman``: rank correlation (monotone effects, with their sign).  ``eta2``: correlation
+    ratio of the ranks of y over the ``bins`` quantile bins of x, Var(E[rank y | bin]) /
+    Var(rank y), which also catches non-monotone effects (bias ~ (bins - 1) / n).  None where
+    undefined (fewer than 3 rows, or a constant column).
+    """
+    ok = ~np.isnan(x) & ~np.isnan(y)
     if ok.sum() < 3:
-        return None
+        return {"spearman": None, "eta2": None}
     rx, ry = _ranks(x[ok]), _ranks(y[ok])
-    sx, sy = rx.std(), ry.std()
-    if sx == 0 or sy == 0:
-        return None
-    return float(np.mean((rx - rx.mean()) * (ry - ry.mean())) / (sx * sy))
+    if rx.std() == 0 or ry.std() == 0:
+        return {"spearman": None, "eta2": None}
+    dy = ry - ry.mean()
+    rho = np.mean((rx - rx.mean()) * dy) / (rx.std() * ry.std())
+    b = np.minimum((rx * bins / len(rx)).astype(int), bins - 1)
+    counts = np.bincount(b, minlength=bins)
+    means = np.bincount(b, weights=dy, minlength=bins) / np.maximum(counts, 1)
+    eta2 = np.sum(counts * means ** 2) / np.sum(dy ** 2)
+    return {"spearman": float(rho), "eta2": float(eta2)}
 
 
 def rank_values(data: dict, rank_by: str) -> np.ndarray:
@@ -531,13 +542,17 @@ def rank_values(data: dict, rank_by: str) -> np.ndarray:
 
 
 def worst_indices(data: dict, rank_by: str, k: int) -> np.ndarray:
-    """The k worst rollouts (largest ranking value first, ties by index)."""
+    """The k worst rollouts that finished finite (largest ranking value first, ties by index)."""
     v = rank_values(data, rank_by)
-    return np.lexsort((data["index"], -v))[:k]
+    order = np.lexsort((data["index"], -v))
+    return order[np.isfinite(v[order])][:k]
 
 
 def summarize(sw: Sweep, data: dict) -> dict:
-    """summary.json: status and saturation counts, statistics, influence, worst cases."""
+    """summary.json: status and saturation counts, statistics, influence, worst cases.
+
+    ``worst`` are the worst rollouts that stayed finite (the non-finite ones are counted and
+    their first indices listed under ``failures``)."""
     opts = sw.options
     n = len(data["index"])
     status = data["metric/status"]
@@ -545,27 +560,31 @@ def summarize(sw: Sweep, data: dict) -> dict:
     sat = np.asarray(data["metric/sat_frac"]).reshape(n, -1).max(axis=1)
     rank = rank_values(data, opts["rank_by"])
     params = columns(data, "param/")
-    influence = {k: spearman(v, np.where(np.isinf(rank), np.nan, rank)) for k, v in params.items()}
-    order = sorted(influence, key=lambda k: -abs(influence[k]) if influence[k] is not None else 1.0)
+    infl = {k: influence(v, rank) for k, v in params.items()}
+    order = sorted(infl, key=lambda k: -(infl[k]["eta2"] if infl[k]["eta2"] is not None else -1.0))
     worst = []
-    for i in worst_indices(data, opts["rank_by"], min(opts["worst"], n)):
+    for i in worst_indices(data, opts["rank_by"], opts["worst"]):
         worst.append({"index": int(data["index"][i]), opts["rank_by"] + "_max": float(rank[i]),
                       "status": metrics_lib.STATUS_NAMES[int(status[i])],
                       "params": {k[6:]: data[k][i] for k in data if k.startswith("param/")},
                       "metrics": {k[7:]: data[k][i] for k in data if k.startswith("metric/") and k != "metric/status"}})
+    examples = {name: data["index"][status == s][:opts["worst"]] for s, name in metrics_lib.STATUS_NAMES.items()
+                if s != metrics_lib.STATUS_OK}
     return {
         "n": n,
         "seed": sw.sim.seed,
         "fingerprint": sw.fingerprint,
         "status": counts,
         "failures": {"non-finite": counts["non-finite"], "barrier breached": counts["barrier breached"],
-                     "fraction": (n - counts["ok"]) / n},
+                     "fraction": (n - counts["ok"]) / n, "first_indices": examples},
+        "exceedance": {"on": f"max over joints of {opts['rank_by']} (non-finite rollouts exceed every level)",
+                       "rollouts_over": {f"{lvl:g}": int(np.sum(rank > lvl)) for lvl in opts["levels"]}},
         "saturation": {"rollouts_saturated_over": {f"{lvl:g}": int(np.sum(sat > lvl)) for lvl in SATURATION_LEVELS},
                        "max_joint_sat_frac": stats(sat)},
         "metrics": {k: stats(v) for k, v in columns(data, "metric/").items() if k != "status"},
         "params": {k: stats(v) for k, v in params.items()},
-        "influence": {"on": f"max over joints of {opts['rank_by']}", "method": "spearman",
-                      "rho": {k: influence[k] for k in order}},
+        "influence": {"on": f"max over joints of {opts['rank_by']} (non-finite rollouts rank worst)",
+                      "by_param": {k: infl[k] for k in order}},
         "worst": worst,
         "provenance": common.provenance(sw.sim),
     }

@@ -37,6 +37,7 @@ n = {n}
 batch = {batch}
 metrics = ["mae_deg", "mae_steady_deg", "constraint_ratio", "tau_peak"]
 worst = 3
+levels = [0.05, 1.0]
 trajectories = {trajectories}
 
 [sweep.vary]
@@ -91,9 +92,11 @@ def test_outputs_count_every_rollout(swept):
     assert np.array_equal(status == 2, ratio >= 1.0)  # breached <=> |q| reached the bound
     sat = data["metric/sat_frac"].max(axis=1)
     assert s["saturation"]["rollouts_saturated_over"]["0.01"] == np.sum(sat > 0.01)
-    # worst cases: the largest max-over-joints steady MAE, in order
+    # worst cases: the largest max-over-joints steady MAE, in order; exceedance counts
     rank = data["metric/mae_steady_deg"].max(axis=1)
+    assert np.all(np.isfinite(rank))
     assert [w["index"] for w in s["worst"]] == list(np.argsort(-rank, kind="stable")[:3])
+    assert s["exceedance"]["rollouts_over"] == {"0.05": int(np.sum(rank > 0.05)), "1": int(np.sum(rank > 1.0))}
     q = s["metrics"]["mae_deg[1]"]
     assert q["min"] <= q["q05"] <= q["q50"] <= q["q95"] <= q["max"]
     assert q["max"] == pytest.approx(float(data["metric/mae_deg"][q["argmax"], 1]))
@@ -136,6 +139,17 @@ def test_resume_refuses_another_config(swept, capsys):
     rc = cli.main(["sweep", "--config", str(spec), "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "--resume" in err
+
+
+def test_influence_sees_monotone_and_non_monotone_effects():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, (3, 5000))
+    y = np.exp(x[0]) + 3 * x[1] ** 2 + 0.1 * rng.normal(size=5000)
+    y[:50] = np.inf  # failures rank worst and must not break the statistics
+    mono, bowl, none = (sweeps.influence(v, y) for v in x)
+    assert mono["spearman"] > 0.2 and abs(bowl["spearman"]) < 0.05 and bowl["eta2"] > 0.5
+    assert abs(none["spearman"]) < 0.05 and none["eta2"] < 0.01
+    assert sweeps.influence(np.ones(5000), y) == {"spearman": None, "eta2": None}
 
 
 def test_sweep_equals_rollouts_one_by_one(tmp_path):
@@ -206,6 +220,28 @@ def test_one_and_four_devices_agree(tmp_path):
             assert np.array_equal(a[k], b[k]), k
         elif k.startswith("metric/"):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-7, atol=1e-12, err_msg=k)
+
+
+def test_two_processes_equal_one_process_with_two_devices(tmp_path):
+    """Multi-host path (jax.distributed over gloo on CPU): process 0 alone writes, same bits."""
+    import socket
+
+    spec = write_spec(tmp_path / "spec.toml", n=96, batch=16, trajectories=0)
+    args = ["--config", spec, "--no-plots", "--no-progress"]
+    flags = os.environ.get("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = sock.getsockname()[1]
+    procs = [run_cli(*args, "--out", tmp_path / "mh", "--distributed", "--coordinator", f"localhost:{port}",
+                     "--num-processes", 2, "--process-id", k, env_extra={"XLA_FLAGS": flags}) for k in (0, 1)]
+    outs = [finish(p) for p in procs]
+    assert "on 2 cpu device(s)" in outs[0] and "rollouts" not in outs[1]  # only process 0 reports
+    finish(run_cli(*args, "--out", tmp_path / "one",
+                   env_extra={"XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2"}))
+    a, b = common.read_npz(tmp_path / "mh" / "rollouts.npz"), common.read_npz(tmp_path / "one" / "rollouts.npz")
+    assert a.keys() == b.keys() and np.all(a["devices"] == 2)
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
 
 
 BAD = [

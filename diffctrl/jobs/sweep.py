@@ -66,7 +66,9 @@ def main(args) -> int:
         print(f"{t['rollouts']} rollouts on {t['devices']} {t['platform']} device(s): compile {t['compile_s']:.1f} s, "
               f"run {t['run_s']:.1f} s, {t['rollouts_per_s']:.1f} rollouts/s")
     print("status: " + ", ".join(f"{k} {v}" for k, v in s["status"].items()))
-    for key in (k for k in s["metrics"] if k.startswith(rank)):
+    for lvl, count in s["exceedance"]["rollouts_over"].items():
+        print(f"max over joints of {rank} > {lvl}: {count} rollouts ({100 * count / s['n']:.2f} %)")
+    for key in (k for k in s["metrics"] if k == rank or k.startswith(rank + "[")):
         m = s["metrics"][key]
         if m["n_finite"]:
             print(f"{key}: median {m['q50']:.4g}, p99 {m['q99']:.4g}, max {m['max']:.4g} (rollout {m['argmax']})")
@@ -77,20 +79,35 @@ def main(args) -> int:
 def _rerun(sw, index, out: Path, devices, common) -> int:
     """Rollout ``index`` alone: JSON on stdout, compared with the stored row when ``out`` holds
     this sweep (then also saved there as rerun_I.json / rerun_I.npz with the trajectory).  It
-    runs on as many devices as the stored row did (``devices``), unless told otherwise."""
+    runs on as many devices as the stored row did, unless ``devices`` says otherwise."""
+    import jax
+
     from diffctrl import sweeps
+    from diffctrl.cli import UserError
 
     stored = sweeps.stored_rollout(out, sw, index)
-    devices = devices or (int(stored["devices"]) if stored is not None else 1)
+    if devices is None:
+        devices = int(stored["devices"]) if stored is not None else 1
+        if devices > jax.local_device_count():
+            raise UserError(f"rollout {index} ran on {devices} devices and is reproduced bit for bit on as many; "
+                            f"this process has {jax.local_device_count()} (on CPU set XLA_FLAGS="
+                            f"--xla_force_host_platform_device_count={devices}, or pass --devices 1)")
     r = sweeps.rerun(sw, index, devices=devices, trajectory=True)
-    report = {"index": index, "devices": devices, "params": common.to_jsonable(r.values), "metrics": common.metrics_report(r.metrics),
+    report = {"index": index, "devices": devices, "params": common.to_jsonable(r.values),
+              "metrics": common.metrics_report(r.metrics),
               "trajectory_run_metrics": common.metrics_report(r.trajectory_metrics)}
     if stored is not None:
-        report["stored_max_abs_diff"] = max(
-            float(np.max(np.abs(np.asarray(r.metrics[k[7:]], np.float64) - np.asarray(v, np.float64))))
-            for k, v in stored.items() if k.startswith("metric/"))
+        report["stored_max_abs_diff"] = max(_max_abs_diff(r.metrics[k[7:]], v)
+                                            for k, v in stored.items() if k.startswith("metric/"))
         common.write_json(out / f"rerun_{index}.json", {**report, **common.provenance(sw.sim)})
         common.write_npz(out / f"rerun_{index}.npz",
                          **{f"traj/{f}": getattr(r.trajectory, f) for f in r.trajectory._fields})
     print(json.dumps(report, indent=2))
     return 0
+
+
+def _max_abs_diff(a, b) -> float:
+    """max |a - b|, where equal values (also NaN/NaN, inf/inf) count as 0."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    same = (a == b) | (np.isnan(a) & np.isnan(b))
+    return float(np.max(np.where(same, 0.0, np.abs(a - b))))

@@ -93,10 +93,11 @@ def cdfs(panels: dict, path: Path):
     _save(fig, path)
 
 
-def influence(params: dict[str, np.ndarray], y: np.ndarray, rho: dict, ylabel: str, status: np.ndarray,
+def influence(params: dict[str, np.ndarray], y: np.ndarray, by_param: dict, ylabel: str, status: np.ndarray,
               path: Path, top: int = 4):
-    """The ranking metric against the ``top`` parameters of largest |Spearman rho|."""
-    names = [k for k, r in rho.items() if r is not None][:top]
+    """The ranking metric against the ``top`` parameters of ``by_param`` (ordered, most
+    influential first; see :func:`diffctrl.sweeps.influence`)."""
+    names = [k for k, r in by_param.items() if r["eta2"] is not None][:top]
     if not names:
         return
     fig, axes = _grid(len(names), 4.0, 3.2)
@@ -118,7 +119,8 @@ def influence(params: dict[str, np.ndarray], y: np.ndarray, rho: dict, ylabel: s
             ax.set_yscale("log")
         ax.set_xlabel(name)
         ax.set_ylabel(ylabel)
-        ax.set_title(f"Spearman rho = {rho[name]:+.2f}", fontsize=9)
+        ax.set_title(f"eta2 = {by_param[name]['eta2']:.2f}, Spearman rho = {by_param[name]['spearman']:+.2f}",
+                     fontsize=9)
     axes[0].legend(fontsize=7, markerscale=3)
     _save(fig, path)
 
@@ -147,7 +149,7 @@ def all_figures(out: Path, rollouts: dict, summary: dict, traj: dict, rank_by: s
     cdfs(panels, out / "metrics_cdf.png")
     y = sweeps.rank_values(rollouts, rank_by)
     influence(sweeps.columns(rollouts, "param/"), np.where(np.isinf(y), np.nan, y),
-              summary["influence"]["rho"], f"max_j {rank_by}", rollouts["metric/status"],
+              summary["influence"]["by_param"], f"max_j {rank_by}", rollouts["metric/status"],
               out / "influence.png")
     if traj:
         worst_cases(traj, out / "worst_cases.png")
