@@ -156,7 +156,7 @@ def bench_jaka(args, rows):
     cfg = config.validate(config.load_raw(config.packaged_config("jaka_1khz.toml"),
                                           [f"run.horizon={steps * 1e-3}", "run.steady_start=0.0", "run.save_every=1"]))
     sim = config.build(cfg)
-    for lg in range(0, args.jaka_max_batch_log2 + 1, 2):
+    for lg in range(0, args.jaka_max_batch_log2 + 1, args.jaka_batch_step):
         B = 2 ** lg
         fn = jax.jit(jax.vmap(lambda p: core.rollout(sim.loop, p).metrics))
         p = batched(sim, B)
@@ -203,6 +203,7 @@ def main():
     ap.add_argument("--grad-batch-log2", type=int, default=8)
     ap.add_argument("--jaka-steps", type=int, default=100)
     ap.add_argument("--jaka-max-batch-log2", type=int, default=8)
+    ap.add_argument("--jaka-batch-step", type=int, default=2)
     ap.add_argument("--save-every", type=int, default=10)
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=2)
