@@ -171,6 +171,7 @@ OBSERVER = {
     "ndo_c1": Field("vec", 40.0, positive=True), "ndo_c2": Field("vec", 400.0, positive=True),
     "use_ndo": Field("bool", True), "model_input": Field("bool", True),
     "smooth": Field("bool", False), "eps": Field("float", 1e-3, positive=True),
+    "aligned": Field("bool", True, doc="controller gets the estimate at t_k (false: the prediction for t_k+1)"),
 }
 REFERENCE = {
     "kind": Field("str", "sum_of_sines", choices=("sum_of_sines",)),
@@ -484,7 +485,8 @@ def build_loop(cfg: dict) -> core.Loop:
                                     inverse_humps=_inverse_humps(act))
     ob = cfg["observer"]
     ocfg = hybrid.HybridConfig(dt=ctx.dt, smooth=ob["smooth"], use_ndo=ob["use_ndo"],
-                               model_input=ob["model_input"], sample_every=run["sample_every"])
+                               model_input=ob["model_input"], sample_every=run["sample_every"],
+                               aligned=ob["aligned"])
     controller = controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx)
     loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
                                sample_every=run["sample_every"], steady_start=run["steady_start"],

@@ -8,9 +8,11 @@ disturbance under the given states, repeat") is realised once per control step:
 2. the state observer advances with the latest d̂ (model input a = f + d̂) and y_k;
 3. the NDO advances over the same step with q̂̇ and f at t_k.
 
-The output is the estimate *at t_k* (q̂, q̂̇, q̂̈ = z2 + a, d̂), the state after the step is the
-estimate at t_{k+1}: handing the controller the advanced state would compare q̂(t_{k+1}) with
-x_d(t_k), a systematic dt·q̇ error (0.01° on the paper case at dt = 1e-4).
+The output (``aligned=True``, the default) is the estimate *at t_k* (q̂, q̂̇, q̂̈ = z2 + a, d̂);
+the state after the step is the estimate at t_{k+1}.  ``aligned=False`` hands over that
+one-step prediction instead: compared with x_d(t_k) it is a systematic dt·q̇ error (0.01° on
+the paper case at dt = 1e-4), but at coarse rates (100 Hz control, 20 Hz sampling) its phase
+lead is what keeps the loop stable with the gains of ``configs/jaka_paper.toml``.
 """
 from __future__ import annotations
 
@@ -43,6 +45,7 @@ class HybridConfig:
     use_ndo: bool = True  # False: state observer only, d̂ = 0
     model_input: bool = True  # state observer driven by f + d̂ (False: the plain (52) form)
     sample_every: int = 1
+    aligned: bool = True  # output the estimate at t_k (True) or the one-step prediction for t_{k+1}
 
 
 def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
@@ -61,10 +64,13 @@ def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
         else:
             d_hat = jnp.zeros_like(f)
         a = f + d_hat if cfg.model_input else jnp.zeros_like(f)
-        # the estimates *at t_k* go to the controller; the state advances to t_{k+1}
-        out = ObserverOutput(q_hat=q_hat, qd_hat=qd_hat, qdd_hat=state.levant.z2 + a, d_hat=d_hat, f=f)
-        ls, _ = levant.step(lcfg, params.levant, state.levant, inputs.y, a, inputs.fresh)
+        ls, pred = levant.step(lcfg, params.levant, state.levant, inputs.y, a, inputs.fresh)
         ns = ndo.step(cfg.dt, params.ndo, state.ndo, qd_hat, f) if cfg.use_ndo else state.ndo
+        if cfg.aligned:  # the estimates at t_k; the state has advanced to t_{k+1}
+            out = ObserverOutput(q_hat=q_hat, qd_hat=qd_hat, qdd_hat=state.levant.z2 + a, d_hat=d_hat, f=f)
+        else:  # the one-step prediction for t_{k+1} (a phase lead at coarse rates)
+            d_next = ndo.estimate(params.ndo, ns, pred[1]) if cfg.use_ndo else d_hat
+            out = ObserverOutput(q_hat=pred[0], qd_hat=pred[1], qdd_hat=pred[2], d_hat=d_next, f=f)
         return HybridState(levant=ls, ndo=ns), out
 
     return Component(init, step)
