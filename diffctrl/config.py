@@ -16,6 +16,7 @@ import copy
 import dataclasses
 import importlib
 import importlib.resources
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -170,7 +171,9 @@ OBSERVER = {
     "lipschitz": Field("vec", 100.0, positive=True, doc="L of the Lipschitz scaling"),
     "ndo_c1": Field("vec", 40.0, positive=True), "ndo_c2": Field("vec", 400.0, positive=True),
     "use_ndo": Field("bool", True), "model_input": Field("bool", True),
-    "smooth": Field("bool", False), "eps": Field("float", 1e-3, positive=True),
+    "smooth": Field("bool", False),
+    "eps": Field("float", 1e-2, positive=True, doc="smoothing time scale (s), smooth = true only"),
+    "aligned": Field("bool", False, doc="output the estimate for t_k, not the prediction for t_k+dt"),
 }
 REFERENCE = {
     "kind": Field("str", "sum_of_sines", choices=("sum_of_sines",)),
@@ -472,7 +475,8 @@ def build_loop(cfg: dict) -> core.Loop:
                                     inverse_span=_inverse_span(act))
     ob = cfg["observer"]
     ocfg = hybrid.HybridConfig(dt=ctx.dt, smooth=ob["smooth"], use_ndo=ob["use_ndo"],
-                               model_input=ob["model_input"], sample_every=run["sample_every"])
+                               model_input=ob["model_input"], sample_every=run["sample_every"],
+                               aligned=ob["aligned"])
     controller = controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx)
     loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
                                sample_every=run["sample_every"], steady_start=run["steady_start"],
@@ -566,3 +570,24 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None,
          extra_sections: tuple[str, ...] = ()) -> Sim:
     """Read, validate and build a config in one call (the packaged paper case by default)."""
     return build(validate(load_raw(path, overrides), extra_sections))
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def to_toml(cfg: dict, header: str = "") -> str:
+    """A config dict (sections of scalars/lists) as TOML text that :func:`load` reads back."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    for name, sec in cfg.items():
+        lines += ["", f"[{name}]"]
+        lines += [f"{key} = {_toml_value(v)}" for key, v in sec.items()]
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -27,6 +27,7 @@ Batching is ``vmap`` outside: nothing inside a component knows it is batched.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -111,6 +112,10 @@ class LoopConfig:
     noise: bool = False  # add Gaussian position-measurement noise (needs a key)
     unroll: int = 1  # lax.scan unroll factor of the time loop
     checkpoint: bool = False  # jax.checkpoint the scan body (bounded reverse-mode memory)
+    # With checkpoint=True (metrics mode): 0 or 1 remats every step (reverse mode keeps one carry
+    # per step, memory ∝ n_steps); S > 1 remats segments of S steps (one carry per segment plus
+    # one segment's residuals, memory ∝ n_steps/S + S, smallest near S = √n_steps).
+    checkpoint_segment: int = 0
 
     def __post_init__(self):
         if self.n_steps % self.save_every:
@@ -261,8 +266,9 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
     def body(c, k):
         return _step(loop, params, key, c, k)
 
-    if cfg.checkpoint:
-        body = jax.checkpoint(body)
+    segmented = cfg.checkpoint and cfg.checkpoint_segment > 1 and not trajectory
+    if cfg.checkpoint and not segmented:
+        body = jax.checkpoint(body, prevent_cse=False)  # safe inside scan, and faster
 
     n_outer = cfg.n_steps // cfg.save_every
     ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(n_outer, cfg.save_every)
@@ -278,7 +284,18 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
             c, _ = body(c, k)
             return c, None
 
-        carry, _ = jax.lax.scan(body_no_rec, carry, ks.reshape(-1), unroll=cfg.unroll)
+        ks = ks.reshape(-1)
+        if segmented:
+            seg = cfg.checkpoint_segment
+            n_seg = cfg.n_steps // seg
+
+            @functools.partial(jax.checkpoint, prevent_cse=False)  # safe inside scan, and faster
+            def segment(c, ks_seg):
+                return jax.lax.scan(body_no_rec, c, ks_seg, unroll=cfg.unroll)[0], None
+
+            carry, _ = jax.lax.scan(segment, carry, ks[:n_seg * seg].reshape(n_seg, seg))
+            ks = ks[n_seg * seg:]  # the remainder, if seg does not divide n_steps
+        carry, _ = jax.lax.scan(body_no_rec, carry, ks, unroll=cfg.unroll)
         traj = None
     m = metrics_lib.finalize(carry.acc, n_steps=cfg.n_steps, dt=cfg.dt, steady_start=cfg.steady_start,
                              constraint=params.constraint)

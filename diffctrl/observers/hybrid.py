@@ -39,10 +39,12 @@ class HybridConfig:
     use_ndo: bool = True  # False: state observer only, d̂ = 0
     model_input: bool = True  # state observer driven by f + d̂ (False: the plain (52) form)
     sample_every: int = 1
+    aligned: bool = False  # estimates for t_k, not the one-step prediction (see levant.py)
 
 
 def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
-    lcfg = levant.LevantConfig(dt=cfg.dt, smooth=cfg.smooth, sample_every=cfg.sample_every)
+    lcfg = levant.LevantConfig(dt=cfg.dt, smooth=cfg.smooth, sample_every=cfg.sample_every,
+                               aligned=cfg.aligned)
 
     def init(params: HybridParams, y0) -> HybridState:
         ls = levant.init(params.levant, y0)

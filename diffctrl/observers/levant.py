@@ -16,10 +16,22 @@ disturbance estimate enters the state observer in (11).
 
 ``smooth=True`` replaces sgn(x) by tanh(x/ε) and |x|^p sgn(x) by x (x² + ε²)^((p−1)/2) for
 gradient work; the exact form uses the double-where trick so its gradient is finite at 0.
+The three stages act on errors of different units (rad, rad/s, rad/s²), so the widths follow
+the differentiator's homogeneity, ε_i = L τ^(3−i) for stage i = 0, 1, 2, with one time scale
+τ = ``eps`` (s).  For errors inside the widths the observer is then the linear high-gain
+observer with gains l_i/τ at every stage; explicit Euler keeps it (and its gradients) stable
+while h·max(l_i)/τ ≲ 1, and it tends to the exact form as τ → 0.  (One width for all three
+stages makes the last stage's slope l3 L/ε and the gradients overflow for any useful ε.)
 
 Multi-rate: when positions arrive every ``sample_every`` control steps, the model prediction
 runs every step and the correction terms act only on fresh samples, weighted by
 ``sample_every`` (i.e. the differentiator is run at the sampling period).
+
+Output timing: the Euler step taken with y_k gives the prediction z_{k+1} for t_{k+1}.  By
+default (``aligned=False``) that prediction is returned, and the controller, which works at t_k,
+then sees a position one step ahead: a tracking lag of ẋ_d·dt (0.0072°/0.0033° on Eq. (51) at
+dt = 1e-4, the floor of the paper case).  ``aligned=True`` returns the estimate for t_k (the
+state before the update), which removes that lag.
 """
 from __future__ import annotations
 
@@ -35,7 +47,7 @@ class LevantParams(NamedTuple):
     l2: jax.Array  # (n,)
     l3: jax.Array  # (n,)
     lipschitz: jax.Array  # (n,) L, a bound on |d/dt (q̈ − a)|
-    eps: jax.Array  # () smoothing width (only with smooth=True)
+    eps: jax.Array  # () smoothing time scale τ (s), only with smooth=True
 
 
 class LevantState(NamedTuple):
@@ -49,6 +61,7 @@ class LevantConfig:
     dt: float
     smooth: bool = False
     sample_every: int = 1
+    aligned: bool = False  # output the estimate for t_k instead of the prediction for t_{k+1}
 
 
 def sgn(x, eps, smooth: bool):
@@ -70,15 +83,18 @@ def init(params: LevantParams, y0) -> LevantState:
 
 
 def step(cfg: LevantConfig, params: LevantParams, state: LevantState, y, a, fresh):
-    """One Euler step.  Returns (state, (q̂, q̂̇, q̂̈))."""
+    """One Euler step.  Returns (state, (q̂, q̂̇, q̂̈)) at t_k if ``aligned``, else at t_{k+1}."""
     h = cfg.dt
     L = params.lipschitz
     w = fresh * cfg.sample_every if cfg.sample_every > 1 else 1.0
     z0, z1, z2 = state
-    c0 = -params.l1 * L ** (1.0 / 3.0) * spow(z0 - y, 2.0 / 3.0, params.eps, cfg.smooth)
+    tau = params.eps
+    eps0, eps1, eps2 = L * tau ** 3, L * tau ** 2, L * tau  # homogeneous widths (smooth only)
+    c0 = -params.l1 * L ** (1.0 / 3.0) * spow(z0 - y, 2.0 / 3.0, eps0, cfg.smooth)
     v0 = w * c0 + z1
-    c1 = -params.l2 * jnp.sqrt(L) * spow(z1 - v0, 0.5, params.eps, cfg.smooth)
+    c1 = -params.l2 * jnp.sqrt(L) * spow(z1 - v0, 0.5, eps1, cfg.smooth)
     v1 = w * c1 + z2 + a
-    dz2 = -w * params.l3 * L * sgn(z2 - (v1 - a), params.eps, cfg.smooth)
+    dz2 = -w * params.l3 * L * sgn(z2 - (v1 - a), eps2, cfg.smooth)
     new = LevantState(z0 + h * v0, z1 + h * v1, z2 + h * dz2)
-    return new, (new.z0, new.z1, new.z2 + a)
+    out = state if cfg.aligned else new
+    return new, (out.z0, out.z1, out.z2 + a)
