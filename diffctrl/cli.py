@@ -17,6 +17,7 @@ JOBS = {
     "simulate": "diffctrl.jobs.simulate",
     "compare": "diffctrl.jobs.compare",
     "sweep": "diffctrl.jobs.sweep",
+    "tune": "diffctrl.jobs.tune",
 }
 
 

@@ -112,8 +112,8 @@ def bench_numpy(args, rows):
 
 def bench_grad(args, rows):
     B = 2 ** args.grad_batch_log2
-    sim = two_link_sim(args.steps, extra=["observer.smooth=true", "observer.eps=1e-3"])
-    sim_ck = two_link_sim(args.steps, checkpoint=True, extra=["observer.smooth=true", "observer.eps=1e-3"])
+    sim = two_link_sim(args.steps, extra=["observer.smooth=true", "observer.eps=0.005"])
+    sim_ck = two_link_sim(args.steps, checkpoint=True, extra=["observer.smooth=true", "observer.eps=0.005"])
     build = config.param_builder(sim.config, GAINS)
     g0 = {f: jnp.asarray(config.get_field(sim.config, f), jnp.float32) for f in GAINS}
     base = batched(sim, B)

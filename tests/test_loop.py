@@ -79,7 +79,7 @@ def test_second_call_does_not_recompile():
 @pytest.mark.parametrize("field", GAINS)
 def test_grad_matches_central_differences(x64, field):
     """d(tracking MSE)/d(gain) by reverse mode equals central differences (float64, smooth sign)."""
-    sim = short_sim("run.dtype='float64'", "observer.smooth=true", "observer.eps=1e-2",
+    sim = short_sim("run.dtype='float64'", "observer.smooth=true", "observer.eps=0.05",  # time scale: h l/eps = 0.3
                     "actuator.deadzone='linear'", "actuator.tau_max=1e4", "plant.q0=[1.9, 2.1]",
                     "controller.k_a=[2.6, 2.4]",  # close enough to bind, so d/dk_a is not ~0
                     base=["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.0", "run.save_every=1"])

@@ -1,0 +1,251 @@
+"""The gradient tuner (diffctrl.tuning, diffctrl tune): gradients, masking, resume, outputs.
+
+Everything here runs in float64 (the tuner's own setting) through a module fixture that turns
+x64 on and restores the previous value.  Rollouts are tiny: 0.3 s at dt = 1e-3, starting
+near the reference (q0 close to x_d(0) = [2, 2] rad) so the torque does not saturate and every
+gain has an effect from the first step.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffctrl import config, tuning
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNE_TOML = ROOT / "configs" / "tune_two_link.toml"
+
+TINY = [
+    "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
+    "plant.q0=[1.95, 2.05]",
+    "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1",
+    "tune.batch=2", "tune.val_batch=2", "tune.val_every=2", "tune.eval_batch=2",
+    "tune.eps_start=0.05", "tune.eps_end=0.05",
+    'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.1, high = 0.1}, '
+    '"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}',
+]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def x64():
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", before)
+
+
+def make(*overrides) -> tuning.Problem:
+    raw = config.load_raw(TUNE_TOML, TINY + list(overrides))
+    return tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
+
+
+def theta0(p: tuning.Problem) -> dict:
+    return p.theta({k: config.get_field(p.cfg, k) for k in p.shapes})
+
+
+def ones(p):
+    return {k: jnp.ones((), p.dtype) for k in p.weights}
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return make()
+
+
+@pytest.fixture(scope="module")
+def reverse_grad(problem):
+    th, sc = theta0(problem), ones(problem)
+    return jax.jit(lambda t: tuning.value_and_grad(problem, t, 0.05, sc, "reverse")[:2])(th)
+
+
+def test_gradient_matches_central_differences(problem, reverse_grad):
+    """d loss / d theta_i by reverse mode vs central differences, for every tuned entry."""
+    th, sc = theta0(problem), ones(problem)
+    loss0, grad = reverse_grad
+    assert np.isfinite(float(loss0))
+    flat0 = np.concatenate([np.ravel(th[p]) for p in problem.shapes])
+    sizes = [int(np.size(th[p])) for p in problem.shapes]
+
+    def unflat(v):
+        out, i = {}, 0
+        for p, n in zip(problem.shapes, sizes):
+            out[p] = v[i:i + n].reshape(np.shape(th[p]))
+            i += n
+        return out
+
+    h = 1e-5
+    pert = np.concatenate([flat0 + h * np.eye(flat0.size), flat0 - h * np.eye(flat0.size)])
+    f = jax.jit(jax.vmap(lambda v: tuning.batch_loss(problem, unflat(v), 0.05, sc)[0]))
+    vals = np.asarray(f(jnp.asarray(pert)))
+    fd = (vals[:flat0.size] - vals[flat0.size:]) / (2 * h)
+    ad = np.concatenate([np.ravel(grad[p]) for p in problem.shapes])
+    scale = np.abs(ad).max()
+    assert scale > 0
+    np.testing.assert_allclose(ad, fd, rtol=1e-4, atol=1e-6 * scale)
+
+
+def test_forward_and_reverse_mode_agree(problem, reverse_grad):
+    th, sc = theta0(problem), ones(problem)
+    loss_f, grad_f = jax.jit(lambda t: tuning.value_and_grad(problem, t, 0.05, sc, "forward")[:2])(th)
+    loss_r, grad_r = reverse_grad
+    assert float(loss_f) == pytest.approx(float(loss_r), rel=1e-12)
+    for p in problem.shapes:
+        np.testing.assert_allclose(grad_f[p], grad_r[p], rtol=1e-8, atol=1e-12)
+
+
+def test_feasible_k_a_and_positive_gains_for_any_theta(problem):
+    """k_a >= max|x_d| + margin (> max|x_d|) and every gain > 0, however extreme theta is."""
+    xd_max = np.asarray(problem.k_lo["controller.k_a"]) - problem.settings.k_a_margin
+    rng = np.random.default_rng(0)
+    for scale in (1.0, 30.0, 300.0):
+        th = {p: jnp.asarray(rng.normal(0, scale, s)) for p, s in problem.shapes.items()}
+        g = problem.gains(th)
+        assert np.all(np.asarray(g["controller.k_a"]) > xd_max)
+        if scale < 100:  # exp underflows only far beyond any optimiser step
+            assert all(np.all(np.asarray(v) > 0) for v in g.values())
+    # the inverse maps the config's gains back to themselves
+    g0 = problem.gains(theta0(problem))
+    for p in problem.shapes:
+        np.testing.assert_allclose(g0[p], config.get_field(problem.cfg, p), rtol=1e-12)
+    # the tuned config of the extreme corner still validates (k_a feasible over the eval horizon)
+    th = {p: jnp.full(s, -50.0) for p, s in problem.shapes.items()}
+    cfg = tuning.tuned_config(problem, tuning.gains_report(problem, th))
+    config.validate(cfg)
+
+
+def test_softplus_transform_round_trips():
+    p = make("tune.transform=\"softplus\"", "tune.per_joint=false")
+    g0 = p.gains(theta0(p))
+    assert all(s == () for s in p.shapes.values())
+    for k in p.shapes:
+        np.testing.assert_allclose(np.broadcast_to(g0[k], (2,)), config.get_field(p.cfg, k), rtol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def short():
+    return make("tune.steps=4", "tune.lr=0.1", "tune.lr_end=0.01", "tune.checkpoint_every=2",
+                'tune.gains=["observer.ndo_c1", "observer.ndo_c2", "controller.k_1", "controller.K"]')
+
+
+def test_tiny_run_lowers_loss_and_validation_is_reported(short):
+    res = tuning.tune(short, progress=False)
+    sc = {k: jnp.asarray(v) for k, v in res.scales.items()}
+    before = float(tuning.batch_loss(short, theta0(short), 0.05, sc)[0])
+    after = float(tuning.batch_loss(short, res.theta, 0.05, sc)[0])
+    assert after < before
+    rows = res.history.rows
+    assert rows["step"] == [1.0, 2.0, 3.0, 4.0]
+    assert np.isfinite(rows["val_loss"][1]) and np.isfinite(rows["val_loss"][3])
+    assert math.isnan(rows["val_loss"][0])
+    # each term is normalised by its initial batch mean; starting near the reference nothing
+    # saturates, so overload starts at 0 and keeps its unit scale
+    assert res.scales["overload"] == 1.0
+    expected = sum(w for k, w in short.weights.items() if k != "overload")
+    assert rows["loss"][0] == pytest.approx(expected, rel=1e-9)
+
+
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
+    full = tuning.tune(short, out=tmp_path / "a", progress=False)
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_3(step, row):
+        if step == 3:
+            raise Killed
+
+    with pytest.raises(Killed):  # checkpoints at steps 2 and 4: step 3 is lost and redone
+        tuning.tune(short, out=tmp_path / "b", progress=False, callback=kill_at_3)
+    resumed = tuning.tune(short, out=tmp_path / "b", resume=True, progress=False)
+    for k in tuning.HISTORY_KEYS:
+        if k != "step_time":
+            np.testing.assert_array_equal(resumed.history.rows[k], full.history.rows[k], err_msg=k)
+    for p in short.shapes:
+        np.testing.assert_array_equal(resumed.theta[p], full.theta[p])
+    assert resumed.history.gains == full.history.gains
+
+    other = make("tune.steps=4", "tune.lr=0.2", "tune.lr_end=0.01", "tune.checkpoint_every=2",
+                 'tune.gains=["observer.ndo_c1", "observer.ndo_c2", "controller.k_1", "controller.K"]')
+    with pytest.raises(config.ConfigError, match="different config"):
+        tuning.tune(other, out=tmp_path / "b", resume=True, progress=False)
+
+
+NAN_VARY = 'tune.vary={"disturbance.amplitude" = {dist = "grid", values = [10.0, 1.0e200]}}'
+
+
+def test_nan_scenario_is_masked_and_all_nan_step_is_skipped():
+    p = make(NAN_VARY, "tune.steps=1", 'tune.gains=["controller.k_1", "controller.K"]')
+    th, sc = theta0(p), ones(p)
+    loss, grad, (ok, m) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc))(th)
+    assert np.asarray(ok).tolist() == [True, False]
+    assert int(m["status"][1]) == 1  # non-finite
+    assert all(np.all(np.isfinite(g)) for g in grad.values())
+    good = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 10.0}}', "tune.batch=1",
+                "tune.steps=1", 'tune.gains=["controller.k_1", "controller.K"]')
+    loss1, grad1, _ = jax.jit(lambda t: tuning.value_and_grad(good, t, 0.05, sc))(th)
+    # the ok rollout alone, plus fail_penalty x 1/2 for the failed one
+    assert float(loss) == pytest.approx(float(loss1) + 0.5 * p.settings.fail_penalty, rel=1e-12)
+    for k in grad:
+        np.testing.assert_allclose(grad[k], grad1[k], rtol=1e-12)
+
+    # a batch where every rollout fails: the step is skipped and counted, theta unchanged
+    bad = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 1.0e200}}', "tune.batch=1",
+               "tune.val_batch=0", "tune.steps=2", 'tune.gains=["controller.k_1", "controller.K"]')
+    res = tuning.tune(bad, progress=False)
+    assert int(res.state.skipped) == 2
+    assert res.history.rows["skipped"] == [1.0, 2.0]
+    for k in th:
+        np.testing.assert_array_equal(res.theta[k], th[k])
+
+
+@pytest.mark.parametrize("override, message", [
+    ('tune.gains=["observer.nope"]', "tune.gains: 'observer.nope'"),
+    ('tune.gains=["plant.m1"]', "not an observer"),
+    ('tune.gains=["observer.use_ndo"]', "not a positive gain"),
+    ('tune.gains=["observer.eps"]', "set by the tuner"),
+    ("tune.weights.torque=1.0", "tune.weights.torque: unknown metric"),
+    ("tune.steps=0", "tune.steps must be > 0"),
+    ('tune.optimizer="lbfgs"', "tune.optimizer must be one of"),
+    ("tune.eps_end=0.5", "tune.eps_end = 0.5 must be <="),
+    ("tune.run.dt=7e-4", "tune.run: run.horizon"),
+    ("controller.k_a=2.1", "controller.k_a = [2.1, 2.1] must exceed max |x_d| + tune.k_a_margin"),
+    ('tune.vary={"controller.k_1" = {dist = "fixed", value = 1.0}}', "cannot be varied"),
+])
+def test_bad_settings_give_one_line_errors(override, message):
+    with pytest.raises(config.ConfigError) as exc:
+        make(override)
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, monkeypatch, capsys):
+    from diffctrl import cli
+
+    monkeypatch.setattr(cli, "JOBS", {"tune": "diffctrl.jobs.tune"})  # the other jobs live elsewhere
+    args = ["tune", "--config", str(TUNE_TOML), "--out", str(tmp_path), "--no-progress"]
+    sets = [a for s in TINY + ["tune.steps=2", 'tune.gains=["controller.k_1", "controller.K"]']
+            for a in ("--set", s)]
+    assert cli.main(args + sets) == 0
+    for name in ("tuned.toml", "history.json", "result.json", "loss.png", "tracking.png", "checkpoint.npz"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["seed"] == 0 and result["versions"]["jax"] and result["config"]["tune"]["steps"] == 2
+    # what `diffctrl simulate --config tuned.toml` does: config.load of the file
+    sim = config.load(tmp_path / "tuned.toml")
+    assert sim.config["controller"]["k_1"] == pytest.approx(result["tuned_gains"]["controller.k_1"])
+    assert sim.config["observer"]["smooth"] is False  # evaluated with the exact observer
+    from diffctrl.jobs import common
+    m = common.run(sim).metrics
+    np.testing.assert_allclose(m["mae_steady_deg"], result["after"]["nominal"]["mae_steady_deg"], rtol=1e-5)
+
+    capsys.readouterr()
+    assert cli.main(args + sets) == 2  # a checkpoint is there and --resume was not given
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "--resume" in err and "\n" not in err
+    assert cli.main(args + sets + ["--set", "tune.lr=0.07", "--resume"]) == 2
+    assert "different config" in capsys.readouterr().err
