@@ -241,7 +241,7 @@ def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, monkeypat
     assert sim.config["observer"]["smooth"] is False  # evaluated with the exact observer
     from diffctrl.jobs import common
     m = common.run(sim).metrics
-    np.testing.assert_allclose(m["mae_steady_deg"], result["after"]["nominal"]["mae_steady_deg"], rtol=1e-5)
+    np.testing.assert_allclose(m["mae_steady_deg"], result["after"]["nominal"]["mae_steady_deg"], rtol=1e-3)  # float32: batched vs single evaluation order
 
     capsys.readouterr()
     assert cli.main(args + sets) == 2  # a checkpoint is there and --resume was not given
