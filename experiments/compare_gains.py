@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import os
 import time
 
 import diffctrl  # noqa: E402,F401  (first: applies the default XLA flags before jax is imported)

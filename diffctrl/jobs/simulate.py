@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 
-from diffctrl import config as config_lib
 from diffctrl.jobs import common
 
 HELP = "run one closed-loop rollout of a config; write metrics.json and figures"

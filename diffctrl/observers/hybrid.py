@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from diffctrl.core import Component, ObserverOutput
