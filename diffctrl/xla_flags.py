@@ -14,12 +14,17 @@ import os
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
-def apply_defaults() -> None:
-    if "XLA_FLAGS" in os.environ or os.environ.get("DIFFCTRL_XLA_DEFAULTS", "1") == "0":
-        return
+def default_flags() -> str:
+    """The flags diffctrl would set: the CPU flag for jaxlib < 0.11, else nothing."""
+    if os.environ.get("DIFFCTRL_XLA_DEFAULTS", "1") == "0":
+        return ""
     try:
         major, minor = (int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
     except (importlib.metadata.PackageNotFoundError, ValueError):
-        return
-    if (major, minor) < (0, 11):
-        os.environ["XLA_FLAGS"] = CPU_FLAG
+        return ""
+    return CPU_FLAG if (major, minor) < (0, 11) else ""
+
+
+def apply_defaults() -> None:
+    if "XLA_FLAGS" not in os.environ and default_flags():
+        os.environ["XLA_FLAGS"] = default_flags()

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffctrl import xla_flags
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -71,6 +73,8 @@ def main():
     p.add_argument("--json", default=str(ROOT / "experiments" / "results" / "bench_sweep.json"))
     p.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.out and args.repeat > 1:
+        p.error("--out keeps one run per device count: use it with --repeat 1")
     if args.child is not None:
         print(json.dumps(child(args)))
         return
@@ -78,7 +82,7 @@ def main():
     rows = []
     for rep in range(args.repeat):
         for d in args.devices:
-            flags = os.environ.get("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+            flags = os.environ.get("XLA_FLAGS", xla_flags.default_flags())
             env = {**os.environ, "PYTHONPATH": str(ROOT)}
             if args.platform == "cpu":
                 env.update(XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={d}", JAX_PLATFORMS="cpu")

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffctrl import cli, config, sweeps
+from diffctrl import cli, config, metrics as metrics_lib, sweeps, xla_flags
 from diffctrl.jobs import common
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -127,7 +127,7 @@ def test_rerun_alone_is_bit_identical(swept, capsys):
         assert cli.main(["sweep", "--config", str(spec), "--out", str(out), "--rerun", str(index)]) == 0
         report = json.loads(capsys.readouterr().out)
         assert report["stored_max_abs_diff"] == 0.0
-        assert report["metrics"]["status"] == sweeps.metrics_lib.STATUS_NAMES[int(res.rollouts["metric/status"][index])]
+        assert report["metrics"]["status"] == metrics_lib.STATUS_NAMES[int(res.rollouts["metric/status"][index])]
         assert (out / f"rerun_{index}.npz").exists()
 
 
@@ -139,6 +139,12 @@ def test_resume_refuses_another_config(swept, capsys):
     rc = cli.main(["sweep", "--config", str(spec), "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "--resume" in err
+    other = out.parent / "not_a_sweep"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    rc = cli.main(["sweep", "--config", str(spec), "--out", str(other), "--resume"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "not a sweep folder" in err and (other / "notes.txt").read_text() == "mine"
 
 
 def test_influence_sees_monotone_and_non_monotone_effects():
@@ -207,7 +213,7 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
 def test_one_and_four_devices_agree(tmp_path):
     spec = write_spec(tmp_path / "spec.toml", n=200, batch=16, dtype="float64", trajectories=0)
     args = ["--config", spec, "--no-plots", "--no-progress"]
-    flags = os.environ.get("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    flags = os.environ.get("XLA_FLAGS", xla_flags.default_flags())
     four = run_cli(*args, "--out", tmp_path / "d4", "--devices", "4",
                    env_extra={"XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=4"})
     one = run_cli(*args, "--out", tmp_path / "d1")
@@ -228,7 +234,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path):
 
     spec = write_spec(tmp_path / "spec.toml", n=96, batch=16, trajectories=0)
     args = ["--config", spec, "--no-plots", "--no-progress"]
-    flags = os.environ.get("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    flags = os.environ.get("XLA_FLAGS", xla_flags.default_flags())
     with socket.socket() as sock:
         sock.bind(("localhost", 0))
         port = sock.getsockname()[1]
