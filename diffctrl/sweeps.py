@@ -319,10 +319,17 @@ def sweep(sw: Sweep, out=None, *, resume: bool = False, devices=None, progress: 
     mesh = device_mesh(devices)
     lead = jax.process_index() == 0
     store = _Store(Path(out), sw) if out is not None else None
-    start = store.open(resume) if (store and lead) else 0
-    if store and jax.process_count() > 1:
+    start, refusal = 0, None
+    if store and lead:
+        try:
+            start = store.open(resume)
+        except CheckpointError as exc:
+            start, refusal = -1, exc
+    if store and jax.process_count() > 1:  # every process learns where to start (or to stop)
         from jax.experimental import multihost_utils
         start = int(multihost_utils.broadcast_one_to_all(np.int64(start)))
+    if start < 0:
+        raise refusal or CheckpointError(f"process 0 refused the output folder {out}")
     memory: list[dict] = []
     timing = {"devices": int(mesh.size), "platform": mesh.devices.flat[0].platform,
               "processes": jax.process_count(), "rollouts": n - start}
@@ -400,17 +407,18 @@ class _Store:
                 diff = _first_difference(_results_config(old.get("config", {})),
                                          _results_config(self.sw.sim.config))
                 raise CheckpointError(f"refusing to resume: {self.manifest} was written by a different "
-                                      f"config ({diff})")
-        elif resume and self.out.exists() and any(self.out.iterdir()):
-            raise CheckpointError(f"{self.out} has files but no sweep.json: not a sweep checkpoint")
+                                      f"config" + (f" ({diff})" if diff else ""))
+        elif self.out.exists() and any(self.out.iterdir()):
+            raise CheckpointError(f"{self.out} has files but no sweep.json: not a sweep folder "
+                                  f"(choose a new or empty one)")
         else:
             common.write_json(self.manifest, {
                 "format": FORMAT, "fingerprint": self.sw.fingerprint, "n": self.sw.options["n"],
                 **common.provenance(self.sw.sim), "sessions": []})
         if (self.out / "rollouts.npz").exists():
             return self.sw.options["n"]
-        if self.chunks.is_dir():
-            for p in self.chunks.glob(".*.tmp"):  # a write cut short by a kill
+        for folder in (self.out, self.chunks):
+            for p in folder.glob(".*.tmp") if folder.is_dir() else ():  # writes cut short by a kill
                 p.unlink()
         spans = self._spans()
         return spans[-1][1] if spans else 0
