@@ -24,8 +24,10 @@ the fraction that failed (non-finite or barrier breached); failed rollouts contr
 whose loss or gradient is still non-finite is skipped and counted; θ is never updated to a
 non-finite value.  Because failed rollouts carry no gradient, nothing pushes θ back from a
 stability boundary once it is crossed: a step at which fewer training rollouts are ok than at
-the last accepted point moves θ halfway back to that point instead (backtracking, counted).
-The result is the step with the lowest validation loss (``select = "best_val"``) or the last.
+the last accepted point moves θ halfway back to that point instead (backtracking, counted), as
+does a skipped step, and the next updates are damped (``trust``) so that the run settles near
+the boundary instead of oscillating across it.  The result is the step with the lowest
+validation loss (``select = "best_val"``) or the last.
 
 Scenarios (plant errors, disturbance, noise, initial state, ...) come from a
 :mod:`diffctrl.scenarios` spec (``[tune.vary]``): a fixed training batch, a held-out validation
@@ -81,14 +83,17 @@ OPTIMIZERS = {
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
 GRAD_MODES = ("auto", "forward", "reverse")
 TRANSFORMS = ("log", "softplus")
-# Forward mode's cost grows with the number of parameters (2.5x a forward batch for 1, 3.9x for
-# 8, 6.2x for 16), reverse mode's does not (5.3-5.8x): on 2 CPU cores they cross between 8 and
-# 16 parameters (experiments/bench_grad.py).
-FORWARD_MAX_PARAMS = 8
+# Forward mode's cost grows with the number of parameters (2.3x a forward batch for 1, 3.9x for
+# 8, 5.5x for 16), reverse mode's does not (7.0x with sqrt(n) segments, 5.6x with per-step
+# remat): on 2 CPU cores forward mode is the faster up to ~20 parameters
+# (experiments/bench_grad.py, experiments/results/bench_grad_cpu.json).
+FORWARD_MAX_PARAMS = 20
 # observer.eps >= EPS_FLOOR·dt·max(l_i): the linearised smoothed observer has gains l_i/eps and
 # explicit Euler needs dt·l_i/eps well below 1 (at dt = 2e-4, l = 15: eps = 5 ms is stable and
 # finite-gradient, 2 ms is not).
 EPS_FLOOR = 2.0
+# Regrowth of the update's trust factor per accepted step after a backtrack halved it (10 steps ~ x2.6).
+TRUST_GROWTH = 1.1
 
 SCHEMA = {
     "per_joint": Field("bool", True, doc="one gain per joint (else one shared value)"),
@@ -382,7 +387,8 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     """Training-batch loss and its gradient in θ, by forward or reverse mode.
 
     Per-rollout gradients of failed rollouts are dropped by value (``where`` on the gradient,
-    not inside the differentiated function), so NaNs in them never reach the average.
+    not inside the differentiated function), so NaNs in them never reach the average.  A rollout
+    whose loss is finite but whose gradient is not (it is about to diverge) counts as failed.
     Returns (loss, grad, (ok, metrics)).
     """
     mode = mode or problem.grad_mode
@@ -399,6 +405,8 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     else:
         raise ValueError(f"grad mode must be forward or reverse, got {mode!r}")
     grads, (losses, ok, m) = jax.vmap(one)(vals, keys)
+    finite_g = [jnp.all(jnp.isfinite(g.reshape(g.shape[0], -1)), axis=1) for g in jax.tree.leaves(grads)]
+    ok = ok & jnp.all(jnp.stack(finite_g), axis=0)  # a rollout with a non-finite gradient failed too
     n_ok = jnp.maximum(jnp.sum(ok), 1)
     mask = lambda g: jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0)
     grad = jax.tree.map(lambda g: jnp.sum(mask(g), axis=0) / n_ok, grads)
@@ -454,6 +462,7 @@ class TuneState(NamedTuple):
     n_ok_ref: jax.Array  # () int32, its number of ok training rollouts (-1 before the first step)
     skipped: jax.Array  # () int32, steps skipped for a non-finite loss or gradient
     backtracked: jax.Array  # () int32, steps that halved back towards theta_ref
+    trust: jax.Array  # () multiplier of the update: halved by a backtrack or skip, regrows by TRUST_GROWTH
 
 
 class StepInfo(NamedTuple):
@@ -467,7 +476,8 @@ class StepInfo(NamedTuple):
 def init_state(opt: optax.GradientTransformation, theta: dict) -> TuneState:
     zero = jnp.zeros((), jnp.int32)
     return TuneState(step=zero, theta=theta, opt_state=opt.init(theta), theta_ref=theta,
-                     n_ok_ref=zero - 1, skipped=zero, backtracked=zero)
+                     n_ok_ref=zero - 1, skipped=zero, backtracked=zero,
+                     trust=jnp.ones((), jax.tree.leaves(theta)[0].dtype))
 
 
 def train_step(problem: Problem, opt: optax.GradientTransformation, scales: dict,
@@ -475,30 +485,36 @@ def train_step(problem: Problem, opt: optax.GradientTransformation, scales: dict
     """One step of the tuner (pure; jit it).  At the current θ the batch loss and gradient are
     evaluated, then exactly one of:
 
-    * accept: the optimiser update is applied, θ becomes the reference point;
+    * accept: the optimiser update (times ``trust``) is applied, θ becomes the reference point;
     * backtrack: fewer training rollouts are ok than at the reference point (the last update
       crossed a stability boundary, where failed rollouts carry no gradient to push back), so
       θ moves halfway back towards the reference and the optimiser state is kept;
-    * skip: the loss or gradient is non-finite (or no rollout is ok): θ stays.
+    * skip: the loss or gradient is non-finite (or no rollout is ok): θ also moves halfway back
+      (staying would repeat the same non-finite evaluation once eps has stopped changing).
+
+    A backtrack or skip halves ``trust``, each accepted step multiplies it by TRUST_GROWTH (at
+    most 1): without it Adam's momentum carries θ straight back across the boundary it just
+    retreated from, and the run oscillates there instead of settling near it.
     """
     eps = eps_schedule(problem.settings, state.step)
     loss, grad, (ok, _) = value_and_grad(problem, state.theta, eps, scales)
     n_ok = jnp.sum(ok).astype(jnp.int32)
     updates, opt_state = opt.update(grad, state.opt_state, state.theta)
-    theta = optax.apply_updates(state.theta, updates)
+    theta = optax.apply_updates(state.theta, jax.tree.map(lambda u: state.trust * u, updates))
     finite = lambda t: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(t)]))
     back = n_ok < state.n_ok_ref
     good = ~back & jnp.isfinite(loss) & finite(grad) & finite(theta) & (n_ok > 0)
     pick = lambda c, a, b: jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
     halfway = jax.tree.map(lambda r, t: r + 0.5 * (t - r), state.theta_ref, state.theta)
     new = TuneState(step=state.step + 1,
-                    theta=pick(good, theta, pick(back, halfway, state.theta)),
+                    theta=pick(good, theta, halfway),
                     opt_state=pick(good, opt_state, state.opt_state),
                     theta_ref=pick(good, state.theta, state.theta_ref),
                     n_ok_ref=jnp.where(good, n_ok, state.n_ok_ref),
                     skipped=state.skipped + (~good & ~back).astype(jnp.int32),
-                    backtracked=state.backtracked + back.astype(jnp.int32))
-    lr = make_schedule(problem.settings)(state.step - state.skipped - state.backtracked)
+                    backtracked=state.backtracked + back.astype(jnp.int32),
+                    trust=jnp.where(good, jnp.minimum(1.0, TRUST_GROWTH * state.trust), 0.5 * state.trust))
+    lr = state.trust * make_schedule(problem.settings)(state.step - state.skipped - state.backtracked)
     return new, StepInfo(loss=loss, grad_norm=optax.tree.norm(grad), eps=smoothing(problem, state.theta, eps),
                          lr=jnp.asarray(lr), n_ok=n_ok)
 

@@ -204,6 +204,26 @@ def test_nan_scenario_is_masked_and_all_nan_step_is_skipped():
         np.testing.assert_array_equal(res.theta[k], th[k])
 
 
+def test_failed_step_after_progress_moves_halfway_back_and_damps():
+    """Backtrack and skip never leave theta where the evaluation failed (a repeat of the same
+    non-finite evaluation would stall the run) and halve the trust in the next update."""
+    bad = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 1.0e200}}', "tune.batch=1",
+               "tune.val_batch=0", "tune.steps=2", 'tune.gains=["controller.k_1", "controller.K"]')
+    opt = tuning.make_optimizer(bad.settings)
+    ref = theta0(bad)
+    state = tuning.init_state(opt, ref)._replace(theta=jax.tree.map(lambda x: x + 0.4, ref),
+                                                 n_ok_ref=jnp.asarray(1, jnp.int32))
+    new, info = jax.jit(lambda st: tuning.train_step(bad, opt, ones(bad), st))(state)
+    assert int(info.n_ok) == 0 and int(new.skipped) == 0 and int(new.backtracked) == 1  # 0 < 1 ok: back
+    for k in ref:
+        np.testing.assert_allclose(new.theta[k], ref[k] + 0.2, rtol=1e-12)
+    assert float(new.trust) == 0.5
+    new2, _ = jax.jit(lambda st: tuning.train_step(bad, opt, ones(bad), st))(new._replace(n_ok_ref=jnp.asarray(0, jnp.int32)))
+    assert int(new2.skipped) == 1 and float(new2.trust) == 0.25  # nothing ok: skipped, still moves back
+    for k in ref:
+        np.testing.assert_allclose(new2.theta[k], ref[k] + 0.1, rtol=1e-12)
+
+
 @pytest.mark.parametrize("override, message", [
     ('tune.gains=["observer.nope"]', "tune.gains: 'observer.nope'"),
     ('tune.gains=["plant.m1"]', "not an observer"),
@@ -223,10 +243,9 @@ def test_bad_settings_give_one_line_errors(override, message):
     assert message in str(exc.value) and "\n" not in str(exc.value)
 
 
-def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, monkeypatch, capsys):
+def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, capsys):
     from diffctrl import cli
 
-    monkeypatch.setattr(cli, "JOBS", {"tune": "diffctrl.jobs.tune"})  # the other jobs live elsewhere
     args = ["tune", "--config", str(TUNE_TOML), "--out", str(tmp_path), "--no-progress"]
     sets = [a for s in TINY + ["tune.steps=2", 'tune.gains=["controller.k_1", "controller.K"]']
             for a in ("--set", s)]
