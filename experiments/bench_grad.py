@@ -4,7 +4,7 @@ memory against the horizon.
     PYTHONPATH=. python3 experiments/bench_grad.py [--config configs/tune_two_link.toml]
 
 Uses the tuning rollouts of the config ([tune.run]: float64, dt = 2e-4) and its training
-batch.  Time: best of ``--repeat`` calls after compilation.  Memory: XLA's temporary buffer
+batch.  Time: best of ``--repeat`` round-robin calls after compilation.  Memory: XLA's temporary buffer
 size of the compiled computation (``memory_analysis().temp_size_in_bytes``), which is what
 the reverse pass keeps alive.  Prints two tables and writes ``results/bench_grad.json``.
 """
@@ -16,7 +16,7 @@ import math
 import os
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+import diffctrl  # noqa: F401,E402  (sets the default XLA flags before jax starts)
 
 import jax  # noqa: E402
 
@@ -49,16 +49,6 @@ def functions(p):
     }
 
 
-def best_time(f, x, repeat):
-    jax.block_until_ready(f(x))
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(x))
-        ts.append(time.perf_counter() - t0)
-    return min(ts)
-
-
 def temp_mib(f, x):
     return f.lower(x).compile().memory_analysis().temp_size_in_bytes / 2 ** 20
 
@@ -68,29 +58,37 @@ def main():
     ap.add_argument("--config", default="configs/tune_two_link.toml")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--horizons", default="1,2,4,8", help="tuning horizons (s) of the memory table")
     ap.add_argument("--out", default="results/bench_grad.json")
     args = ap.parse_args()
 
-    # 1. time: one gradient vs one forward batch, reverse mode variants and forward mode by #params
-    rows = []
+    # 1. time: one gradient vs one forward batch, reverse mode variants and forward mode by #params.
+    # All are compiled first, then timed round-robin (the machine's load drifts), best of --repeat.
     full = problem_for(args)
     n = full.loop_forward.config.n_steps
     seg = int(round(math.sqrt(n)))
     th, fns = functions(full)
-    t_fwd = best_time(fns["forward batch"], th, args.repeat)
-    rows.append(("forward batch (loss only)", full.n_params, t_fwd))
-    rows.append(("reverse, remat every step", full.n_params, best_time(fns["reverse"], th, args.repeat)))
-    p_seg = problem_for(args, segment=seg)
-    th_s, fns_s = functions(p_seg)
-    rows.append((f"reverse, remat segments of {seg}", full.n_params, best_time(fns_s["reverse"], th_s, args.repeat)))
+    th_s, fns_s = functions(problem_for(args, segment=seg))
+    cases = [("forward batch (loss only)", full.n_params, fns["forward batch"], th),
+             ("reverse, remat every step", full.n_params, fns["reverse"], th),
+             (f"reverse, remat segments of {seg}", full.n_params, fns_s["reverse"], th_s)]
     for gains, per_joint in ((["controller.K"], False), (["controller.k_1", "controller.K"], False),
                              (["observer.ndo_c1", "observer.ndo_c2", "controller.k_1", "controller.K"], False),
                              (None, False), (None, True)):
         p = problem_for(args, gains=gains, per_joint=per_joint)
         th_p, fns_p = functions(p)
-        rows.append(("forward mode (jacfwd)", p.n_params, best_time(fns_p["forward mode (jacfwd)"], th_p, args.repeat)))
+        cases.append(("forward mode (jacfwd)", p.n_params, fns_p["forward mode (jacfwd)"], th_p))
+    for _, _, f, x in cases:
+        jax.block_until_ready(f(x))
+    best = [math.inf] * len(cases)
+    for _ in range(args.repeat):
+        for i, (_, _, f, x) in enumerate(cases):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(x))
+            best[i] = min(best[i], time.perf_counter() - t0)
+    rows = [(name, P, t) for (name, P, _, _), t in zip(cases, best)]
+    t_fwd = rows[0][2]
     print(f"\nOne gradient of the batch loss ({args.batch} rollouts x {n} steps, float64, "
           f"{jax.devices()[0].platform}, {os.cpu_count()} cores)\n")
     print(f"| {'method':34s} | params | time (s) | x forward |")

@@ -14,17 +14,18 @@ scenarios, weights, normalisation, failure penalty) at the final smoothing ``tun
 * random search: θ0 + U(-1, 1) per entry (gains within a factor e of the initial ones), in
   batches of popsize, with the same number of rollouts as CMA-ES.
 
-Wall-clock includes compilation for every tuner.  Prints a table, writes
-``results/tune_vs_cmaes/{comparison.json, comparison.png}``.
+Wall-clock includes compilation for every tuner.  The best gains of each tuner are then run on
+the evaluation config (the paper case, exact observer) for the nominal case and the held-out
+scenarios.  Prints two tables, writes ``results/tune_vs_cmaes/{comparison.json,
+comparison.png}``.
 """
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+import diffctrl  # noqa: F401,E402  (sets the default XLA flags before jax starts)
 
 import jax  # noqa: E402
 
@@ -62,7 +63,7 @@ def main():
     args = ap.parse_args()
     out = Path(args.out)
 
-    sets = args.set + ["tune.val_batch=0", "tune.eval_batch=0", 'tune.select="last"']
+    sets = args.set + ["tune.val_batch=0", 'tune.select="last"']
     cfg = config.validate(config.load_raw(args.config, sets), extra_sections=("tune",))
     problem = tuning.make_problem(cfg)
     s = problem.settings
@@ -84,6 +85,7 @@ def main():
     J = np.concatenate([np.asarray(J_pop(jnp.stack(thetas[i:i + 16]))) for i in range(0, len(thetas), 16)])
     curves["gradient (Adam)"] = dict(rollouts=(steps * s.batch).tolist(), seconds=seconds.tolist(),
                                      best=best_so_far(J), wall=wall)
+    best_x = {"gradient (Adam)": thetas[int(np.argmin(J))]}
 
     # CMA-ES
     es = cma.CMAEvolutionStrategy(np.asarray(x0), args.sigma0,
@@ -95,6 +97,8 @@ def main():
         f = np.asarray(J_pop(jnp.asarray(np.stack(X))), np.float64)
         f = np.where(np.isfinite(f), f, 1e30)
         es.tell(X, f.tolist())
+        if not vals or f.min() < min(vals):
+            best_x["CMA-ES"] = X[int(np.argmin(f))]
         vals.append(f.min())
         secs.append(time.perf_counter() - t0)
     curves["CMA-ES"] = dict(rollouts=[(g + 1) * pop * s.batch for g in range(args.generations)], seconds=secs,
@@ -105,7 +109,10 @@ def main():
     vals, secs, t0 = [], [], time.perf_counter()
     for g in range(args.generations):
         X = np.asarray(x0)[None] + rng.uniform(-1.0, 1.0, (pop, x0.size))
-        vals.append(float(np.nanmin(np.asarray(J_pop(jnp.asarray(X))))))
+        f = np.asarray(J_pop(jnp.asarray(X)))
+        if not vals or np.nanmin(f) < min(vals):
+            best_x["random search"] = X[int(np.nanargmin(f))]
+        vals.append(float(np.nanmin(f)))
         secs.append(time.perf_counter() - t0)
     curves["random search"] = dict(rollouts=[(g + 1) * pop * s.batch for g in range(args.generations)],
                                    seconds=secs, best=best_so_far(vals), wall=secs[-1])
@@ -132,6 +139,23 @@ def main():
         print(f"\ngradient tuner reaches CMA-ES's final best ({target:.4f}) with {g['rollouts_to_cma_final']} "
               f"rollouts = 1/{cma_rollouts / g['rollouts_to_cma_final']:.1f} of CMA-ES's {cma_rollouts} "
               f"(each of its rollouts also carries a backward pass)")
+
+    # the best gains of each tuner on the paper case and the held-out scenarios
+    names = ["initial"] + list(best_x)
+    gains = [res.initial_gains] + [tuning.gains_report(problem, unravel(jnp.asarray(best_x[n]))) for n in best_x]
+    evals = tuning.evaluate(problem, gains)
+    print("\nBest gains of each tuner on the evaluation config (exact observer): steady-state MAE (deg)\n")
+    print("| gains | nominal joint 1 | nominal joint 2 | held-out mean j1 | held-out mean j2 | held-out ok |")
+    print("|---|---|---|---|---|---|")
+    for name, g, e in zip(names, gains, evals):
+        h = {k: np.asarray(v) for k, v in e["held_out"].items()}
+        ok = h["status"] == 0
+        nom = np.asarray(e["nominal"]["mae_steady_deg"])
+        mean = h["mae_steady_deg"][ok].mean(axis=0) if ok.any() else [np.nan, np.nan]
+        print(f"| {name} | {nom[0]:.5f} | {nom[1]:.5f} | {mean[0]:.5f} | {mean[1]:.5f} | {ok.sum()}/{ok.size} |")
+        summary.setdefault(name, {}).update(gains=g, nominal=common.metrics_report(e["nominal"]),
+                                            held_out_status=h["status"].tolist(),
+                                            held_out_mae_steady_deg=h["mae_steady_deg"].tolist())
     plots.tuner_comparison(out / "comparison.png", curves)
     common.write_json(out / "comparison.json", {"config": cfg, "versions": common.versions(), "args": vars(args),
                                                 "target": target, "summary": summary, "curves": curves})
