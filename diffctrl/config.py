@@ -535,6 +535,17 @@ def get_field(cfg: dict, path: str):
     return cfg[sec][key]
 
 
+def field_schema(cfg: dict, path: str) -> Field | None:
+    """The schema Field of ``section.key`` in a validated config (the plant's and controller's
+    kind decide theirs), or None for a field without one."""
+    sec, _, key = path.partition(".")
+    schemas = {"run": RUN, "disturbance": DISTURBANCE, "noise": NOISE, "actuator": ACTUATOR,
+               "observer": OBSERVER, "reference": REFERENCE, "task": TASK,
+               "plant": plant_kind(cfg["plant"]["kind"]).schema,
+               "controller": controller_kind(cfg["controller"]["kind"]).schema}
+    return schemas.get(sec, {}).get(key)
+
+
 def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[dict], core.LoopParams]:
     """A traceable map {"section.key": value} -> LoopParams with those fields replaced.
 

@@ -21,6 +21,8 @@ be > 0, a uniform reaching below 0, ...); :func:`support` gives the range a fiel
 """
 from __future__ import annotations
 
+import copy
+
 import math
 from typing import Callable, NamedTuple
 
@@ -127,14 +129,28 @@ def support(f: Field) -> tuple[float, float]:
     return -math.inf, math.inf
 
 
+# Fields whose varied value the compiled loop must also cover: noise is compiled in when
+# position_std can be > 0, the paper-deadzone inverse table spans 1.2 x the largest tau_max.
+STATIC_FROM_MAX = ("noise.position_std", "actuator.tau_max")
+
+
+def static_config(cfg: dict, spec: Spec) -> dict:
+    """The config to compile a loop from for every draw of ``spec``: ``cfg`` with the fields of
+    STATIC_FROM_MAX raised to the largest value the spec can draw (the per-rollout value is
+    still the draw, set through the params)."""
+    c = copy.deepcopy(cfg)
+    for f in spec.fields:
+        if f.path in STATIC_FROM_MAX:
+            sec, _, key = f.path.partition(".")
+            hi = support(f)[1]
+            base = c[sec][key]
+            c[sec][key] = [max(b, hi) for b in base] if isinstance(base, list) else max(base, hi)
+    return c
+
+
 def _check_sign(cfg: dict, loc: str, f: Field):
     """A field the config schema requires > 0 (or >= 0) must not be drawn outside that range."""
-    sec, _, key = f.path.partition(".")
-    schemas = {"disturbance": config_lib.DISTURBANCE, "noise": config_lib.NOISE,
-               "actuator": config_lib.ACTUATOR, "observer": config_lib.OBSERVER,
-               "plant": config_lib.plant_kind(cfg["plant"]["kind"]).schema,
-               "controller": config_lib.controller_kind(cfg["controller"]["kind"]).schema}
-    sf = schemas.get(sec, {}).get(key)
+    sf = config_lib.field_schema(cfg, f.path)
     if sf is None or not (sf.positive or sf.nonneg):
         return
     lo = support(f)[0]

@@ -86,9 +86,6 @@ ALWAYS_KEPT = ("status", "sat_frac")
 # [sweep] keys that only shape how the job runs or is summarised, not the per-rollout numbers:
 # left out of the fingerprint, so a resumed sweep may change them.
 RUNTIME_KEYS = ("rank_by", "levels", "worst", "trajectories")
-# Fields that a varied value must also reach in the static loop: noise is compiled in when
-# position_std can be > 0, the paper-deadzone inverse table spans 1.2 x the largest tau_max.
-STATIC_FROM_MAX = ("noise.position_std", "actuator.tau_max")
 QUANTILES = (0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
 SATURATION_LEVELS = (0.0, 0.01, 0.1)
 FORMAT = 1
@@ -154,22 +151,9 @@ def from_raw(raw: dict) -> Sweep:
                           f"({', '.join(kept)})")
     cfg["sweep"] = {**sec, "vary": raw["sweep"].get("vary", {}), "metrics": list(kept)}
     follows = "controller.k_a" in spec.paths and not raw.get("task", {}).get("constraint")
-    sim = config_lib.Sim(loop=config_lib.build_loop(_static_config(cfg, spec)),
+    sim = config_lib.Sim(loop=config_lib.build_loop(scenarios.static_config(cfg, spec)),
                          params=config_lib.build_params(cfg), config=cfg, seed=cfg["run"]["seed"])
     return Sweep(sim, spec, kept, follows, fingerprint(cfg, follows))
-
-
-def _static_config(cfg: dict, spec: scenarios.Spec) -> dict:
-    """The config the loop is compiled from: the base one, with the fields of STATIC_FROM_MAX
-    raised to the largest value the spec can draw (their per-rollout value is still the draw)."""
-    c = copy.deepcopy(cfg)
-    for f in spec.fields:
-        if f.path in STATIC_FROM_MAX:
-            sec, _, key = f.path.partition(".")
-            hi = scenarios.support(f)[1]
-            base = c[sec][key]
-            c[sec][key] = [max(b, hi) for b in base] if isinstance(base, list) else max(base, hi)
-    return c
 
 
 def _results_config(cfg: dict) -> dict:
@@ -423,15 +407,18 @@ class _Store:
         spans = self._spans()
         return spans[-1][1] if spans else 0
 
+    def _chunk(self, lo: int, hi: int) -> Path:
+        return self.chunks / f"{lo:010d}-{hi:010d}.npz"
+
     def write_chunk(self, lo: int, hi: int, rows: dict):
-        common.write_npz(self.chunks / f"{lo:010d}-{hi:010d}.npz", **rows)
+        common.write_npz(self._chunk(lo, hi), **rows)
 
     def merge(self) -> dict:
         path = self.out / "rollouts.npz"
         if path.exists():
             data = common.read_npz(path)
         else:
-            parts = [common.read_npz(self.chunks / f"{lo:010d}-{hi:010d}.npz") for lo, hi in self._spans()]
+            parts = [common.read_npz(self._chunk(lo, hi)) for lo, hi in self._spans()]
             data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         n = self.sw.options["n"]
         if not np.array_equal(data["index"], np.arange(n)):

@@ -247,16 +247,10 @@ class Problem(NamedTuple):
 
 
 def _lookup_schema(cfg: dict, path: str) -> Field:
-    sec, _, key = path.partition(".")
-    schemas = {"observer": config_lib.OBSERVER,
-               "controller": config_lib.controller_kind(cfg["controller"]["kind"]).schema}
-    if sec not in schemas or key not in schemas[sec]:
+    field = config_lib.field_schema(cfg, path)
+    if path.partition(".")[0] not in ("observer", "controller") or field is None:
         raise ConfigError(f"tune.gains: {path!r} is not an observer.* or controller.* field")
-    return schemas[sec][key]
-
-
-def _with_noise(loop: core.Loop, on: bool) -> core.Loop:
-    return loop._replace(config=dataclasses.replace(loop.config, noise=True)) if on else loop
+    return field
 
 
 def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
@@ -303,12 +297,11 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
         if path in k_lo and not shapes[path]:
             k_lo[path] = jnp.max(k_lo[path])  # one shared k_a above every joint's max |x_d|
 
-    noisy = base["noise"]["position_std"] > 0 or "noise.position_std" in spec.paths
-    loop_f = _with_noise(config_lib.build_loop(cfg_train), noisy)
+    loop_f = config_lib.build_loop(scenarios.static_config(cfg_train, spec))
     seg = settings.segment or max(int(round(math.sqrt(loop_f.config.n_steps))), 1)
     loop_r = loop_f._replace(config=dataclasses.replace(loop_f.config, checkpoint=True,
                                                         checkpoint_segment=seg))
-    loop_e = _with_noise(config_lib.build_loop(base), noisy)
+    loop_e = config_lib.build_loop(scenarios.static_config(base, spec))
 
     draw = jax.vmap(scenarios.make_sampler(spec, dtype), in_axes=(None, 0))
     root = jax.random.PRNGKey(base["run"]["seed"])

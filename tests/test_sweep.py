@@ -264,11 +264,7 @@ BAD = [
 
 @pytest.mark.parametrize("line, message", BAD)
 def test_malformed_vary_one_line_error(tmp_path, capsys, line, message):
-    path = tmp_path / "bad.toml"
-    path.write_text(f'[run]\nhorizon = 0.5\nsteady_start = 0.1\n[sweep]\nn = 10\n[sweep.vary]\n{line}\n')
-    assert cli.main(["sweep", "--config", str(path)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1 and message in err, err
+    assert_one_line_error(tmp_path, capsys, f"n = 10\n[sweep.vary]\n{line}", message)
 
 
 @pytest.mark.parametrize("sweep_section, message", [
@@ -280,6 +276,11 @@ def test_malformed_vary_one_line_error(tmp_path, capsys, line, message):
     ("n = [10", "invalid TOML"),
 ])
 def test_malformed_sweep_section_one_line_error(tmp_path, capsys, sweep_section, message):
+    assert_one_line_error(tmp_path, capsys, sweep_section, message)
+
+
+def assert_one_line_error(tmp_path, capsys, sweep_section: str, message: str):
+    """`diffctrl sweep` on a short config with this [sweep] section: exit 2, one error line."""
     path = tmp_path / "bad.toml"
     path.write_text(f"[run]\nhorizon = 0.5\nsteady_start = 0.1\n[sweep]\n{sweep_section}\n")
     assert cli.main(["sweep", "--config", str(path)]) == 2

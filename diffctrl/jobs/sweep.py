@@ -44,13 +44,10 @@ def main(args) -> int:
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
-    from diffctrl import config, sweeps
+    from diffctrl import setup, sweeps
     from diffctrl.jobs import common
 
-    raw = config.load_raw(args.config, args.set)
-    if raw.get("run", {}).get("dtype") == "float64":
-        jax.config.update("jax_enable_x64", True)
-    sw = sweeps.from_raw(raw)
+    sw = sweeps.from_raw(setup.load_raw_for_cli(args.config, args.set))
     out = Path(args.out) if args.out else Path("results") / Path(args.config).stem
 
     if args.rerun is not None:

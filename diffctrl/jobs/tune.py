@@ -11,10 +11,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import jax
 import numpy as np
 
-from diffctrl import config, tuning
+from diffctrl import config, setup, tuning
 from diffctrl.jobs import common
 from diffctrl.plots import tune as plots
 
@@ -28,11 +27,6 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default="results/tune", help="output directory (default: results/tune)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def _needs_x64(raw: dict) -> bool:
-    tune_run = raw.get("tune", {}).get("run", {}) if isinstance(raw.get("tune"), dict) else {}
-    return "float64" in (raw.get("run", {}).get("dtype"), tune_run.get("dtype"))
 
 
 def summary(problem: tuning.Problem, res: dict) -> dict:
@@ -60,10 +54,7 @@ def summary(problem: tuning.Problem, res: dict) -> dict:
 
 
 def main(args) -> int:
-    raw = config.load_raw(args.config, args.set)
-    if _needs_x64(raw):
-        jax.config.update("jax_enable_x64", True)
-    cfg = config.validate(raw, extra_sections=("tune",))
+    cfg = config.validate(setup.load_raw_for_cli(args.config, args.set), extra_sections=("tune",))
     problem = tuning.make_problem(cfg)
     out = Path(args.out)
     if (out / "checkpoint.npz").exists() and not args.resume:
