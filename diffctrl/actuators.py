@@ -26,12 +26,15 @@ discretised per control step on the increment Δv in the unconditionally stable 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from diffctrl.core import ActuatorOutput, Component
+from diffctrl.errors import ConfigError
+from diffctrl.spec import AUTO, Field, Kind
 
 DEADZONE_FORMS = ("none", "paper", "linear")
 
@@ -224,3 +227,60 @@ def make_actuator(cfg: ActuatorConfig) -> Component:
                                      excess=excess)
 
     return Component(init, step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Config section ``[actuator]`` (registered in diffctrl.config.kinds).
+
+FIELDS = {
+    "deadzone": Field("str", "paper", choices=DEADZONE_FORMS, doc="form of Eq. (8)"),
+    "b_r": Field("vec", 2.5, param="deadzone.b_r", unit="N·m"),
+    "b_l": Field("vec", -4.5, param="deadzone.b_l", unit="N·m"),
+    "m_r": Field("vec", 1.0, gt=0, param=("deadzone.m_r", "deadzone_nominal.m_r"), doc="slope (linear form)"),
+    "m_l": Field("vec", 1.0, gt=0, param=("deadzone.m_l", "deadzone_nominal.m_l"), doc="slope (linear form)"),
+    "compensate": Field("bool", True, doc="controller-side inverse of the nominal deadzone"),
+    "nominal_b_r": Field("vec", [], param="deadzone_nominal.b_r", doc="compensator's b_r (default: b_r)"),
+    "nominal_b_l": Field("vec", [], param="deadzone_nominal.b_l", doc="compensator's b_l (default: b_l)"),
+    "inverse_span": Field("float", AUTO, gt=0, static=True, unit="N·m",
+                          doc="demand the paper-form inverse reaches (sizes its hump table; default 1.2 max tau_max)"),
+    "saturation": Field("bool", True),
+    "tau_max": Field("vec", 50.0, gt=0, unit="N·m", doc="output saturation, Eq. (7)"),
+    "hysteresis": Field("bool", False, doc="Eq. (9)"),
+    "hysteresis_a": Field("vec", 1.0, ge=0, param="hysteresis.a"),
+    "hysteresis_c": Field("vec", 1.0, gt=0, param="hysteresis.c"),
+    "hysteresis_b": Field("vec", 0.8, ge=0, param="hysteresis.b"),
+}
+
+
+def humps_needed(span: float, b_r: float) -> int:
+    """Paper deadzone: humps of D_r searched so that the inverse reaches demand ``span`` from the
+    smallest breakpoint ``b_r`` (hump k peaks near 4 (3π/2 + 2πk − b_r)), plus one spare."""
+    k = 0
+    while 4.0 * (math.pi / 2 + 2 * math.pi * (k + math.ceil((b_r - 1.5 * math.pi) / (2 * math.pi))) - b_r) < span:
+        k += 1
+    return k + 2
+
+
+def _finish(sec: dict):
+    """Nominal breakpoints default to the true ones; the inverse's span to 1.2 x max tau_max."""
+    for side in ("b_r", "b_l"):
+        if not sec["nominal_" + side]:
+            sec["nominal_" + side] = list(sec[side])
+    if any(r < l for r, l in zip(sec["b_r"], sec["b_l"])):
+        raise ConfigError(f"actuator.b_r = {sec['b_r']} must be >= actuator.b_l = {sec['b_l']}")
+    if sec["inverse_span"] is None:
+        sec["inverse_span"] = 1.2 * max(sec["tau_max"])
+    paper_inverse = sec["deadzone"] == "paper" and sec["compensate"] and sec["saturation"]
+    if paper_inverse and sec["inverse_span"] < max(sec["tau_max"]):
+        raise ConfigError(f"actuator.inverse_span = {sec['inverse_span']} must be >= max actuator.tau_max = "
+                          f"{max(sec['tau_max'])} (the deadzone inverse must reach every demand)")
+
+
+def _make(sec: dict, ctx) -> Component:
+    humps = humps_needed(sec["inverse_span"], min(sec["nominal_b_r"]))
+    return make_actuator(ActuatorConfig(deadzone=sec["deadzone"], compensate=sec["compensate"],
+                                        hysteresis=sec["hysteresis"], saturation=sec["saturation"],
+                                        inverse_humps=humps))
+
+
+KIND = Kind(fields=FIELDS, params_type=ActuatorParams, make=_make, finish=_finish)

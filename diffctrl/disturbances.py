@@ -8,10 +8,13 @@ joint's cos written as a phase-shifted sin).
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from diffctrl.spec import Field, Kind
 
 
 class DisturbanceParams(NamedTuple):
@@ -24,3 +27,14 @@ class DisturbanceParams(NamedTuple):
 def external_torque(p: DisturbanceParams, t) -> jax.Array:
     """τ_d(t) of Eq. (48), shape (n,)."""
     return p.amplitude * (1.0 - jnp.exp(-p.rise_rate * t)) * jnp.sin(p.omega * t + p.phase)
+
+
+# Config section ``[disturbance]`` (registered in diffctrl.config.kinds; the plant carries it).
+FIELDS = {
+    "amplitude": Field("vec", [10.0, 10.0], unit="N·m", doc="A of Eq. (48)"),
+    "rise_rate": Field("float", 0.28, ge=0, unit="1/s", doc="β of Eq. (48)"),
+    "omega": Field("vec", [0.5 * math.pi] * 2, unit="rad/s"),
+    "phase": Field("vec", [0.0, 0.5 * math.pi], unit="rad"),
+}
+
+KIND = Kind(fields=FIELDS, params_type=DisturbanceParams)

@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl.core import Reference
+from diffctrl.errors import ConfigError
+from diffctrl.spec import Field, Kind
 
 
 class SumOfSinesParams(NamedTuple):
@@ -71,3 +73,30 @@ def max_abs(p: SumOfSinesParams, horizon: float, n_samples: int = 20001) -> np.n
     a, w, ph = (np.asarray(x, np.float64) for x in (p.amplitude, p.omega, p.phase))
     xd = np.asarray(p.offset, np.float64) + np.sum(a * np.sin(w * t + ph), axis=-1)
     return np.max(np.abs(xd), axis=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Config section ``[reference]`` (registered in diffctrl.config.kinds).
+
+PRESETS = {"paper_51": paper_two_link, "paper_54": paper_jaka}
+FIELDS = {
+    "kind": Field("str", "sum_of_sines", choices=("sum_of_sines",)),
+    "preset": Field("str", "paper_51", choices=(*PRESETS, "custom"), doc="Eq. (51), Eq. (54) or custom"),
+    "offset": Field("vec", [], unit="rad", doc="c_i (custom)"),
+    "amplitude": Field("matrix", [], unit="rad", doc="a_ij, one row per joint (custom)"),
+    "omega": Field("matrix", [], unit="rad/s", doc="ω_ij (custom)"),
+    "phase": Field("matrix", [], unit="rad", doc="φ_ij (custom)"),
+}
+
+
+def _finish(sec: dict):
+    """A preset fills the coefficients; a custom reference must give all four."""
+    if sec["preset"] != "custom":
+        sec.update(PRESETS[sec["preset"]]())
+        return
+    for key in ("offset", "amplitude", "omega", "phase"):
+        if not sec[key]:
+            raise ConfigError(f"reference.{key} is required with reference.preset = 'custom'")
+
+
+KIND = Kind(fields=FIELDS, params_type=SumOfSinesParams, make=lambda sec, ctx: sum_of_sines, finish=_finish)

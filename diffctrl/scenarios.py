@@ -16,8 +16,9 @@ Cartesian product, the first field varying slowest); random fields draw from
 gives the same numbers.
 
 :func:`parse` refuses ``run.*`` fields (they shape the compiled loop, not its numbers) and
-distributions that can draw outside a field's sign constraint (a normal over a field that must
-be > 0, a uniform reaching below 0, ...); :func:`support` gives the range a field can draw.
+static fields (:func:`diffctrl.config.check_traceable`) and distributions that can draw outside
+a field's declared bounds (a normal over a field that must be > 0, a uniform reaching
+plant.delta <= -1, ...); :func:`support` gives the range a field can draw.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import config as config_lib
-from diffctrl.config import ConfigError
+from diffctrl.errors import ConfigError
 
 DISTS = {
     "uniform": ("low", "high"),
@@ -78,6 +79,10 @@ def parse(cfg: dict, raw: dict, where: str = "vary") -> Spec:
         if path.startswith("run."):
             raise ConfigError(f"{loc}: run.* fields (time step, horizon, rates) shape the compiled loop "
                               f"and cannot vary per rollout; run one sweep per value")
+        try:
+            config_lib.check_traceable(cfg, path)
+        except ConfigError as exc:
+            raise ConfigError(f"{loc}: {exc}") from None
         if not isinstance(d, dict) or "dist" not in d:
             raise ConfigError(f"{loc} must be a table with a 'dist' key, got {d!r}")
         dist = d["dist"]
@@ -110,7 +115,7 @@ def parse(cfg: dict, raw: dict, where: str = "vary") -> Spec:
         if dist == "normal" and np.any(np.asarray(args["std"]) < 0):
             raise ConfigError(f"{loc}: std must be >= 0, got {d['std']}")
         field = Field(path, dist, args, shape, per_joint)
-        _check_sign(cfg, loc, field)
+        _check_bounds(cfg, loc, field)
         fields.append(field)
     return Spec(tuple(fields))
 
@@ -129,34 +134,27 @@ def support(f: Field) -> tuple[float, float]:
     return -math.inf, math.inf
 
 
-# Fields whose varied value the compiled loop must also cover: noise is compiled in when
-# position_std can be > 0, the paper-deadzone inverse table spans 1.2 x the largest tau_max.
-STATIC_FROM_MAX = ("noise.position_std", "actuator.tau_max")
-
-
 def static_config(cfg: dict, spec: Spec) -> dict:
-    """The config to compile a loop from for every draw of ``spec``: ``cfg`` with the fields of
-    STATIC_FROM_MAX raised to the largest value the spec can draw (the per-rollout value is
-    still the draw, set through the params)."""
+    """The config to compile a loop from for every draw of ``spec``: ``cfg`` with the static
+    ``actuator.inverse_span`` (the demand the paper-deadzone inverse reaches) raised to cover
+    1.2 x the largest ``actuator.tau_max`` the spec can draw.  No traced value is involved: the
+    per-rollout numbers are still the draws, set through the params."""
     c = copy.deepcopy(cfg)
     for f in spec.fields:
-        if f.path in STATIC_FROM_MAX:
-            sec, _, key = f.path.partition(".")
-            hi = support(f)[1]
-            base = c[sec][key]
-            c[sec][key] = [max(b, hi) for b in base] if isinstance(base, list) else max(base, hi)
+        if f.path == "actuator.tau_max":
+            c["actuator"]["inverse_span"] = max(c["actuator"]["inverse_span"], 1.2 * support(f)[1])
     return c
 
 
-def _check_sign(cfg: dict, loc: str, f: Field):
-    """A field the config schema requires > 0 (or >= 0) must not be drawn outside that range."""
+def _check_bounds(cfg: dict, loc: str, f: Field):
+    """A draw must lie within the field's declared bounds (e.g. plant.delta > -1, gains > 0)."""
     sf = config_lib.field_schema(cfg, f.path)
-    if sf is None or not (sf.positive or sf.nonneg):
+    if sf is None or (sf.lo is None and sf.hi is None):
         return
-    lo = support(f)[0]
-    if (sf.positive and not lo > 0) or (sf.nonneg and not lo >= 0):
-        bound = "> 0" if sf.positive else ">= 0"
-        raise ConfigError(f"{loc}: {f.path} must be {bound}, but dist = {f.dist!r} can draw {lo}")
+    lo, hi = support(f)
+    for x in (lo, hi):
+        if not sf.admits(x):
+            raise ConfigError(f"{loc}: {f.path} must be {sf.bounds_text()}, but dist = {f.dist!r} can draw {x}")
 
 
 def _number_or_vec(loc, v, shape):

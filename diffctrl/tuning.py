@@ -69,8 +69,7 @@ from diffctrl import core, references, scenarios
 from diffctrl.config import ConfigError, Field
 from diffctrl.jobs import common
 
-DEFAULT_GAINS = ("observer.l1", "observer.l2", "observer.l3", "observer.ndo_c1", "observer.ndo_c2",
-                 "controller.k_a", "controller.k_1", "controller.K")
+DEFAULT_GAINS = config_lib.tunable_fields()  # declared by the components (tunable=True)
 # Loss ingredients: metrics of diffctrl.metrics, and rmse_steady = sqrt(mse_steady) (rad), which
 # weighs the tracking error linearly, like the MAE it stands for.
 LOSS_METRICS = ("rmse_steady", "mse_steady", "mse", "effort", "overload", "chatter", "breach")

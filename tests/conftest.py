@@ -16,6 +16,15 @@ def x64():
     jax.config.update("jax_enable_x64", old)
 
 
+@pytest.fixture(scope="module")
+def x64_module():
+    """float64 for a whole test module (``pytestmark = pytest.mark.usefixtures("x64_module")``)."""
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", old)
+
+
 def short_sim(*overrides, base=SHORT, path=None):
     """The paper case on a short horizon / coarse step (small compiles), plus overrides."""
     return config.load(path, list(base) + list(overrides))

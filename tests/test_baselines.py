@@ -225,7 +225,7 @@ def test_gradient_through_a_rollout_is_finite(kind):
 
 
 def test_robust_adaptive_rejects_a_plant_without_regressor():
-    ctx = types.SimpleNamespace(cfg={"plant": {"kind": "no_such_arm"}})
+    ctx = types.SimpleNamespace(regressor=None, cfg={"plant": {"kind": "no_such_arm"}})
     with pytest.raises(config.ConfigError, match="needs a regressor for plant.kind = 'no_such_arm'"):
         robust_adaptive._regressor_pair(ctx)
 

@@ -1,8 +1,11 @@
 """Config validation: every user mistake is one line naming the field and the value, exit 2."""
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from diffctrl import config
@@ -76,12 +79,87 @@ def test_cli_simulate_writes_metrics(tmp_path):
     assert m["status"] == "ok" and m["config"]["run"]["horizon"] == 0.5 and m["versions"]["jax"]
 
 
-def test_packaged_default_equals_configs_file():
-    assert config.default_config_text() == (ROOT / "configs" / "two_link_paper.toml").read_text()
+def test_one_copy_of_each_packaged_config():
+    """The configs live in diffctrl/configs only (shipped as package data); `--config NAME` and the
+    old `--config configs/NAME` resolve to them."""
+    assert not (ROOT / "configs").exists()
+    names = {p.name for p in config.packaged_configs()}
+    assert {"two_link_paper.toml", "compare_two_link.toml", "jaka_paper.toml", "jaka_1khz.toml",
+            "sweep_two_link.toml", "tune_two_link.toml"} <= names
+    for spelling in ("tune_two_link.toml", "tune_two_link", "configs/tune_two_link.toml"):
+        assert config.resolve_config(spelling) == config.packaged_config("tune_two_link.toml")
+    with pytest.raises(config.ConfigError, match="config file not found: elsewhere/tune_two_link.toml"):
+        config.resolve_config("elsewhere/tune_two_link.toml")
 
 
 def test_every_shipped_config_validates():
-    for path in sorted((ROOT / "configs").glob("*.toml")):
+    for path in config.packaged_configs():
         raw = config.load_raw(path)
         extra = tuple(k for k in raw if k not in config.SECTIONS)
         config.validate(raw, extra)
+
+
+MORE_BAD = [
+    (["run.seed=-1"], "run.seed must be in [0, 4294967296), got -1"),
+    (["run.seed=4294967296"], "run.seed must be in [0, 4294967296), got 4294967296"),
+    (["reference.preset='custom'", "reference.amplitude=[[1.0], [1.0]]", "reference.omega=[[1.0], [1.0]]",
+      "reference.phase=[[0.0], [0.0]]"], "reference.offset is required with reference.preset = 'custom'"),
+    (["reference.preset='custom'", "reference.offset=[0.0, 0.0]", "reference.amplitude=[[1.0], [nan]]",
+      "reference.omega=[[1.0], [1.0]]", "reference.phase=[[0.0], [0.0]]"], "reference.amplitude must be finite"),
+    (["reference.preset='custom'", "reference.offset=[0.0, 0.0]", "reference.amplitude=[[1.0], [1.0]]",
+      "reference.omega=[[inf], [1.0]]", "reference.phase=[[0.0], [0.0]]"], "reference.omega must be finite"),
+    (["noise.position_std=1e-4"], "noise.position_std = 0.0001 needs noise.enabled = true"),
+    (["plant.err_l2=-1.0"], "plant.err_l2 must be > -1, got -1.0"),
+    (["task.constraint=[3.5, 3.5]", "task.follow_k_a=true"], "task.constraint = [3.5, 3.5] differs from controller.k_a"),
+    (["actuator.inverse_span=40.0"], "actuator.inverse_span = 40.0 must be >= max actuator.tau_max = 50.0"),
+]
+
+
+@pytest.mark.parametrize("overrides,message", MORE_BAD)
+def test_more_bad_config_messages(overrides, message):
+    with pytest.raises(config.ConfigError) as exc:
+        config.load(overrides=overrides)
+    assert message in str(exc.value) and "\n" not in str(exc.value), str(exc.value)
+
+
+def test_explicit_facts_are_kept():
+    """task.follow_k_a and noise.enabled are config fields, not re-derived downstream."""
+    cfg = config.load().config
+    assert cfg["task"] == {"constraint": [100.0, 100.0], "follow_k_a": True} and config.constraint_follows_k_a(cfg)
+    assert cfg["noise"]["enabled"] is False and cfg["actuator"]["inverse_span"] == 60.0
+    fixed = config.load(overrides=["task.constraint=[3.5, 3.5]"]).config
+    assert fixed["task"]["follow_k_a"] is False
+    # a validated config written back as TOML validates to itself
+    back = config.validate(tomllib.loads(config.to_toml(cfg)))
+    assert back == cfg
+
+
+STATIC = ["run.dt", "run.steady_start", "run.horizon", "noise.enabled", "observer.smooth", "controller.kind",
+          "actuator.inverse_span", "run.substeps"]
+
+
+@pytest.mark.parametrize("path", STATIC)
+def test_param_builder_refuses_static_fields(path):
+    cfg = config.load().config
+    with pytest.raises(config.ConfigError) as exc:
+        config.param_builder(cfg, [path])
+    assert path in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_param_builder_refuses_noise_on_a_noise_free_loop():
+    cfg = config.load().config
+    with pytest.raises(config.ConfigError, match="noise.position_std cannot be set with noise.enabled = false"):
+        config.param_builder(cfg, ["noise.position_std"])
+    noisy = config.load(overrides=["noise.enabled=true"])
+    assert noisy.loop.config.noise
+    p = config.param_builder(noisy.config, ["noise.position_std"])({"noise.position_std": 0.05})
+    assert float(p.noise_std) == pytest.approx(0.05)
+
+
+def test_constraint_follows_a_traced_k_a():
+    cfg = config.load().config
+    p = config.param_builder(cfg, ["controller.k_a"])({"controller.k_a": jnp.asarray([7.0, 8.0])})
+    assert np.asarray(p.constraint).tolist() == [7.0, 8.0]
+    fixed = config.load(overrides=["task.constraint=[3.5, 3.5]"]).config
+    p = config.param_builder(fixed, ["controller.k_a"])({"controller.k_a": 7.0})
+    assert np.asarray(p.constraint).tolist() == [3.5, 3.5]

@@ -15,8 +15,8 @@ from diffctrl.disturbances import DisturbanceParams
 from diffctrl.plants import mjx_arm
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG_1KHZ = ROOT / "configs/jaka_1khz.toml"
-CONFIG_PAPER = ROOT / "configs/jaka_paper.toml"
+CONFIG_1KHZ = config.packaged_config("jaka_1khz.toml")
+CONFIG_PAPER = config.packaged_config("jaka_paper.toml")
 SEED = 20240611
 
 # Table 2 (modified D-H, Craig): a_{i-1} (mm), alpha_{i-1} (deg), d_i (mm); theta_i = q_i.

@@ -96,7 +96,7 @@ def test_grad_matches_central_differences(x64, field):
 
 
 def test_noise_is_reproducible_and_keyed():
-    sim = short_sim("noise.position_std=1e-4")
+    sim = short_sim("noise.enabled=true", "noise.position_std=1e-4")
     fn = common.jitted_rollout(sim.loop, False)
     a = fn(sim.params, jax.random.PRNGKey(1)).metrics["mae_deg"]
     b = fn(sim.params, jax.random.PRNGKey(1)).metrics["mae_deg"]

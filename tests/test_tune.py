@@ -19,7 +19,7 @@ import pytest
 from diffctrl import config, tuning
 
 ROOT = Path(__file__).resolve().parents[1]
-TUNE_TOML = ROOT / "configs" / "tune_two_link.toml"
+TUNE_TOML = config.packaged_config("tune_two_link.toml")
 
 TINY = [
     "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
@@ -32,12 +32,7 @@ TINY = [
 ]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def x64():
-    before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", before)
+pytestmark = pytest.mark.usefixtures("x64_module")
 
 
 def make(*overrides) -> tuning.Problem:

@@ -16,14 +16,6 @@ from diffctrl.observers import levant
 SHORT = ["run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1", "plant.q0=[1.95, 2.05]"]
 
 
-@pytest.fixture()
-def x64():
-    before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", before)
-
-
 def _traj(*overrides):
     sim = config.load(None, SHORT + list(overrides))
     return jax.jit(lambda p: core.rollout(sim.loop, p, trajectory=True).trajectory)(sim.params)

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
+from diffctrl.spec import ControllerKind, Field
 
 _TINY = 1e-6  # barrier guards: keep 1 − x1²/k² and 1 − |w| at least this (finite past a breach)
 
@@ -85,3 +86,19 @@ def make_blf_controller(cfg: BLFConfig, model: RigidBodyModel) -> Component:
         return state, tau
 
     return Component(init, step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Config section ``[controller]`` with kind = "blf" (registered in diffctrl.config.kinds).
+
+FIELDS = {
+    "kind": Field("str", "blf"),
+    "k_a": Field("vec", 100.0, gt=0, tunable=True, unit="rad", doc="barrier bound, Eq. (27)"),
+    "k_1": Field("vec", 100.0, gt=0, tunable=True, unit="1/s", doc="virtual-control gain, Eq. (32)"),
+    "K": Field("vec", 5.0, gt=0, tunable=True, unit="N·m·s/rad", doc="diag K, Eq. (38)"),
+    "compensate_disturbance": Field("bool", True, doc="subtract M0 d̂ in Eq. (38)"),
+}
+
+KIND = ControllerKind(
+    fields=FIELDS, params_type=BLFParams, derive=lambda v, ctx: {"model": ctx.nominal}, bound="k_a",
+    make=lambda sec, ctx: make_blf_controller(BLFConfig(sec["compensate_disturbance"]), ctx.model))

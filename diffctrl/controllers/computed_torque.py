@@ -14,10 +14,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl import config
 from diffctrl.controllers.common import model_torque
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
+from diffctrl.spec import ControllerKind, Field
 
 
 class ComputedTorqueParams(NamedTuple):
@@ -39,15 +39,12 @@ def make_computed_torque_controller(model: RigidBodyModel) -> Component:
     return Component(init, step)
 
 
-SCHEMA = {
-    "kind": config.Field("str", "computed_torque"),
-    "Kp": config.Field("vec", 400.0, nonneg=True, doc="ω², 1/s²"),
-    "Kd": config.Field("vec", 40.0, nonneg=True, doc="2ζω, 1/s"),
+# Config section ``[controller]`` (registered in diffctrl.config.kinds).
+FIELDS = {
+    "kind": Field("str", "computed_torque"),
+    "Kp": Field("vec", 400.0, ge=0, doc="ω², 1/s²"),
+    "Kd": Field("vec", 40.0, ge=0, doc="2ζω, 1/s"),
 }
 
-CONTROLLER_KIND = config.ControllerKind(
-    schema=SCHEMA,
-    make=lambda sec, ctx: make_computed_torque_controller(ctx.model),
-    params=lambda sec, ctx: ComputedTorqueParams(Kp=jnp.asarray(sec["Kp"], ctx.dtype),
-                                                 Kd=jnp.asarray(sec["Kd"], ctx.dtype), model=ctx.nominal),
-)
+KIND = ControllerKind(fields=FIELDS, params_type=ComputedTorqueParams, derive=lambda v, ctx: {"model": ctx.nominal},
+                      make=lambda sec, ctx: make_computed_torque_controller(ctx.model))

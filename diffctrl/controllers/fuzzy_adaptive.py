@@ -37,10 +37,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl import config
 from diffctrl.controllers.common import grid_centers, grid_spacing, model_torque, tracking
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
+from diffctrl.spec import ControllerKind, Field
 
 
 class FuzzyParams(NamedTuple):
@@ -90,31 +90,29 @@ def make_fuzzy_adaptive_controller(cfg: FuzzyConfig, model: RigidBodyModel) -> C
     return Component(init, step)
 
 
-def _params(sec, ctx) -> FuzzyParams:
-    a = lambda x: jnp.asarray(x, ctx.dtype)
-    m = sec["memberships"]
-    spans = jnp.stack([a(sec["q_span"]), a(sec["qd_span"])], axis=-1)  # (n, 2)
+def _derive(v, ctx) -> dict:
+    """Rule centres and membership widths from the spans; the nominal model."""
+    m = ctx.cfg["controller"]["memberships"]
+    spans = jnp.stack([v["q_span"], v["qd_span"]], axis=-1)  # (n, 2)
     centers = jnp.stack([grid_centers(list(sp), m) for sp in spans])
-    widths = jnp.stack([grid_spacing(list(sp), m) for sp in spans]) * a(sec["width"])
-    return FuzzyParams(lam=a(sec["lam"]), K_D=a(sec["K_D"]), gamma=a(sec["gamma"]), theta_max=a(sec["theta_max"]),
-                       centers=centers, widths=widths, model=ctx.nominal)
+    widths = jnp.stack([grid_spacing(list(sp), m) for sp in spans]) * v["width"]
+    return {"centers": centers, "widths": widths, "model": ctx.nominal}
 
 
-SCHEMA = {
-    "kind": config.Field("str", "fuzzy_adaptive"),
-    "lam": config.Field("vec", 10.0, positive=True, doc="Λ of s = ė + Λ e, 1/s"),
-    "K_D": config.Field("vec", 10.0, nonneg=True, doc="gain on s, N·m·s/rad"),
-    "gamma": config.Field("float", 100.0, nonneg=True, doc="adaptation gain; 0 = off"),
-    "theta_max": config.Field("float", 50.0, positive=True, doc="bound on each consequent (so on |F̂_i|), N·m"),
-    "memberships": config.Field("int", 5, positive=True, doc="Gaussian memberships per input (m² rules per joint)"),
-    "q_span": config.Field("vec", 3.0, positive=True, doc="membership centres cover q_i in [-span, span], rad"),
-    "qd_span": config.Field("vec", 3.0, positive=True, doc="... and q̇_i in [-span, span], rad/s"),
-    "width": config.Field("float", 1.0, positive=True, doc="membership width in units of the centre spacing"),
+# Config section ``[controller]`` (registered in diffctrl.config.kinds).
+FIELDS = {
+    "kind": Field("str", "fuzzy_adaptive"),
+    "lam": Field("vec", 10.0, gt=0, unit="1/s", doc="Λ of s = ė + Λ e"),
+    "K_D": Field("vec", 10.0, ge=0, unit="N·m·s/rad", doc="gain on s"),
+    "gamma": Field("float", 100.0, ge=0, doc="adaptation gain; 0 = off"),
+    "theta_max": Field("float", 50.0, gt=0, unit="N·m", doc="bound on each consequent (so on |F̂_i|)"),
+    "memberships": Field("int", 5, gt=0, doc="Gaussian memberships per input (m² rules per joint)"),
+    "q_span": Field("vec", 3.0, gt=0, unit="rad", param=None, doc="membership centres cover q_i in [-span, span]"),
+    "qd_span": Field("vec", 3.0, gt=0, unit="rad/s", param=None, doc="... and q̇_i in [-span, span]"),
+    "width": Field("float", 1.0, gt=0, param=None, doc="membership width in units of the centre spacing"),
 }
 
-CONTROLLER_KIND = config.ControllerKind(
-    schema=SCHEMA,
+KIND = ControllerKind(
+    fields=FIELDS, params_type=FuzzyParams, derive=_derive,
     make=lambda sec, ctx: make_fuzzy_adaptive_controller(FuzzyConfig(dt=ctx.dt, n_rules=sec["memberships"] ** 2),
-                                                         ctx.model),
-    params=_params,
-)
+                                                         ctx.model))

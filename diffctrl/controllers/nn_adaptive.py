@@ -33,11 +33,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl import config
 from diffctrl.controllers.common import (gaussian, grid_centers, grid_spacing, leaky_step, model_torque,
                                          project_ball, tracking)
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
+from diffctrl.spec import ControllerKind, Field
 
 MODIFICATIONS = ("e", "sigma")
 
@@ -95,28 +95,28 @@ def _make(sec, ctx):
                                                 model_feedforward=sec["model_feedforward"]), ctx.model)
 
 
-def _params(sec, ctx) -> NNParams:
-    a = lambda x: jnp.asarray(x, ctx.dtype)
-    spans = [*a(sec["q_span"]), *a(sec["qd_span"])]
-    widths = grid_spacing(spans, sec["centers"]) * a(sec["width"])
-    return NNParams(lam=a(sec["lam"]), K_v=a(sec["K_v"]), gamma=a(sec["gamma"]), kappa=a(sec["kappa"]),
-                    w_max=a(sec["w_max"]), centers=grid_centers(spans, sec["centers"]), widths=widths,
-                    model=ctx.nominal)
+def _derive(v, ctx) -> dict:
+    """RBF centres and widths from the spans; the nominal model."""
+    count = ctx.cfg["controller"]["centers"]
+    spans = [*v["q_span"], *v["qd_span"]]
+    return {"centers": grid_centers(spans, count), "widths": grid_spacing(spans, count) * v["width"],
+            "model": ctx.nominal}
 
 
-SCHEMA = {
-    "kind": config.Field("str", "nn_adaptive"),
-    "lam": config.Field("vec", 10.0, positive=True, doc="Λ of s = ė + Λ e, 1/s"),
-    "K_v": config.Field("vec", 10.0, nonneg=True, doc="gain on s, N·m·s/rad"),
-    "gamma": config.Field("float", 100.0, nonneg=True, doc="learning rate F = gamma I; 0 = off"),
-    "kappa": config.Field("float", 0.01, nonneg=True, doc="e-/σ-modification gain"),
-    "modification": config.Field("str", "e", choices=MODIFICATIONS),
-    "w_max": config.Field("float", 100.0, positive=True, doc="projection bound on ‖Ŵ‖_F"),
-    "centers": config.Field("int", 5, positive=True, doc="centres per input on the grid (N = centers^(2n))"),
-    "q_span": config.Field("vec", 3.0, positive=True, doc="grid covers q_i in [-span, span], rad"),
-    "qd_span": config.Field("vec", 3.0, positive=True, doc="grid covers q̇_i in [-span, span], rad/s"),
-    "width": config.Field("float", 1.0, positive=True, doc="RBF width b_i in units of the grid spacing"),
-    "model_feedforward": config.Field("bool", True, doc="add the nominal M0 q̈_r + C0 q̇_r + G0"),
+# Config section ``[controller]`` (registered in diffctrl.config.kinds).
+FIELDS = {
+    "kind": Field("str", "nn_adaptive"),
+    "lam": Field("vec", 10.0, gt=0, unit="1/s", doc="Λ of s = ė + Λ e"),
+    "K_v": Field("vec", 10.0, ge=0, unit="N·m·s/rad", doc="gain on s"),
+    "gamma": Field("float", 100.0, ge=0, doc="learning rate F = gamma I; 0 = off"),
+    "kappa": Field("float", 0.01, ge=0, doc="e-/σ-modification gain"),
+    "modification": Field("str", "e", choices=MODIFICATIONS),
+    "w_max": Field("float", 100.0, gt=0, doc="projection bound on ‖Ŵ‖_F"),
+    "centers": Field("int", 5, gt=0, doc="centres per input on the grid (N = centers^(2n))"),
+    "q_span": Field("vec", 3.0, gt=0, unit="rad", param=None, doc="grid covers q_i in [-span, span]"),
+    "qd_span": Field("vec", 3.0, gt=0, unit="rad/s", param=None, doc="grid covers q̇_i in [-span, span]"),
+    "width": Field("float", 1.0, gt=0, param=None, doc="RBF width b_i in units of the grid spacing"),
+    "model_feedforward": Field("bool", True, doc="add the nominal M0 q̈_r + C0 q̇_r + G0"),
 }
 
-CONTROLLER_KIND = config.ControllerKind(schema=SCHEMA, make=_make, params=_params)
+KIND = ControllerKind(fields=FIELDS, params_type=NNParams, derive=_derive, make=_make)

@@ -16,9 +16,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl import config
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
+from diffctrl.spec import ControllerKind, Field
 
 
 class PDParams(NamedTuple):
@@ -40,15 +40,12 @@ def make_pd_gravity_controller(model: RigidBodyModel) -> Component:
     return Component(init, step)
 
 
-SCHEMA = {
-    "kind": config.Field("str", "pd_gravity"),
-    "Kp": config.Field("vec", 400.0, nonneg=True, doc="proportional gain, N·m/rad"),
-    "Kd": config.Field("vec", 40.0, nonneg=True, doc="derivative gain, N·m·s/rad"),
+# Config section ``[controller]`` (registered in diffctrl.config.kinds).
+FIELDS = {
+    "kind": Field("str", "pd_gravity"),
+    "Kp": Field("vec", 400.0, ge=0, doc="proportional gain, N·m/rad"),
+    "Kd": Field("vec", 40.0, ge=0, doc="derivative gain, N·m·s/rad"),
 }
 
-CONTROLLER_KIND = config.ControllerKind(
-    schema=SCHEMA,
-    make=lambda sec, ctx: make_pd_gravity_controller(ctx.model),
-    params=lambda sec, ctx: PDParams(Kp=jnp.asarray(sec["Kp"], ctx.dtype), Kd=jnp.asarray(sec["Kd"], ctx.dtype),
-                                     model=ctx.nominal),
-)
+KIND = ControllerKind(fields=FIELDS, params_type=PDParams, derive=lambda v, ctx: {"model": ctx.nominal},
+                      make=lambda sec, ctx: make_pd_gravity_controller(ctx.model))

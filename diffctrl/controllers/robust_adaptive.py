@@ -23,7 +23,8 @@ Y(q, q̇, q̇_r, q̈_r) θ = M(q) q̈_r + C(q, q̇) q̇_r + G(q):
 Γ = gamma · diag(θ0²): the same relative adaptation rate for parameters of different units
 (d(θ̂_i/θ0,i)/dt = −gamma (Y_i θ0,i)ᵀ s).  gamma = 0 switches adaptation off (θ̂ = θ0).
 
-The regressor depends on the plant: :data:`REGRESSORS` maps a plant kind to (θ(params), Y).
+The regressor depends on the plant: each plant kind that is linear in its parameters declares
+(θ(params), Y) (``PlantKind.regressor``), handed over as ``ctx.regressor``.
 """
 from __future__ import annotations
 
@@ -33,15 +34,10 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl import config
 from diffctrl.controllers.common import sat, tracking
 from diffctrl.core import Component
-from diffctrl.plants import two_link
-
-# plant kind -> (theta(nominal params) -> (p,), regressor(q, qd, v, a) -> (n, p))
-REGRESSORS: dict[str, tuple[Callable, Callable]] = {
-    "two_link": (two_link.theta, two_link.regressor),
-}
+from diffctrl.errors import ConfigError
+from diffctrl.spec import ControllerKind, Field
 
 
 class RobustAdaptiveParams(NamedTuple):
@@ -87,33 +83,25 @@ def make_robust_adaptive_controller(cfg: RobustAdaptiveConfig, regressor: Callab
 
 
 def _regressor_pair(ctx) -> tuple[Callable, Callable]:
-    kind = ctx.cfg["plant"]["kind"]
-    if kind not in REGRESSORS:
-        raise config.ConfigError(f"controller.kind = 'robust_adaptive' needs a regressor for plant.kind = "
-                                 f"{kind!r} (available: {', '.join(REGRESSORS)})")
-    return REGRESSORS[kind]
+    """The plant's (θ(nominal), Y) from the build context; a ConfigError if it has none."""
+    if ctx.regressor is None:
+        raise ConfigError(f"controller.kind = 'robust_adaptive' needs a regressor for plant.kind = "
+                          f"{ctx.cfg['plant']['kind']!r} (its plant kind declares none)")
+    return ctx.regressor
 
 
-def _params(sec, ctx) -> RobustAdaptiveParams:
-    a = lambda x: jnp.asarray(x, ctx.dtype)
-    theta_fn, _ = _regressor_pair(ctx)
-    return RobustAdaptiveParams(lam=a(sec["lam"]), K_D=a(sec["K_D"]), gamma=a(sec["gamma"]), k_s=a(sec["k_s"]),
-                                phi=a(sec["phi"]), theta_bound=a(sec["theta_bound"]),
-                                theta0=theta_fn(ctx.nominal).astype(ctx.dtype))
-
-
-SCHEMA = {
-    "kind": config.Field("str", "robust_adaptive"),
-    "lam": config.Field("vec", 10.0, positive=True, doc="Λ of s = ė + Λ e, 1/s"),
-    "K_D": config.Field("vec", 10.0, nonneg=True, doc="damping on s, N·m·s/rad"),
-    "gamma": config.Field("float", 1.0, nonneg=True, doc="relative adaptation gain; 0 = off"),
-    "k_s": config.Field("vec", 12.0, nonneg=True, doc="robust gain (disturbance bound), N·m"),
-    "phi": config.Field("vec", 0.05, positive=True, doc="boundary layer on s, rad/s"),
-    "theta_bound": config.Field("float", 0.5, nonneg=True, doc="projection box half-width, relative to θ0"),
+# Config section ``[controller]`` (registered in diffctrl.config.kinds).
+FIELDS = {
+    "kind": Field("str", "robust_adaptive"),
+    "lam": Field("vec", 10.0, gt=0, unit="1/s", doc="Λ of s = ė + Λ e"),
+    "K_D": Field("vec", 10.0, ge=0, unit="N·m·s/rad", doc="damping on s"),
+    "gamma": Field("float", 1.0, ge=0, doc="relative adaptation gain; 0 = off"),
+    "k_s": Field("vec", 12.0, ge=0, unit="N·m", doc="robust gain (disturbance bound)"),
+    "phi": Field("vec", 0.05, gt=0, unit="rad/s", doc="boundary layer on s"),
+    "theta_bound": Field("float", 0.5, ge=0, doc="projection box half-width, relative to θ0"),
 }
 
-CONTROLLER_KIND = config.ControllerKind(
-    schema=SCHEMA,
-    make=lambda sec, ctx: make_robust_adaptive_controller(RobustAdaptiveConfig(dt=ctx.dt), _regressor_pair(ctx)[1]),
-    params=_params,
-)
+KIND = ControllerKind(
+    fields=FIELDS, params_type=RobustAdaptiveParams,
+    derive=lambda v, ctx: {"theta0": _regressor_pair(ctx)[0](ctx.nominal).astype(ctx.dtype)},
+    make=lambda sec, ctx: make_robust_adaptive_controller(RobustAdaptiveConfig(dt=ctx.dt), _regressor_pair(ctx)[1]))

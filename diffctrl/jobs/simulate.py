@@ -69,9 +69,9 @@ def print_metrics(p: dict):
 
 
 def main(args) -> int:
-    from diffctrl import setup
+    from diffctrl import config
 
-    sim = setup.load_for_cli(args.config, args.overrides)
+    sim = config.load_for_cli(args.config, args.overrides)
     p = simulate(sim, args.out, plots=not args.no_plots)
     print_metrics(p)
     print(f"wrote {Path(args.out) / 'metrics.json'}")

@@ -44,10 +44,10 @@ def main(args) -> int:
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
-    from diffctrl import setup, sweeps
+    from diffctrl import config, sweeps
     from diffctrl.jobs import common
 
-    sw = sweeps.from_raw(setup.load_raw_for_cli(args.config, args.set))
+    sw = sweeps.from_raw(config.load_raw_for_cli(args.config, args.set))
     out = Path(args.out) if args.out else Path("results") / Path(args.config).stem
 
     if args.rerun is not None:

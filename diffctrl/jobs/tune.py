@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffctrl import config, setup, tuning
+from diffctrl import config, tuning
 from diffctrl.jobs import common
 from diffctrl.plots import tune as plots
 
@@ -54,7 +54,7 @@ def summary(problem: tuning.Problem, res: dict) -> dict:
 
 
 def main(args) -> int:
-    cfg = config.validate(setup.load_raw_for_cli(args.config, args.set), extra_sections=("tune",))
+    cfg = config.validate(config.load_raw_for_cli(args.config, args.set), extra_sections=("tune",))
     problem = tuning.make_problem(cfg)
     out = Path(args.out)
     if (out / "checkpoint.npz").exists() and not args.resume:

@@ -12,7 +12,7 @@ The output (``aligned=True``, the default) is the estimate *at t_k* (q̂, q̂̇,
 the state after the step is the estimate at t_{k+1}.  ``aligned=False`` hands over that
 one-step prediction instead: compared with x_d(t_k) it is a systematic dt·q̇ error (0.01° on
 the paper case at dt = 1e-4), but at coarse rates (100 Hz control, 20 Hz sampling) its phase
-lead is what keeps the loop stable with the gains of ``configs/jaka_paper.toml``.
+lead is what keeps the loop stable with the gains of ``diffctrl/configs/jaka_paper.toml``.
 """
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from diffctrl.core import Component, ObserverOutput
 from diffctrl.observers import levant, ndo
 from diffctrl.plants.common import RigidBodyModel, solve_spd
+from diffctrl.spec import Field, Kind
 
 
 class HybridParams(NamedTuple):
@@ -73,3 +74,31 @@ def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
         return HybridState(levant=ls, ndo=ns), out
 
     return Component(init, step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Config section ``[observer]`` (registered in diffctrl.config.kinds).
+
+FIELDS = {
+    "l1": Field("vec", 10.0, gt=0, tunable=True, param="levant.l1", doc="Eq. (52)"),
+    "l2": Field("vec", 15.0, gt=0, tunable=True, param="levant.l2"),
+    "l3": Field("vec", 15.0, gt=0, tunable=True, param="levant.l3"),
+    "lipschitz": Field("vec", 100.0, gt=0, param="levant.lipschitz", unit="rad/s³",
+                       doc="L of the Lipschitz scaling"),
+    "ndo_c1": Field("vec", 40.0, gt=0, tunable=True, param="ndo.c1", doc="Eq. (53)"),
+    "ndo_c2": Field("vec", 400.0, gt=0, tunable=True, param="ndo.c2"),
+    "use_ndo": Field("bool", True, doc="false: state observer only, d̂ = 0"),
+    "model_input": Field("bool", True, doc="state observer driven by f + d̂ (false: the plain (52) form)"),
+    "smooth": Field("bool", False, doc="tanh(x/eps) instead of sign(x) (gradient work)"),
+    "eps": Field("float", 1e-2, gt=0, param="levant.eps", unit="s", doc="smoothing time scale, smooth = true only"),
+    "aligned": Field("bool", True, doc="controller gets the estimate at t_k (false: the prediction for t_k+1)"),
+}
+
+
+def _make(sec: dict, ctx) -> Component:
+    return make_hybrid_observer(HybridConfig(dt=ctx.dt, smooth=sec["smooth"], use_ndo=sec["use_ndo"],
+                                             model_input=sec["model_input"], sample_every=ctx.sample_every,
+                                             aligned=sec["aligned"]), ctx.model)
+
+
+KIND = Kind(fields=FIELDS, params_type=HybridParams, derive=lambda v, ctx: {"model": ctx.nominal}, make=_make)

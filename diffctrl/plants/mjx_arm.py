@@ -37,10 +37,11 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from diffctrl import config
 from diffctrl.core import Component, PlantOutput
 from diffctrl.disturbances import DisturbanceParams, external_torque
+from diffctrl.errors import ConfigError
 from diffctrl.plants.common import RigidBodyModel
+from diffctrl.spec import BuildContext, Field, PlantKind
 
 N_JOINTS = 6
 MODEL_FILE = "jaka_zu7.xml"
@@ -193,52 +194,42 @@ def make_plant(cfg: PlantConfig, dtype) -> Component:
 
 
 # ----------------------------------------------------------------------------------------------
-# Registration as plant kind "jaka" (diffctrl.config.PLANT_MODULES).
+# Config section ``[plant]`` with kind = "jaka" (registered, imported lazily, in diffctrl.config.kinds).
 
-F = config.Field
-SCHEMA = {
-    "kind": F("str", "jaka"),
-    "total_mass": F("float", 22.0, positive=True,
-                    doc="kg; the URDF's masses and inertias are scaled uniformly to this total"),
-    "mass_error": F("vec", 0.0, doc="true link masses = (1 + mass_error) nominal, per moving link"),
-    "inertia_error": F("vec", 0.0, doc="true link inertias = (1 + inertia_error) nominal"),
-    "viscous": F("vec", 0.0, nonneg=True, doc="N·m·s/rad"),
-    "coulomb": F("vec", 0.0, nonneg=True, doc="N·m"),
-    "coulomb_vel": F("float", 0.01, positive=True, doc="rad/s, width of the tanh Coulomb term"),
-    "joint_limits": F("bool", True, doc="MuJoCo joint-limit constraints in the true plant"),
-    "q0": F("vec", 0.0), "qd0": F("vec", 0.0),
+FIELDS = {
+    "kind": Field("str", "jaka"),
+    "total_mass": Field("float", 22.0, gt=0, unit="kg", doc="the URDF's masses and inertias are scaled uniformly to this total"),
+    "mass_error": Field("vec", 0.0, gt=-1, doc="true link masses = (1 + mass_error) nominal, per moving link"),
+    "inertia_error": Field("vec", 0.0, gt=-1, doc="true link inertias = (1 + inertia_error) nominal"),
+    "viscous": Field("vec", 0.0, ge=0, unit="N·m·s/rad"),
+    "coulomb": Field("vec", 0.0, ge=0, unit="N·m"),
+    "coulomb_vel": Field("float", 0.01, gt=0, unit="rad/s", doc="width of the tanh Coulomb term"),
+    "joint_limits": Field("bool", True, doc="MuJoCo joint-limit constraints in the true plant"),
+    "q0": Field("vec", 0.0, unit="rad"), "qd0": Field("vec", 0.0, unit="rad/s"),
 }
 
 
-def _check(sec: dict):
-    for key in ("mass_error", "inertia_error"):
-        if min(sec[key]) <= -1.0:
-            raise config.ConfigError(f"plant.{key} must be > -1 (true = (1 + {key}) nominal), got {sec[key]}")
-
-
-def _make(sec: dict, ctx: config.BuildContext):
+def _make(sec: dict, ctx: BuildContext):
     act, limit = ctx.cfg["actuator"], effort_limits()  # the model's motors clamp at these limits
     if not act["saturation"]:
-        raise config.ConfigError(f"actuator.saturation must be true for plant.kind = 'jaka' "
-                                 f"(its motors clamp at {limit.tolist()} N·m), got false")
+        raise ConfigError(f"actuator.saturation must be true for plant.kind = 'jaka' "
+                          f"(its motors clamp at {limit.tolist()} N·m), got false")
     if np.any(np.asarray(act["tau_max"]) > limit):
-        raise config.ConfigError(f"actuator.tau_max must not exceed the JAKA motors' effort limits "
-                                 f"{limit.tolist()} N·m, got {act['tau_max']}")
+        raise ConfigError(f"actuator.tau_max must not exceed the JAKA motors' effort limits "
+                          f"{limit.tolist()} N·m, got {act['tau_max']}")
     plant = make_plant(PlantConfig(dt=ctx.dt, substeps=ctx.substeps, joint_limits=sec["joint_limits"]), ctx.dtype)
     return plant, make_model(*put(load_mj_model(), ctx.dtype))
 
 
-def _params(sec: dict, ctx: config.BuildContext, disturbance: DisturbanceParams):
-    a = lambda x: jnp.asarray(x, ctx.dtype)
-    nominal = scaled_inertia(sec["total_mass"], ctx.dtype)
+def kind_params(v: dict, ctx: BuildContext):
+    """(true plant params, nominal ArmInertia) from the section's values (traceable)."""
+    nominal = scaled_inertia(v["total_mass"], ctx.dtype)
     one = jnp.ones((2,), ctx.dtype)  # world and fixed base: no error (they do not move)
-    true = ArmInertia(mass=nominal.mass * jnp.concatenate([one, 1.0 + a(sec["mass_error"])]),
-                      inertia=nominal.inertia * jnp.concatenate([one, 1.0 + a(sec["inertia_error"])])[:, None])
-    params = PlantParams(inertia=true, viscous=a(sec["viscous"]), coulomb=a(sec["coulomb"]),
-                         coulomb_vel=a(sec["coulomb_vel"]), disturbance=disturbance,
-                         q0=a(sec["q0"]), qd0=a(sec["qd0"]))
+    true = ArmInertia(mass=nominal.mass * jnp.concatenate([one, 1.0 + v["mass_error"]]),
+                      inertia=nominal.inertia * jnp.concatenate([one, 1.0 + v["inertia_error"]])[:, None])
+    params = PlantParams(inertia=true, viscous=v["viscous"], coulomb=v["coulomb"], coulomb_vel=v["coulomb_vel"],
+                         disturbance=ctx.disturbance, q0=v["q0"], qd0=v["qd0"])
     return params, nominal
 
 
-PLANT_KIND = config.PlantKind(schema=SCHEMA, n_joints=lambda sec: N_JOINTS, make=_make, params=_params,
-                              check=_check)
+KIND = PlantKind(fields=FIELDS, n_joints=lambda sec: N_JOINTS, make=_make, params=kind_params)

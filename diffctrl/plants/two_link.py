@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from diffctrl.core import Component, PlantOutput
 from diffctrl.disturbances import DisturbanceParams, external_torque
 from diffctrl.plants.common import RigidBodyModel, rk4_step, solve_spd
+from diffctrl.spec import BuildContext, Field, PlantKind
 
 N_JOINTS = 2
 
@@ -178,3 +179,33 @@ def regressor(q, qd, v, a) -> jax.Array:
     y23 = c2 * a[0] + s2 * qd[0] * v[0]
     return jnp.stack([jnp.stack([a[0], a12, y13, c1, c12]),
                       jnp.stack([zero, a12, y23, zero, c12])])
+
+
+# ----------------------------------------------------------------------------------------------
+# Config section ``[plant]`` with kind = "two_link" (registered in diffctrl.config.kinds).
+
+FIELDS = {
+    "kind": Field("str", "two_link"),
+    "m1": Field("float", 1.950, gt=0, unit="kg", doc="Table 1"), "m2": Field("float", 1.835, gt=0, unit="kg"),
+    "l1": Field("float", 0.3035, gt=0, unit="m"), "l2": Field("float", 0.208, gt=0, unit="m"),
+    "g": Field("float", 9.81, ge=0, unit="m/s²"),
+    "delta": Field("float", 0.2, gt=-1, doc="true = (1 + delta) nominal, Eq. (47)"),
+    "err_m1": Field("float", 0.0, gt=-1, doc="relative error of the true m1 against the nominal"),
+    "err_m2": Field("float", 0.0, gt=-1), "err_l1": Field("float", 0.0, gt=-1), "err_l2": Field("float", 0.0, gt=-1),
+    "viscous": Field("vec", 0.0, ge=0, unit="N·m·s/rad"),
+    "q0": Field("vec", 0.0, unit="rad"), "qd0": Field("vec", 0.0, unit="rad/s"),
+}
+
+
+def kind_params(v: dict, ctx: BuildContext) -> tuple[PlantParams, TwoLinkParams]:
+    """(true plant params, nominal model params) from the section's values (traceable)."""
+    nominal = TwoLinkParams(m1=v["m1"], m2=v["m2"], l1=v["l1"], l2=v["l2"], g=v["g"])
+    true = TwoLinkParams(m1=nominal.m1 * (1 + v["err_m1"]), m2=nominal.m2 * (1 + v["err_m2"]),
+                         l1=nominal.l1 * (1 + v["err_l1"]), l2=nominal.l2 * (1 + v["err_l2"]), g=nominal.g)
+    params = PlantParams(model=true, delta=v["delta"], viscous=v["viscous"], disturbance=ctx.disturbance,
+                         q0=v["q0"], qd0=v["qd0"])
+    return params, nominal
+
+
+KIND = PlantKind(fields=FIELDS, n_joints=lambda sec: N_JOINTS, params=kind_params, regressor=(theta, regressor),
+                 make=lambda sec, ctx: (make_plant(PlantConfig(dt=ctx.dt, substeps=ctx.substeps)), MODEL))

@@ -1,0 +1,44 @@
+"""TOML configs -> validated, frozen run config + parameter pytrees.
+
+A config is a TOML document with sections ``run``, ``plant``, ``disturbance``, ``noise``,
+``actuator``, ``observer``, ``controller``, ``reference`` and ``task`` (see
+``diffctrl/configs/two_link_paper.toml``, the default).  Jobs may add their own top-level
+sections (``tune``, ``sweep``, ...), validated by the job.
+
+Every field is declared once, by its component (:mod:`diffctrl.spec`); this package derives
+from those declarations:
+
+* :mod:`~diffctrl.config.schema`: checking values and sections against their fields;
+* :mod:`~diffctrl.config.kinds`: the registry of component kinds (the only importer of
+  components; plant and controller modules are imported on first use);
+* :mod:`~diffctrl.config.sections`: the loop's own sections (run, noise, task);
+* :mod:`~diffctrl.config.validate`: a raw dict -> the validated config;
+* :mod:`~diffctrl.config.build`: validated config -> Loop + LoopParams, the traceable
+  :func:`param_builder`, :func:`tunable_fields`;
+* :mod:`~diffctrl.config.load`: TOML files, packaged configs, ``--set``, the CLI's loading;
+* :mod:`~diffctrl.config.toml`: :func:`to_toml`.
+
+Every error is a :class:`ConfigError` with a one-line message naming the field and the value.
+"""
+from diffctrl.config.build import (Sim, _dtype, _reference_params, build, build_loop, build_params,
+                                   check_traceable, field_schema, get_field, param_builder, tunable_fields)
+from diffctrl.config.kinds import (CONTROLLER_MODULES, PLANT_MODULES, controller_kind, plant_kind,
+                                   section_fields)
+from diffctrl.config.load import (DEFAULT_CONFIG, apply_overrides, default_config_text, load, load_for_cli,
+                                  load_raw, load_raw_for_cli, packaged_config, packaged_configs, parse_value,
+                                  resolve_config)
+from diffctrl.config.schema import check_value, validate_section
+from diffctrl.config.sections import NOISE, RUN, TASK
+from diffctrl.config.toml import to_toml
+from diffctrl.config.validate import SECTIONS, constraint_follows_k_a, validate
+from diffctrl.errors import ConfigError
+from diffctrl.spec import AUTO, BuildContext, ControllerKind, Field, Kind, PlantKind
+
+__all__ = [
+    "AUTO", "BuildContext", "CONTROLLER_MODULES", "ConfigError", "ControllerKind", "DEFAULT_CONFIG", "Field",
+    "Kind", "NOISE", "PLANT_MODULES", "PlantKind", "RUN", "SECTIONS", "Sim", "TASK", "apply_overrides", "build",
+    "build_loop", "build_params", "check_traceable", "check_value", "constraint_follows_k_a", "controller_kind",
+    "default_config_text", "field_schema", "get_field", "load", "load_for_cli", "load_raw", "load_raw_for_cli",
+    "packaged_config", "packaged_configs", "param_builder", "parse_value", "plant_kind", "resolve_config",
+    "section_fields", "to_toml", "tunable_fields", "validate", "validate_section",
+]

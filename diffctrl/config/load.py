@@ -1,0 +1,110 @@
+"""Reading configs: TOML files or the packaged ones, ``--set`` overrides, and the CLI's entry
+(float64 switched on when a config asks for it)."""
+from __future__ import annotations
+
+import copy
+import importlib.resources
+import tomllib
+from pathlib import Path
+
+import jax
+
+from diffctrl.errors import ConfigError
+
+DEFAULT_CONFIG = "two_link_paper.toml"
+
+
+def packaged_config(name: str) -> Path:
+    """Path of a config shipped inside the package (``diffctrl/configs/NAME``)."""
+    return Path(str(importlib.resources.files("diffctrl.configs").joinpath(name)))
+
+
+def packaged_configs() -> list[Path]:
+    """Every config shipped in the package."""
+    return sorted(Path(str(importlib.resources.files("diffctrl.configs"))).glob("*.toml"))
+
+
+def default_config_text() -> str:
+    return packaged_config(DEFAULT_CONFIG).read_text()
+
+
+def resolve_config(path: str | Path) -> Path:
+    """A config file: the path itself if it exists, else a packaged config named by it
+    (``tune_two_link.toml``, ``tune_two_link`` or ``configs/tune_two_link.toml``)."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    name = p.name if p.suffix == ".toml" else p.name + ".toml"
+    if len(p.parts) == 1 or p.parent.name == "configs":
+        packaged = packaged_config(name)
+        if packaged.is_file():
+            return packaged
+    raise ConfigError(f"config file not found: {path}")
+
+
+def parse_value(text: str):
+    """A --set value: any TOML value (number, bool, list, quoted string); else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict, overrides: list[str] | None) -> dict:
+    """Apply ``key.path=value`` overrides (values parsed as TOML) to a raw config dict."""
+    raw = copy.deepcopy(raw)
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, text = item.split("=", 1)
+        parts = key.strip().split(".")
+        if not all(parts):
+            raise ConfigError(f"--set has an empty key part, got {item!r}")
+        node = raw
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {key}: {p} is not a table")
+        node[parts[-1]] = parse_value(text.strip())
+    return raw
+
+
+def load_raw(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
+    """Read a TOML config (the packaged paper case when ``path`` is None) and apply overrides."""
+    if path is None:
+        text, where = default_config_text(), f"<default {DEFAULT_CONFIG}>"
+    else:
+        text, where = resolve_config(path).read_text(), str(path)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: invalid TOML: {exc}") from None
+    return apply_overrides(raw, overrides)
+
+
+def load(path: str | Path | None = None, overrides: list[str] | None = None,
+         extra_sections: tuple[str, ...] = ()):
+    """Read, validate and build a config in one call (the packaged paper case by default)."""
+    from diffctrl.config.build import build
+    from diffctrl.config.validate import validate
+
+    return build(validate(load_raw(path, overrides), extra_sections))
+
+
+def load_raw_for_cli(path, overrides) -> dict:
+    """Read a raw config for a CLI job, enabling float64 first if any of its time loops asks
+    for it (``run.dtype``, or the tuner's ``tune.run.dtype``)."""
+    raw = load_raw(path, overrides)
+    tune = raw.get("tune")
+    runs = [raw.get("run"), tune.get("run") if isinstance(tune, dict) else None]
+    if any(isinstance(r, dict) and r.get("dtype") == "float64" for r in runs):
+        jax.config.update("jax_enable_x64", True)
+    return raw
+
+
+def load_for_cli(path, overrides, extra_sections=()):
+    """Load a config for a CLI job, enabling float64 first if the config asks for it."""
+    from diffctrl.config.build import build
+    from diffctrl.config.validate import validate
+
+    return build(validate(load_raw_for_cli(path, overrides), extra_sections))

@@ -1,0 +1,26 @@
+"""The loop-level sections, which belong to no component: ``[run]`` (how the loop is run:
+:class:`diffctrl.core.LoopConfig`), ``[noise]`` (position-measurement noise) and ``[task]``
+(the output constraint the metrics judge)."""
+from __future__ import annotations
+
+from diffctrl.spec import AUTO, Field
+
+RUN = {
+    "horizon": Field("float", 20.0, gt=0, static=True, unit="s", doc="simulated time"),
+    "dt": Field("float", 1e-4, gt=0, static=True, unit="s", doc="control period"),
+    "substeps": Field("int", 1, gt=0, doc="plant integration steps per control period"),
+    "sample_every": Field("int", 1, gt=0, doc="position sampled every N control steps"),
+    "steady_start": Field("float", 5.0, ge=0, static=True, unit="s", doc="start of the steady-state window"),
+    "save_every": Field("int", 100, gt=0, doc="trajectory decimation for plots"),
+    "dtype": Field("str", "float32", choices=("float32", "float64")),
+    "seed": Field("int", 0, ge=0, lt=2 ** 32, doc="PRNG seed (noise, scenarios)"),
+    "unroll": Field("int", 1, gt=0, doc="lax.scan unroll factor"),
+}
+NOISE = {
+    "enabled": Field("bool", False, doc="add Gaussian position-measurement noise (compiled into the loop)"),
+    "position_std": Field("float", 0.0, ge=0, unit="rad", doc="its standard deviation (needs enabled = true)"),
+}
+TASK = {
+    "constraint": Field("vec", [], gt=0, unit="rad", doc="output bound |q_i| < constraint_i"),
+    "follow_k_a": Field("bool", AUTO, doc="the bound is the controller's k_a (default: when constraint is unset)"),
+}
