@@ -1,7 +1,7 @@
 """Cost of one gradient of the tuner's batch loss against one forward batch, and reverse-mode
 memory against the horizon.
 
-    PYTHONPATH=. python3 experiments/bench_grad.py [--config configs/tune_two_link.toml]
+    PYTHONPATH=. python3 experiments/bench_grad.py [--config diffctrl/configs/tune_two_link.toml]
 
 Uses the tuning rollouts of the config ([tune.run]: float64, dt = 2e-4) and its training
 batch.  Time: best of ``--repeat`` round-robin calls after compilation.  Memory: XLA's temporary buffer
@@ -55,7 +55,7 @@ def temp_mib(f, x):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="configs/tune_two_link.toml")
+    ap.add_argument("--config", default="diffctrl/configs/tune_two_link.toml")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--repeat", type=int, default=5)

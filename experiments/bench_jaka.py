@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(ROOT / "configs/jaka_1khz.toml"))
+    ap.add_argument("--config", default=str(ROOT / "diffctrl/configs/jaka_1khz.toml"))
     ap.add_argument("--horizon", type=float, default=0.1, help="simulated seconds per rollout")
     ap.add_argument("--batches", default="1,4,16,64,256,1024")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per batch (best is reported)")

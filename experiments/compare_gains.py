@@ -1,4 +1,4 @@
-"""How the baseline gains of configs/compare_two_link.toml were chosen: a grid search per
+"""How the baseline gains of diffctrl/configs/compare_two_link.toml were chosen: a grid search per
 baseline on the comparison case itself, every grid run as one vmapped batch.
 
 Protocol (docs/paper-notes.md (section "Baselines")): for each baseline, over the grid below, pick the gains with

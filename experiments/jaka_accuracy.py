@@ -1,6 +1,6 @@
 """Per-joint tracking accuracy of the JAKA Zu 7 configs (paper section 4.2, Figure 9).
 
-Runs configs/jaka_1khz.toml and configs/jaka_paper.toml (100 Hz control / 20 Hz sampling),
+Runs diffctrl/configs/jaka_1khz.toml and diffctrl/configs/jaka_paper.toml (100 Hz control / 20 Hz sampling),
 prints MAE per joint (whole run and steady window), status, peak torque against the effort
 limits and the barrier ratio, writes a JSON of the numbers and the Figure 9 PNG of each.
 
@@ -22,7 +22,7 @@ from diffctrl import config, core, metrics  # noqa: E402
 from diffctrl.plots import jaka as plots_jaka  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = {"1kHz": ROOT / "configs/jaka_1khz.toml", "100Hz/20Hz": ROOT / "configs/jaka_paper.toml"}
+CONFIGS = {"1kHz": ROOT / "diffctrl/configs/jaka_1khz.toml", "100Hz/20Hz": ROOT / "diffctrl/configs/jaka_paper.toml"}
 
 
 def main():

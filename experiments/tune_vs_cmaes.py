@@ -1,7 +1,7 @@
 """The gradient tuner against CMA-ES (and random search as a floor) on the same loss and the same
 training scenarios.
 
-    PYTHONPATH=. python3 experiments/tune_vs_cmaes.py [--config configs/tune_two_link.toml]
+    PYTHONPATH=. python3 experiments/tune_vs_cmaes.py [--config diffctrl/configs/tune_two_link.toml]
 
 The common objective is the tuner's training-batch loss J(θ) (``tuning.batch_loss``: same
 scenarios, weights, normalisation, failure penalty) at the final smoothing ``tune.eps_end``.
@@ -53,7 +53,7 @@ def first_reach(curve, target):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="configs/tune_two_link.toml")
+    ap.add_argument("--config", default="diffctrl/configs/tune_two_link.toml")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--generations", type=int, default=100)
     ap.add_argument("--popsize", type=int, default=0, help="0: CMA-ES default 4 + 3 ln(dim)")

@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffctrl.controllers.common import nominal_model
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
 from diffctrl.spec import ControllerKind, Field
@@ -100,5 +101,5 @@ FIELDS = {
 }
 
 KIND = ControllerKind(
-    fields=FIELDS, params_type=BLFParams, derive=lambda v, ctx: {"model": ctx.nominal}, bound="k_a",
+    fields=FIELDS, params_type=BLFParams, derive=nominal_model, bound="k_a",
     make=lambda sec, ctx: make_blf_controller(BLFConfig(sec["compensate_disturbance"]), ctx.model))

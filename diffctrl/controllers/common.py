@@ -12,6 +12,17 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffctrl.spec import Field
+
+# Fields the Slotine–Li family shares: the error filter Λ and the gain on s.
+LAM = Field("vec", 10.0, gt=0, unit="1/s", doc="Λ of s = ė + Λ e")
+GAIN_ON_S = Field("vec", 10.0, ge=0, unit="N·m·s/rad", doc="gain on s")
+
+
+def nominal_model(v, ctx) -> dict:
+    """``derive`` of a controller whose params hold nothing but its fields and the nominal model."""
+    return {"model": ctx.nominal}
+
 
 class Tracking(NamedTuple):
     """Errors and the Slotine–Li reference signals, each (n,)."""

@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl.controllers.common import model_torque
+from diffctrl.controllers.common import model_torque, nominal_model
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
 from diffctrl.spec import ControllerKind, Field
@@ -46,5 +46,5 @@ FIELDS = {
     "Kd": Field("vec", 40.0, ge=0, doc="2ζω, 1/s"),
 }
 
-KIND = ControllerKind(fields=FIELDS, params_type=ComputedTorqueParams, derive=lambda v, ctx: {"model": ctx.nominal},
+KIND = ControllerKind(fields=FIELDS, params_type=ComputedTorqueParams, derive=nominal_model,
                       make=lambda sec, ctx: make_computed_torque_controller(ctx.model))

@@ -37,7 +37,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl.controllers.common import grid_centers, grid_spacing, model_torque, tracking
+from diffctrl.controllers.common import GAIN_ON_S, LAM, grid_centers, grid_spacing, model_torque, tracking
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
 from diffctrl.spec import ControllerKind, Field
@@ -102,8 +102,8 @@ def _derive(v, ctx) -> dict:
 # Config section ``[controller]`` (registered in diffctrl.config.kinds).
 FIELDS = {
     "kind": Field("str", "fuzzy_adaptive"),
-    "lam": Field("vec", 10.0, gt=0, unit="1/s", doc="Λ of s = ė + Λ e"),
-    "K_D": Field("vec", 10.0, ge=0, unit="N·m·s/rad", doc="gain on s"),
+    "lam": LAM,
+    "K_D": GAIN_ON_S,
     "gamma": Field("float", 100.0, ge=0, doc="adaptation gain; 0 = off"),
     "theta_max": Field("float", 50.0, gt=0, unit="N·m", doc="bound on each consequent (so on |F̂_i|)"),
     "memberships": Field("int", 5, gt=0, doc="Gaussian memberships per input (m² rules per joint)"),

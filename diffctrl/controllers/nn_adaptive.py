@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl.controllers.common import (gaussian, grid_centers, grid_spacing, leaky_step, model_torque,
+from diffctrl.controllers.common import (GAIN_ON_S, LAM, gaussian, grid_centers, grid_spacing, leaky_step, model_torque,
                                          project_ball, tracking)
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
@@ -106,8 +106,8 @@ def _derive(v, ctx) -> dict:
 # Config section ``[controller]`` (registered in diffctrl.config.kinds).
 FIELDS = {
     "kind": Field("str", "nn_adaptive"),
-    "lam": Field("vec", 10.0, gt=0, unit="1/s", doc="Λ of s = ė + Λ e"),
-    "K_v": Field("vec", 10.0, ge=0, unit="N·m·s/rad", doc="gain on s"),
+    "lam": LAM,
+    "K_v": GAIN_ON_S,
     "gamma": Field("float", 100.0, ge=0, doc="learning rate F = gamma I; 0 = off"),
     "kappa": Field("float", 0.01, ge=0, doc="e-/σ-modification gain"),
     "modification": Field("str", "e", choices=MODIFICATIONS),

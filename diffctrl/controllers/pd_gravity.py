@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffctrl.controllers.common import nominal_model
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
 from diffctrl.spec import ControllerKind, Field
@@ -47,5 +48,5 @@ FIELDS = {
     "Kd": Field("vec", 40.0, ge=0, doc="derivative gain, N·m·s/rad"),
 }
 
-KIND = ControllerKind(fields=FIELDS, params_type=PDParams, derive=lambda v, ctx: {"model": ctx.nominal},
+KIND = ControllerKind(fields=FIELDS, params_type=PDParams, derive=nominal_model,
                       make=lambda sec, ctx: make_pd_gravity_controller(ctx.model))

@@ -34,7 +34,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl.controllers.common import sat, tracking
+from diffctrl.controllers.common import GAIN_ON_S, LAM, sat, tracking
 from diffctrl.core import Component
 from diffctrl.errors import ConfigError
 from diffctrl.spec import ControllerKind, Field
@@ -93,8 +93,8 @@ def _regressor_pair(ctx) -> tuple[Callable, Callable]:
 # Config section ``[controller]`` (registered in diffctrl.config.kinds).
 FIELDS = {
     "kind": Field("str", "robust_adaptive"),
-    "lam": Field("vec", 10.0, gt=0, unit="1/s", doc="Λ of s = ė + Λ e"),
-    "K_D": Field("vec", 10.0, ge=0, unit="N·m·s/rad", doc="damping on s"),
+    "lam": LAM,
+    "K_D": GAIN_ON_S,
     "gamma": Field("float", 1.0, ge=0, doc="relative adaptation gain; 0 = off"),
     "k_s": Field("vec", 12.0, ge=0, unit="N·m", doc="robust gain (disturbance bound)"),
     "phi": Field("vec", 0.05, gt=0, unit="rad/s", doc="boundary layer on s"),
