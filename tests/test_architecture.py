@@ -83,6 +83,14 @@ def test_a_two_link_run_never_imports_mujoco():
     assert r.returncode == 0 and r.stdout.split()[-2:] == ["False", "False"], (r.stdout, r.stderr[-2000:])
 
 
+def test_only_the_kind_registry_imports_components():
+    components = {module_name(p) for p in COMPONENTS}
+    for path in sorted((PKG / "config").glob("*.py")):
+        if path.name != "kinds.py":
+            bad = diffctrl_imports(path) & components
+            assert not bad, f"config/{path.name} imports {sorted(bad)} (only config/kinds.py may)"
+
+
 def test_no_import_circles():
     files = {module_name(p): p for p in PKG.rglob("*.py")}
     graph = {m: {i for i in diffctrl_imports(p) if i in files and i != m} for m, p in files.items()}

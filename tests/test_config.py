@@ -163,3 +163,38 @@ def test_constraint_follows_a_traced_k_a():
     fixed = config.load(overrides=["task.constraint=[3.5, 3.5]"]).config
     p = config.param_builder(fixed, ["controller.k_a"])({"controller.k_a": 7.0})
     assert np.asarray(p.constraint).tolist() == [3.5, 3.5]
+
+
+SCENARIO_BAD = [
+    ({"plant.delta": {"dist": "uniform", "low": -1.5, "high": 0.0}},
+     "plant.delta must be > -1, but dist = 'uniform' can draw -1.5"),
+    ({"observer.lipschitz": {"dist": "normal", "mean": 100.0, "std": 10.0}},
+     "observer.lipschitz must be > 0, but dist = 'normal' can draw -inf"),
+    ({"noise.position_std": {"dist": "uniform", "low": 0.0, "high": 1e-5}},
+     "noise.position_std cannot be set with noise.enabled = false"),
+    ({"actuator.inverse_span": {"dist": "uniform", "low": 60.0, "high": 80.0}}, "actuator.inverse_span is static"),
+    ({"task.constraint": {"dist": "uniform", "low": 5.0, "high": 6.0}}, "task.constraint follows controller.k_a"),
+]
+
+
+@pytest.mark.parametrize("vary,message", SCENARIO_BAD)
+def test_scenarios_refuse_draws_outside_the_declared_fields(vary, message):
+    from diffctrl import scenarios
+
+    cfg = config.load().config
+    with pytest.raises(config.ConfigError) as exc:
+        scenarios.parse(cfg, vary, where="sweep.vary")
+    assert message in str(exc.value) and "\n" not in str(exc.value), str(exc.value)
+
+
+def test_static_config_sizes_the_inverse_not_the_limit():
+    """A sweep over tau_max compiles the inverse table for the largest draw; tau_max itself and
+    the noise flag stay as configured (no field is pushed to a maximum)."""
+    from diffctrl import scenarios
+
+    cfg = config.load(overrides=["noise.enabled=true"]).config
+    spec = scenarios.parse(cfg, {"actuator.tau_max": {"dist": "uniform", "low": 40.0, "high": 100.0},
+                                 "noise.position_std": {"dist": "uniform", "low": 0.0, "high": 1e-5}})
+    c = scenarios.static_config(cfg, spec)
+    assert c["actuator"]["inverse_span"] == pytest.approx(120.0) and c["actuator"]["tau_max"] == [50.0, 50.0]
+    assert c["noise"] == cfg["noise"]

@@ -125,12 +125,13 @@ def _plant(**overrides):
     plant = mjx_arm.make_plant(mjx_arm.PlantConfig(dt=1e-3), jnp.float32)
     sec = config.validate_section("plant", {"kind": "jaka", "mass_error": 0.1, "inertia_error": -0.1,
                                             "q0": [0.3, 0.5, -0.4, 0.2, 0.6, 0.1], **overrides},
-                                  mjx_arm.SCHEMA, 6)
+                                  mjx_arm.FIELDS, 6)
     z = jnp.zeros(6)
     dist = DisturbanceParams(amplitude=z, rise_rate=jnp.float32(0.0), omega=z, phase=z)
     ctx = config.BuildContext(n=6, dtype=jnp.float32, dt=1e-3, substeps=1, sample_every=1,
-                              model=None, nominal=None, cfg={})
-    params, _ = mjx_arm.PLANT_KIND.params(sec, ctx, dist)
+                              model=None, nominal=None, regressor=None, disturbance=dist, cfg={})
+    v = {k: jnp.asarray(sec[k], jnp.float32) for k, f in mjx_arm.FIELDS.items() if not f.static}
+    params, _ = mjx_arm.KIND.params(v, ctx)
     return plant, params
 
 

@@ -34,9 +34,15 @@ from diffctrl.config.validate import SECTIONS, constraint_follows_k_a, validate
 from diffctrl.errors import ConfigError
 from diffctrl.spec import AUTO, BuildContext, ControllerKind, Field, Kind, PlantKind
 
+# The fixed sections' fields by their old names (declared by the components).
+from diffctrl.config.kinds import SECTIONS as _KINDS  # noqa: E402
+
+ACTUATOR, OBSERVER = _KINDS["actuator"].fields, _KINDS["observer"].fields
+DISTURBANCE, REFERENCE = _KINDS["disturbance"].fields, _KINDS["reference"].fields
+
 __all__ = [
-    "AUTO", "BuildContext", "CONTROLLER_MODULES", "ConfigError", "ControllerKind", "DEFAULT_CONFIG", "Field",
-    "Kind", "NOISE", "PLANT_MODULES", "PlantKind", "RUN", "SECTIONS", "Sim", "TASK", "apply_overrides", "build",
+    "ACTUATOR", "AUTO", "BuildContext", "CONTROLLER_MODULES", "ConfigError", "ControllerKind", "DEFAULT_CONFIG", "DISTURBANCE", "Field",
+    "Kind", "NOISE", "OBSERVER", "PLANT_MODULES", "PlantKind", "REFERENCE", "RUN", "SECTIONS", "Sim", "TASK", "apply_overrides", "build",
     "build_loop", "build_params", "check_traceable", "check_value", "constraint_follows_k_a", "controller_kind",
     "default_config_text", "field_schema", "get_field", "load", "load_for_cli", "load_raw", "load_raw_for_cli",
     "packaged_config", "packaged_configs", "param_builder", "parse_value", "plant_kind", "resolve_config",

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from diffctrl import core
 from diffctrl.config import kinds
+from diffctrl.config.kinds import reference_params as _reference_params  # noqa: F401 (old name)
 from diffctrl.errors import ConfigError
 from diffctrl.spec import BuildContext, Field, assemble
 
@@ -89,16 +90,6 @@ def build_params(cfg: dict) -> core.LoopParams:
                            controller=_assemble(ck, cfg["controller"], ctx),
                            reference=_assemble(kinds.SECTIONS["reference"], cfg["reference"], ctx),
                            constraint=a(constraint), noise_std=a(cfg["noise"]["position_std"]))
-
-
-def _reference_params(ref: dict, dtype):
-    """The reference section as SumOfSinesParams (NumPy float64 for host-side checks)."""
-    import numpy as np
-
-    from diffctrl import references
-
-    cast = (lambda x: np.asarray(x, np.float64)) if dtype is np.float64 else (lambda x: jnp.asarray(x, dtype))
-    return references.SumOfSinesParams(*(cast(ref[k]) for k in ("offset", "amplitude", "omega", "phase")))
 
 
 def build(cfg: dict) -> Sim:

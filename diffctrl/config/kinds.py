@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import importlib
 
+import jax.numpy as jnp
+import numpy as np
+
 from diffctrl import actuators, disturbances, references
 from diffctrl.config.schema import fmt
 from diffctrl.config.sections import NOISE, RUN, TASK
@@ -57,6 +60,17 @@ def plant_kind(name) -> PlantKind:
 
 def controller_kind(name) -> ControllerKind:
     return _kind("controller", CONTROLLER_MODULES, name)
+
+
+def reference_params(ref: dict, dtype):
+    """The reference section as SumOfSinesParams (NumPy float64 for host-side checks)."""
+    cast = (lambda x: np.asarray(x, np.float64)) if dtype is np.float64 else (lambda x: jnp.asarray(x, dtype))
+    return references.SumOfSinesParams(*(cast(ref[k]) for k in ("offset", "amplitude", "omega", "phase")))
+
+
+def reference_max_abs(ref: dict, horizon: float) -> np.ndarray:
+    """max_t |x_d,i(t)| over [0, horizon] of a validated reference section (host side)."""
+    return references.max_abs(reference_params(ref, np.float64), horizon)
 
 
 def section_fields(cfg: dict | None, section: str) -> dict | None:

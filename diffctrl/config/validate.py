@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from diffctrl import references
 from diffctrl.config import kinds
 from diffctrl.config.schema import check_value, validate_section
 from diffctrl.config.sections import NOISE, RUN, TASK
@@ -103,9 +102,7 @@ def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
 
 def _check_feasible(cfg: dict, bound_key: str | None):
     """The reference and the initial position must lie inside the barrier / output bound."""
-    ref = cfg["reference"]
-    p = references.SumOfSinesParams(*(np.asarray(ref[k], np.float64) for k in ("offset", "amplitude", "omega", "phase")))
-    xd_max = references.max_abs(p, cfg["run"]["horizon"])
+    xd_max = kinds.reference_max_abs(cfg["reference"], cfg["run"]["horizon"])
     if bound_key is not None:
         bound, field = np.asarray(cfg["controller"][bound_key]), f"controller.{bound_key}"
     else:

@@ -14,7 +14,6 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 
 from diffctrl.controllers.common import nominal_model
 from diffctrl.core import Component
