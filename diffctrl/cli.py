@@ -1,16 +1,20 @@
 """The ``diffctrl`` command.  Each sub-command is a module in :mod:`diffctrl.jobs` exposing
 ``HELP`` (one line), ``add_arguments(parser)`` and ``main(args) -> int``.
 
-A user mistake (bad config, bad flag value, missing file) prints one line ``error: ...`` and
-exits with status 2; it never shows a traceback.
+A user mistake (bad config, bad flag value, missing file, unusable output folder, damaged
+checkpoint: the errors of :mod:`diffctrl.errors`) prints one line ``error: ...`` and exits with
+status 2; it never shows a traceback.  SIGTERM ends a job like Ctrl-C (temporary files removed).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 import diffctrl  # noqa: F401  (applies the default XLA flags before jax is imported)
+from diffctrl.errors import ConfigError, UserError
 
 JOBS = {
     "reproduce": "diffctrl.jobs.reproduce",
@@ -21,8 +25,18 @@ JOBS = {
 }
 
 
-class UserError(Exception):
-    """A mistake in the user's input that is not a config field (exit 2, one line)."""
+USER_ERRORS = (ConfigError, UserError)
+
+
+def _user_errors() -> tuple:
+    # MERGE (issue 12 part A): once config imports ConfigError from diffctrl.errors this is USER_ERRORS.
+    from diffctrl import config
+
+    return USER_ERRORS + (config.ConfigError,)
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
 
 
 def main(argv=None) -> int:
@@ -43,16 +57,22 @@ def main(argv=None) -> int:
         modules[name] = mod
     args = parser.parse_args(argv)
 
-    from diffctrl.config import ConfigError
+    from diffctrl import io
 
+    io.set_command(["diffctrl", *argv])
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return int(modules[args.job].main(args) or 0)
-    except (ConfigError, UserError) as exc:
+    except _user_errors() as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from diffctrl import config, core  # noqa: E402
-from diffctrl.jobs import common  # noqa: E402
+from diffctrl import io, runner  # noqa: E402
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
          "observer.ndo_c2", "controller.k_a", "controller.k_1", "controller.K"]
@@ -216,9 +216,9 @@ def main():
     dev = jax.devices()[0]
     meta = {"backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
             "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "args": vars(args),
-            "versions": common.versions()}
+            "versions": io.versions()}
     out = Path(args.out or Path(__file__).parent / "results" / f"bench_{meta['backend']}.json")
-    common.write_json(out, {"meta": meta, "rows": rows})
+    io.write_json(out, {"meta": meta, "rows": rows})
     print_table(rows, meta)
     print(f"wrote {out}")
 

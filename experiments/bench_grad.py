@@ -24,8 +24,9 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-from diffctrl import config, tuning  # noqa: E402
-from diffctrl.jobs import common  # noqa: E402
+from diffctrl import config
+from diffctrl import tune as tuning  # noqa: E402
+from diffctrl import io, runner  # noqa: E402
 
 
 def problem_for(args, horizon=None, gains=None, per_joint=True, segment=1):
@@ -126,7 +127,7 @@ def main():
         slope = {key: math.log(max(b[key], 1e-9) / max(a[key], 1e-9)) / k
                  for key in ("reverse_plain", "reverse_step", "reverse_segment", "forward_mode")}
         print("\nGrowth exponent (memory ∝ steps^p): " + ", ".join(f"{k_}: p = {v:.2f}" for k_, v in slope.items()))
-    common.write_json(args.out, {"versions": common.versions(), "batch": args.batch, "steps": n,
+    io.write_json(args.out, {"versions": io.versions(), "batch": args.batch, "steps": n,
                                  "time": [dict(method=a, params=b, seconds=c, ratio=c / t_fwd) for a, b, c in rows],
                                  "memory": mem})
     print(f"\nwritten {args.out}")

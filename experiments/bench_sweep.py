@@ -33,8 +33,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def child(args) -> dict:
-    from diffctrl import sweeps
-    from diffctrl.jobs import common
+    from diffctrl import sweep as sweeps
+    from diffctrl import io
 
     overrides = [f"sweep.n={args.n}", f"sweep.batch={args.batch}", f"run.dt={args.dt}",
                  f"run.horizon={args.horizon}", f"run.steady_start={min(2.0, args.horizon / 2)}", *args.set]
@@ -52,7 +52,7 @@ def child(args) -> dict:
             "rollouts_per_s": t["rollouts_per_s"], "steps_per_s": t["rollouts_per_s"] * steps,
             "total_s": total, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "load_avg_1min": [load0, os.getloadavg()[0]], "status": res.summary["status"],
-            "versions": common.versions()}
+            "versions": io.versions()}
 
 
 def main():

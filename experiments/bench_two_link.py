@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy_loop  # noqa: E402
 
 from diffctrl import config  # noqa: E402
-from diffctrl.jobs import common  # noqa: E402
+from diffctrl import io, runner  # noqa: E402
 
 
 def best_of(fn, repeat):
@@ -48,7 +48,7 @@ def main():
     batches = [int(b) for b in args.batches.split(",")]
     horizon = args.steps * 1e-4
     sim = config.load(overrides=[f"run.horizon={horizon}", "run.steady_start=0.0", "run.save_every=1"])
-    fn = common.jitted_batch(sim.loop)
+    fn = runner.jitted_batch(sim.loop)
 
     rows = []
     for B in batches:
@@ -78,8 +78,8 @@ def main():
               f"numpy_batch{args.numpy_batch}_env_steps_per_s": np_vec,
               "ratio_best_jax_vs_numpy_single": best["env_steps_per_s"] / np_single,
               "ratio_jax_vs_numpy_same_batch": (at_1024["env_steps_per_s"] / np_vec) if at_1024 else None,
-              "versions": common.versions()}
-    common.write_json(args.out, result)
+              "versions": io.versions()}
+    io.write_json(args.out, result)
 
     print(f"\n2-DOF closed loop, {args.steps} steps/rollout, dt = 1e-4, {os.cpu_count()} CPUs "
           f"({jax.default_backend()})")

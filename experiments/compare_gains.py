@@ -29,7 +29,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffctrl import config, scenarios  # noqa: E402
-from diffctrl.jobs import common, compare  # noqa: E402
+from diffctrl import compare, io, runner  # noqa: E402
 
 # controller field -> values; the Cartesian product is searched.  Error dynamics are kept no
 # faster than the proposed method's outer loop (k_1 = 100 1/s): Λ <= 100 1/s, computed torque
@@ -55,7 +55,7 @@ def grid_metrics(method: compare.Method, grid: dict) -> tuple[list[tuple], dict]
     key = jax.random.PRNGKey(method.sim.seed)
     idx = jnp.arange(spec.grid_size)
     params = jax.vmap(lambda i: sample(key, i))(idx)
-    res = common.jitted_batch(method.sim.loop)(params, jnp.broadcast_to(key, (spec.grid_size, *key.shape)))
+    res = runner.jitted_batch(method.sim.loop)(params, jnp.broadcast_to(key, (spec.grid_size, *key.shape)))
     return list(itertools.product(*grid.values())), {k: np.asarray(v) for k, v in res.metrics.items()}
 
 
@@ -66,7 +66,7 @@ def main() -> None:
     args = ap.parse_args()
     _, methods = compare.load_methods(config.load_raw(compare.default_config_path(), args.set))
     by_name = {m.name: m for m in methods}
-    ref = common.metrics_report(common.run(methods[0].sim).metrics)
+    ref = io.metrics_report(runner.run(methods[0].sim).metrics)
     budget = ref["chatter_steady"]
     print(f"reference {methods[0].name}: steady MAE {np.round(ref['mae_steady_deg'], 4)} deg, "
           f"chatter_steady {budget:.4g} (the budget)\n")

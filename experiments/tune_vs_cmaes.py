@@ -36,8 +36,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
-from diffctrl import config, tuning  # noqa: E402
-from diffctrl.jobs import common  # noqa: E402
+from diffctrl import config
+from diffctrl import tune as tuning  # noqa: E402
+from diffctrl import io, runner  # noqa: E402
 from diffctrl.plots import tune as plots  # noqa: E402
 
 
@@ -153,11 +154,11 @@ def main():
         nom = np.asarray(e["nominal"]["mae_steady_deg"])
         mean = h["mae_steady_deg"][ok].mean(axis=0) if ok.any() else [np.nan, np.nan]
         print(f"| {name} | {nom[0]:.5f} | {nom[1]:.5f} | {mean[0]:.5f} | {mean[1]:.5f} | {ok.sum()}/{ok.size} |")
-        summary.setdefault(name, {}).update(gains=g, nominal=common.metrics_report(e["nominal"]),
+        summary.setdefault(name, {}).update(gains=g, nominal=io.metrics_report(e["nominal"]),
                                             held_out_status=h["status"].tolist(),
                                             held_out_mae_steady_deg=h["mae_steady_deg"].tolist())
     plots.tuner_comparison(out / "comparison.png", curves)
-    common.write_json(out / "comparison.json", {"config": cfg, "versions": common.versions(), "args": vars(args),
+    io.write_json(out / "comparison.json", {"config": cfg, "versions": io.versions(), "args": vars(args),
                                                 "target": target, "summary": summary, "curves": curves})
     print(f"written {out}/comparison.json, comparison.png")
 

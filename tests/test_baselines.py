@@ -13,7 +13,7 @@ import pytest
 from diffctrl import config, core, metrics as metrics_lib
 from diffctrl.controllers import common as ccommon
 from diffctrl.controllers import fuzzy_adaptive, nn_adaptive, robust_adaptive
-from diffctrl.jobs import common, compare
+from diffctrl import compare, runner
 from diffctrl.plants import two_link
 
 ADAPTIVE = ("nn_adaptive", "robust_adaptive", "fuzzy_adaptive")
@@ -77,7 +77,7 @@ def test_computed_torque_gives_the_linear_error_dynamics():
     w = 10.0
     sim = sim_for("computed_torque", IDEAL + ["run.horizon=1.0", "run.steady_start=0.5"],
                   {"Kp": w * w, "Kd": 2 * w})
-    tr = common.run(sim, trajectory=True).trajectory
+    tr = runner.run(sim, trajectory=True).trajectory
     t = np.asarray(tr.t)[:, None]
     e0 = -np.asarray(tr.xd)[0]
     ed0 = -np.asarray(tr.xd_dot)[0]
@@ -91,7 +91,7 @@ def test_pd_with_gravity_compensation_regulates_a_set_point():
     ref = ['reference.preset="custom"', "reference.offset=[0.6, -0.4]", "reference.amplitude=[[0.0], [0.0]]",
            "reference.omega=[[0.0], [0.0]]", "reference.phase=[[0.0], [0.0]]"]
     sim = sim_for("pd_gravity", IDEAL + ref + ["run.horizon=3.0", "run.steady_start=2.5"], {"Kp": 100.0, "Kd": 10.0})
-    m = common.run(sim).metrics
+    m = runner.run(sim).metrics
     assert float(m["status"]) == 0
     assert np.all(np.asarray(m["mae_steady_deg"]) < 1e-2)  # from 34° and 23° initial error
 

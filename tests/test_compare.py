@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from diffctrl import cli, config
-from diffctrl.jobs import common, compare
+from diffctrl import compare, io, runner
 
 SHORT = ["run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"]
 # A second PD method: it differs from pd_gravity only in floats, so the two run as one batch.
@@ -60,7 +60,7 @@ def direct_rollout(name, table):
         raw["task"] = {"constraint": 100.0}
     raw["observer"].update(table.get("observer", {}))
     sim = config.build(config.validate(raw))
-    return common.metrics_report(common.run(sim).metrics)
+    return io.metrics_report(runner.run(sim).metrics)
 
 
 def test_table_values_are_those_of_direct_rollouts(compare_out):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from diffctrl import config, core, references
-from diffctrl.jobs import common
+from diffctrl import runner
 from tests.conftest import short_sim
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
@@ -15,7 +15,7 @@ GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "obs
 def test_paper_case_meets_table3():
     """`diffctrl reproduce`'s case: steady-state MAE at or below Table 3's Proposed row."""
     sim = config.load()
-    m = common.run(sim).metrics
+    m = runner.run(sim).metrics
     assert int(m["status"]) == 0 and not bool(m["constraint_violated"])
     mae = np.asarray(m["mae_steady_deg"])
     assert mae[0] <= 0.0114 and mae[1] <= 0.0087, mae
@@ -28,7 +28,7 @@ def test_float32_matches_float64(x64):
     runs = {}
     for dtype in ("float32", "float64"):
         sim = config.load(overrides=[f"run.dtype='{dtype}'", "run.horizon=8.0"])
-        runs[dtype] = common.run(sim, trajectory=True)
+        runs[dtype] = runner.run(sim, trajectory=True)
     m32, m64 = runs["float32"].metrics, runs["float64"].metrics
     assert runs["float32"].trajectory.q.dtype == jnp.float32
     np.testing.assert_allclose(m32["mae_steady_deg"], m64["mae_steady_deg"], rtol=0.05)
@@ -44,8 +44,8 @@ def test_vmap_equals_python_loop():
               "plant.err_m2": jnp.array([0.0, 0.1, -0.2])}
     batched = jax.vmap(build)(values)
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    out = common.jitted_batch(sim.loop)(batched, keys).metrics
-    one = common.jitted_rollout(sim.loop, False)
+    out = runner.jitted_batch(sim.loop)(batched, keys).metrics
+    one = runner.jitted_rollout(sim.loop, False)
     for i in range(3):
         m = one(build({k: v[i] for k, v in values.items()}), keys[i]).metrics
         for key in ("mae_deg", "rmse_deg", "tau_peak", "d_err_rms", "status"):
@@ -57,16 +57,16 @@ def test_a_bad_rollout_does_not_poison_the_batch():
     sim = short_sim()
     build = config.param_builder(sim.config, ["observer.lipschitz"])
     batched = jax.vmap(build)({"observer.lipschitz": jnp.array([100.0, 1e12])})
-    m = common.jitted_batch(sim.loop)(batched, jax.random.split(jax.random.PRNGKey(0), 2)).metrics
+    m = runner.jitted_batch(sim.loop)(batched, jax.random.split(jax.random.PRNGKey(0), 2)).metrics
     assert int(m["status"][1]) != 0
-    good = common.jitted_rollout(sim.loop, False)(build({"observer.lipschitz": 100.0}), jax.random.PRNGKey(0))
+    good = runner.jitted_rollout(sim.loop, False)(build({"observer.lipschitz": 100.0}), jax.random.PRNGKey(0))
     assert int(m["status"][0]) == 0
     np.testing.assert_allclose(m["mae_deg"][0], good.metrics["mae_deg"], rtol=1e-6)
 
 
 def test_second_call_does_not_recompile():
     sim = short_sim()
-    fn = common.jitted_rollout(sim.loop, False)
+    fn = runner.jitted_rollout(sim.loop, False)
     build = config.param_builder(sim.config, ["controller.K"])
     key = jax.random.PRNGKey(0)
     fn(build({"controller.K": 5.0}), key)
@@ -97,7 +97,7 @@ def test_grad_matches_central_differences(x64, field):
 
 def test_noise_is_reproducible_and_keyed():
     sim = short_sim("noise.position_std=1e-4")
-    fn = common.jitted_rollout(sim.loop, False)
+    fn = runner.jitted_rollout(sim.loop, False)
     a = fn(sim.params, jax.random.PRNGKey(1)).metrics["mae_deg"]
     b = fn(sim.params, jax.random.PRNGKey(1)).metrics["mae_deg"]
     c = fn(sim.params, jax.random.PRNGKey(2)).metrics["mae_deg"]
@@ -123,7 +123,7 @@ def test_reference_derivatives_are_exact(x64):
 
 def test_multirate_sampling_holds_the_measurement():
     """Position sampled every 5th control step: still tracks, and worse than every step."""
-    fast = common.run(short_sim()).metrics
-    slow = common.run(short_sim("run.sample_every=5")).metrics
+    fast = runner.run(short_sim()).metrics
+    slow = runner.run(short_sim("run.sample_every=5")).metrics
     assert int(slow["status"]) == 0
     assert np.all(np.asarray(slow["mae_steady_deg"]) > np.asarray(fast["mae_steady_deg"]))

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffctrl.jobs import common
+from diffctrl import runner
 from tests.conftest import short_sim
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
@@ -14,10 +14,10 @@ import numpy_loop  # noqa: E402
 def test_numpy_loop_matches_jax_loop(x64):
     base = ["run.horizon=0.5", "run.dt=1e-4", "run.steady_start=0.1", "run.save_every=1"]
     sim = short_sim("run.dtype='float64'", base=base)
-    traj = common.run(sim, trajectory=True).trajectory
+    traj = runner.run(sim, trajectory=True).trajectory
     qs, mae = numpy_loop.run(numpy_loop.Paper(sim.config), B=2)
     # 1e-6 rad: a warm-start bracket test can flip on a 1e-16 difference (one step, ~1e-2 N·m)
     np.testing.assert_allclose(qs[:, 0], np.asarray(traj.q), atol=1e-6)
     np.testing.assert_allclose(qs[:, 1], qs[:, 0])
-    m = common.run(sim).metrics
+    m = runner.run(sim).metrics
     np.testing.assert_allclose(mae[0], m["mae_steady_deg"], rtol=1e-4)

@@ -1,4 +1,4 @@
-"""Monte-Carlo sweeps (diffctrl.sweeps, `diffctrl sweep`): reproducible per index, exact rerun,
+"""Monte-Carlo sweeps (diffctrl.sweep, `diffctrl sweep`): reproducible per index, exact rerun,
 resume after SIGKILL, 1 vs 4 devices, one-line errors for malformed specs.
 
 Short horizons (0.5-1 s at dt = 1e-3): the cost is the compile, not the rollouts.
@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffctrl import cli, config, metrics as metrics_lib, sweeps, xla_flags
-from diffctrl.jobs import common
+from diffctrl import cli, config, io, metrics as metrics_lib, runner, xla_flags
+from diffctrl import sweep as sweeps
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,7 +80,7 @@ def swept(tmp_path_factory):
 
 def test_outputs_count_every_rollout(swept):
     spec, sw, res, out = swept
-    data = common.read_npz(out / "rollouts.npz")
+    data = io.read_npz(out / "rollouts.npz")
     assert np.array_equal(data["index"], np.arange(250))
     for k, v in res.rollouts.items():
         assert np.array_equal(data[k], v, equal_nan=True), k
@@ -105,7 +105,7 @@ def test_outputs_count_every_rollout(swept):
     assert np.all(data["param/plant.q0"] == np.float32([0.1, 0.0]))
     for name in ("metrics_hist.png", "metrics_cdf.png", "influence.png", "worst_cases.png"):
         assert (out / name).stat().st_size > 10_000
-    traj = common.read_npz(out / "trajectories.npz")
+    traj = io.read_npz(out / "trajectories.npz")
     assert traj["index"][0] == s["worst"][0]["index"] and traj["traj/q"].shape == (1, 500, 2)
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["fingerprint"] == sw.fingerprint and manifest["versions"]["jax"] == jax.__version__
@@ -171,7 +171,7 @@ def test_sweep_equals_rollouts_one_by_one(tmp_path):
         for i in (0, 1, 77, 200, 255):
             sim = config.build(config.validate(config.apply_overrides(raw, _stored_row_overrides(res, i))))
             assert sim.config["task"]["constraint"] == sim.config["controller"]["k_a"]
-            one = common.run(sim, key=jax.random.fold_in(k_noise, i)).metrics
+            one = runner.run(sim, key=jax.random.fold_in(k_noise, i)).metrics
             for name in sw.metrics:
                 np.testing.assert_allclose(one[name], res.rollouts[f"metric/{name}"][i], rtol=1e-8, atol=1e-12,
                                            err_msg=f"rollout {i}: {name}")
@@ -200,7 +200,7 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
     assert 3 <= len(done) < 100 and not (tmp_path / "cut" / "rollouts.npz").exists()
     finish(ref)
     finish(run_cli(*args, "--out", tmp_path / "cut", "--resume"))
-    a, b = common.read_npz(tmp_path / "ref" / "rollouts.npz"), common.read_npz(tmp_path / "cut" / "rollouts.npz")
+    a, b = io.read_npz(tmp_path / "ref" / "rollouts.npz"), io.read_npz(tmp_path / "cut" / "rollouts.npz")
     assert a.keys() == b.keys()
     for k in a:
         assert np.array_equal(a[k], b[k], equal_nan=True), k
@@ -219,7 +219,7 @@ def test_one_and_four_devices_agree(tmp_path):
     one = run_cli(*args, "--out", tmp_path / "d1")
     assert "on 4 cpu device(s)" in finish(four)
     assert "on 1 cpu device(s)" in finish(one)
-    a, b = common.read_npz(tmp_path / "d1" / "rollouts.npz"), common.read_npz(tmp_path / "d4" / "rollouts.npz")
+    a, b = io.read_npz(tmp_path / "d1" / "rollouts.npz"), io.read_npz(tmp_path / "d4" / "rollouts.npz")
     assert np.all(a["devices"] == 1) and np.all(b["devices"] == 4)
     for k in a:
         if k.startswith("param/") or k in ("index", "metric/status"):
@@ -244,7 +244,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path):
     assert "on 2 cpu device(s)" in outs[0] and "rollouts" not in outs[1]  # only process 0 reports
     finish(run_cli(*args, "--out", tmp_path / "one",
                    env_extra={"XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2"}))
-    a, b = common.read_npz(tmp_path / "mh" / "rollouts.npz"), common.read_npz(tmp_path / "one" / "rollouts.npz")
+    a, b = io.read_npz(tmp_path / "mh" / "rollouts.npz"), io.read_npz(tmp_path / "one" / "rollouts.npz")
     assert a.keys() == b.keys() and np.all(a["devices"] == 2)
     for k in a:
         assert np.array_equal(a[k], b[k], equal_nan=True), k

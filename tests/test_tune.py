@@ -1,4 +1,4 @@
-"""The gradient tuner (diffctrl.tuning, diffctrl tune): gradients, masking, resume, outputs.
+"""The gradient tuner (diffctrl.tune, diffctrl tune): gradients, masking, resume, outputs.
 
 Everything here runs in float64 (the tuner's own setting) through a module fixture that turns
 x64 on and restores the previous value.  Rollouts are tiny: 0.3 s at dt = 1e-3, starting
@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffctrl import config, tuning
+from diffctrl import config, errors
+from diffctrl import tune as tuning
 
 ROOT = Path(__file__).resolve().parents[1]
 TUNE_TOML = ROOT / "configs" / "tune_two_link.toml"
@@ -172,7 +173,7 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
 
     other = make("tune.steps=4", "tune.lr=0.2", "tune.lr_end=0.01", "tune.checkpoint_every=2",
                  'tune.gains=["observer.ndo_c1", "observer.ndo_c2", "controller.k_1", "controller.K"]')
-    with pytest.raises(config.ConfigError, match="different config"):
+    with pytest.raises(errors.CheckpointError, match="different config"):
         tuning.tune(other, out=tmp_path / "b", resume=True, progress=False)
 
 
@@ -211,14 +212,16 @@ def test_failed_step_after_progress_moves_halfway_back_and_damps():
                "tune.val_batch=0", "tune.steps=2", 'tune.gains=["controller.k_1", "controller.K"]')
     opt = tuning.make_optimizer(bad.settings)
     ref = theta0(bad)
-    state = tuning.init_state(opt, ref)._replace(theta=jax.tree.map(lambda x: x + 0.4, ref),
-                                                 n_ok_ref=jnp.asarray(1, jnp.int32))
+    state = tuning.init_state(opt, ref)
+    state = state._replace(theta=jax.tree.map(lambda x: x + 0.4, ref),
+                           opt_state=state.opt_state._replace(n_ok_ref=jnp.asarray(1, jnp.int32)))
     new, info = jax.jit(lambda st: tuning.train_step(bad, opt, ones(bad), st))(state)
     assert int(info.n_ok) == 0 and int(new.skipped) == 0 and int(new.backtracked) == 1  # 0 < 1 ok: back
     for k in ref:
         np.testing.assert_allclose(new.theta[k], ref[k] + 0.2, rtol=1e-12)
     assert float(new.trust) == 0.5
-    new2, _ = jax.jit(lambda st: tuning.train_step(bad, opt, ones(bad), st))(new._replace(n_ok_ref=jnp.asarray(0, jnp.int32)))
+    new2, _ = jax.jit(lambda st: tuning.train_step(bad, opt, ones(bad), st))(
+        new._replace(opt_state=new.opt_state._replace(n_ok_ref=jnp.asarray(0, jnp.int32))))
     assert int(new2.skipped) == 1 and float(new2.trust) == 0.25  # nothing ok: skipped, still moves back
     for k in ref:
         np.testing.assert_allclose(new2.theta[k], ref[k] + 0.1, rtol=1e-12)
@@ -258,8 +261,8 @@ def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, capsys):
     sim = config.load(tmp_path / "tuned.toml")
     assert sim.config["controller"]["k_1"] == pytest.approx(result["tuned_gains"]["controller.k_1"])
     assert sim.config["observer"]["smooth"] is False  # evaluated with the exact observer
-    from diffctrl.jobs import common
-    m = common.run(sim).metrics
+    from diffctrl import runner
+    m = runner.run(sim).metrics
     np.testing.assert_allclose(m["mae_steady_deg"], result["after"]["nominal"]["mae_steady_deg"], rtol=1e-3)  # float32: batched vs single evaluation order
 
     capsys.readouterr()

@@ -47,10 +47,11 @@ def print_jaka_claim(p: dict):
 
 
 def main(args) -> int:
-    from diffctrl import cli, config, setup
+    from diffctrl import config, setup
+    from diffctrl.errors import UserError
 
     if args.case not in CASES:
-        raise cli.UserError(f"reproduce: unknown case {args.case!r} (known: {', '.join(CASES)})")
+        raise UserError(f"reproduce: unknown case {args.case!r} (known: {', '.join(CASES)})")
     out = Path(args.out or f"results/{args.case}")
     path = CASES[args.case] and config.packaged_config(CASES[args.case])
     sim = setup.load_for_cli(path, args.overrides)

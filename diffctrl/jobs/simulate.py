@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffctrl.jobs import common
+from diffctrl import io, runner
 
 HELP = "run one closed-loop rollout of a config; write metrics.json and figures"
 
@@ -26,25 +26,30 @@ def add_arguments(p):
 
 def summary(sim, m: dict) -> dict:
     """The metrics.json payload: the headline metrics, all metrics, and provenance."""
-    rep = common.metrics_report(m)
+    rep = io.metrics_report(m)
     k_a = getattr(sim.params.controller, "k_a", None)
     head = {key: rep[key] for key in ("mae_deg", "mae_steady_deg", "rmse_deg", "rmse_steady_deg",
                                        "max_abs_q", "constraint_violated", "tau_peak", "status")}
-    head["k_a"] = common.to_jsonable(k_a if k_a is not None else sim.params.constraint)
+    head["k_a"] = io.to_jsonable(k_a if k_a is not None else sim.params.constraint)
     head["steady_window"] = [sim.config["run"]["steady_start"], sim.config["run"]["horizon"]]
-    return {**head, "metrics": rep, **common.provenance(sim)}
+    return {**head, "metrics": rep, **io.provenance(sim.config, sim.seed)}
 
 
 def simulate(sim, out_dir, *, plots: bool = True, figures=None) -> dict:
     """Run ``sim`` with its trajectory recorded; write metrics.json and figures
-    (``figures(traj, out_dir) -> [names]``; default the paper's Figures 2–6)."""
+    (``figures(traj, out_dir) -> [names]``; default the paper's Figures 2–6).  The folder is
+    checked writable and locked before the rollout is compiled."""
+    with io.RunFolder.open(out_dir, job="simulate") as folder:
+        return _simulate(sim, folder.path, plots, figures)
+
+
+def _simulate(sim, out: Path, plots: bool, figures) -> dict:
     t0 = time.perf_counter()
-    result = common.run(sim, trajectory=True)
+    result = runner.run(sim, trajectory=True)
     wall = time.perf_counter() - t0
-    out = Path(out_dir)
     payload = summary(sim, result.metrics)
     payload["wall_time_s"] = wall
-    common.write_json(out / "metrics.json", payload)
+    io.write_json(out / "metrics.json", payload)
     if plots:
         from diffctrl.plots import paper
 

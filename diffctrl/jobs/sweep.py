@@ -1,4 +1,4 @@
-"""``diffctrl sweep``: a Monte-Carlo sweep of the closed loop (library: :mod:`diffctrl.sweeps`).
+"""``diffctrl sweep``: a Monte-Carlo sweep of the closed loop (library: :mod:`diffctrl.sweep`).
 
     diffctrl sweep --config configs/sweep_two_link.toml [--out DIR] [--resume] [--devices N]
     diffctrl sweep --config configs/sweep_two_link.toml --rerun I     # rollout I alone
@@ -12,8 +12,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
 HELP = "Monte-Carlo sweep of the closed loop: chunked, resumable, sharded over devices"
 
 
@@ -23,6 +21,7 @@ def add_arguments(p):
                    help="override a config value (TOML syntax), e.g. --set sweep.n=1000")
     p.add_argument("--out", help="output folder (default: results/<config name>)")
     p.add_argument("--resume", action="store_true", help="finish the sweep checkpointed in --out")
+    p.add_argument("--fresh", action="store_true", help="replace the sweep held in --out")
     p.add_argument("--rerun", type=int, metavar="I",
                    help="re-run rollout I alone (on as many devices as its stored row) and print it")
     p.add_argument("--devices", type=int, metavar="N", help="use the first N local devices (default: all)")
@@ -35,7 +34,7 @@ def add_arguments(p):
 
 
 def main(args) -> int:
-    from diffctrl.cli import UserError
+    from diffctrl.errors import UserError
 
     if (args.coordinator or args.num_processes is not None or args.process_id is not None) and not args.distributed:
         raise UserError("--coordinator, --num-processes and --process-id need --distributed")
@@ -44,16 +43,16 @@ def main(args) -> int:
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
-    from diffctrl import setup, sweeps
-    from diffctrl.jobs import common
+    from diffctrl import setup
+    from diffctrl import sweep as sweeps
 
     sw = sweeps.from_raw(setup.load_raw_for_cli(args.config, args.set))
     out = Path(args.out) if args.out else Path("results") / Path(args.config).stem
 
     if args.rerun is not None:
-        return _rerun(sw, args.rerun, out, args.devices, common)
+        return _rerun(sw, args.rerun, out, args.devices)
 
-    res = sweeps.sweep(sw, out, resume=args.resume, devices=args.devices,
+    res = sweeps.sweep(sw, out, resume=args.resume, fresh=args.fresh, devices=args.devices,
                        progress=not args.no_progress, plots=not args.no_plots)
     if res is None:  # not process 0
         return 0
@@ -73,38 +72,8 @@ def main(args) -> int:
     return 0
 
 
-def _rerun(sw, index, out: Path, devices, common) -> int:
-    """Rollout ``index`` alone: JSON on stdout, compared with the stored row when ``out`` holds
-    this sweep (then also saved there as rerun_I.json / rerun_I.npz with the trajectory).  It
-    runs on as many devices as the stored row did, unless ``devices`` says otherwise."""
-    import jax
+def _rerun(sw, index, out: Path, devices) -> int:
+    from diffctrl import sweep as sweeps
 
-    from diffctrl import sweeps
-    from diffctrl.cli import UserError
-
-    stored = sweeps.stored_rollout(out, sw, index)
-    if devices is None:
-        devices = int(stored["devices"]) if stored is not None else 1
-        if devices > jax.local_device_count():
-            raise UserError(f"rollout {index} ran on {devices} devices and is reproduced bit for bit on as many; "
-                            f"this process has {jax.local_device_count()} (on CPU set XLA_FLAGS="
-                            f"--xla_force_host_platform_device_count={devices}, or pass --devices 1)")
-    r = sweeps.rerun(sw, index, devices=devices, trajectory=True)
-    report = {"index": index, "devices": devices, "params": common.to_jsonable(r.values),
-              "metrics": common.metrics_report(r.metrics),
-              "trajectory_run_metrics": common.metrics_report(r.trajectory_metrics)}
-    if stored is not None:
-        report["stored_max_abs_diff"] = max(_max_abs_diff(r.metrics[k[7:]], v)
-                                            for k, v in stored.items() if k.startswith("metric/"))
-        common.write_json(out / f"rerun_{index}.json", {**report, **common.provenance(sw.sim)})
-        common.write_npz(out / f"rerun_{index}.npz",
-                         **{f"traj/{f}": getattr(r.trajectory, f) for f in r.trajectory._fields})
-    print(json.dumps(report, indent=2))
+    print(json.dumps(sweeps.rerun_report(sw, index, out, devices), indent=2))
     return 0
-
-
-def _max_abs_diff(a, b) -> float:
-    """max |a - b|, where equal values (also NaN/NaN, inf/inf) count as 0."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    same = (a == b) | (np.isnan(a) & np.isnan(b))
-    return float(np.max(np.where(same, 0.0, np.abs(a - b))))

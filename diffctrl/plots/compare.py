@@ -1,9 +1,7 @@
 """Figures of the comparison, from stored trajectories (dicts of ``core.StepRecord`` fields,
 angles in rad): Figure 7 (joint trajectories of all methods) and Figure 8 (tracking errors).
-Each returns the PNG as bytes, so the job can write it atomically."""
+Each writes its PNG atomically to ``path``."""
 from __future__ import annotations
-
-import io
 
 import matplotlib
 
@@ -11,15 +9,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from diffctrl.io import save_figure  # noqa: E402
 from diffctrl.metrics import RAD2DEG  # noqa: E402
 
 
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
+def _png(fig, path) -> None:
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    fig.savefig(buf, format="png", dpi=130)
-    plt.close(fig)
-    return buf.getvalue()
+    save_figure(fig, path, dpi=130)
 
 
 def _axes(n, columns=1):
@@ -32,7 +28,7 @@ def _legend(fig, ax) -> None:
     fig.legend(handles, names, loc="lower center", ncol=3, fontsize=7, frameon=False)
 
 
-def figure7(trajs: dict, labels: dict, steady_start: float) -> bytes:
+def figure7(trajs: dict, labels: dict, steady_start: float, path) -> None:
     """Figure 7: desired and actual trajectory of every joint under every method (deg); left the
     whole run, right the start-up (t < steady_start), where the methods differ visibly."""
     first = next(iter(trajs.values()))
@@ -53,10 +49,10 @@ def figure7(trajs: dict, labels: dict, steady_start: float) -> bytes:
         ax.set_xlabel("t (s)")
     fig.suptitle("Fig. 7: trajectory tracking under different methods")
     _legend(fig, axes[0, 0])
-    return _png(fig)
+    _png(fig, path)
 
 
-def figure8(trajs: dict, labels: dict, steady_start: float) -> bytes:
+def figure8(trajs: dict, labels: dict, steady_start: float, path) -> None:
     """Figure 8: tracking error |q − x_d| of every joint under every method (deg, log scale)."""
     first = next(iter(trajs.values()))
     n = first["q"].shape[-1]
@@ -71,4 +67,4 @@ def figure8(trajs: dict, labels: dict, steady_start: float) -> bytes:
     axes[-1, 0].set_xlabel("t (s); dotted: start of the steady-state window")
     fig.suptitle("Fig. 8: tracking error under different methods")
     _legend(fig, axes[0, 0])
-    return _png(fig)
+    _png(fig, path)

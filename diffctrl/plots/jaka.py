@@ -10,10 +10,12 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from diffctrl.io import save_figure
+
 
 def figure_9(traj, out_path) -> Path:
     """Write Figure 9 from a :class:`diffctrl.core.StepRecord` of arrays ``t`` (T,), ``q`` and
-    ``xd`` (T, 6) (radians); returns the path written."""
+    ``xd`` (T, 6) (radians), atomically; returns the path written."""
     t = np.asarray(traj.t)
     q, xd = np.rad2deg(np.asarray(traj.q)), np.rad2deg(np.asarray(traj.xd))
     fig, axes = plt.subplots(3, 4, figsize=(16, 9), sharex=True, constrained_layout=True)
@@ -31,8 +33,4 @@ def figure_9(traj, out_path) -> Path:
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
     fig.suptitle("Figure 9: JAKA Zu 7 tracking performance and errors, Eq. (54)")
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out_path, dpi=120)

@@ -1,10 +1,12 @@
-"""Figures 2–6 of the paper (2-DOF case) from a recorded trajectory."""
+"""Figures 2–6 of the paper (2-DOF case) from a recorded trajectory, written atomically."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+
+from diffctrl.io import save_figure
 
 RAD2DEG = 180.0 / np.pi
 
@@ -41,8 +43,7 @@ def figure_2(traj, path):
         ax[2].legend(loc="upper right")
 
     _joints(traj, fig, 4, draw, "Figure 2: state estimation")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def figure_3(traj, path):
@@ -59,8 +60,7 @@ def figure_3(traj, path):
         ax[1].set_ylabel("estimation error")
 
     _joints(traj, fig, 2, draw, "Figure 3: disturbance observation")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def figure_4(traj, path, tau_max=None):
@@ -78,8 +78,7 @@ def figure_4(traj, path, tau_max=None):
         ax[0].legend(loc="upper right")
 
     _joints(traj, fig, 1, draw, "Figure 4: joint control torque")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def figure_5(traj, path):
@@ -94,8 +93,7 @@ def figure_5(traj, path):
         ax[0].legend(loc="upper right")
 
     _joints(traj, fig, 1, draw, "Figure 5: tracking performance")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def figure_6(traj, path, steady_start=None):
@@ -113,8 +111,7 @@ def figure_6(traj, path, steady_start=None):
             ax[1].set_ylabel(f"e{j + 1}, t ≥ {steady_start:g} s (deg)")
 
     _joints(traj, fig, 2 if steady_start is not None else 1, draw, "Figure 6: tracking error")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def paper_figures(traj, out_dir, *, tau_max=None, steady_start=None) -> list[str]:

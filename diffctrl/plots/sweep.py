@@ -2,26 +2,23 @@
 most influential parameters, and the worst cases' tracking errors.
 
 Figures are built on :class:`matplotlib.figure.Figure` (the Agg canvas; no pyplot state) and
-written atomically.
+written atomically.  They take arrays and dicts (the sweep's rows, its summary), never the engine.
 """
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
-from diffctrl import metrics as metrics_lib, sweeps
-from diffctrl.jobs import common
+from diffctrl import metrics as metrics_lib
+from diffctrl.io import save_figure
 
 MAX_POINTS = 20000  # scatter / CDF points drawn (a deterministic subsample beyond that)
 
 
 def _save(fig: Figure, path: Path):
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    common.write_bytes(path, buf.getvalue())
+    save_figure(fig, path, dpi=110)
 
 
 def _grid(k: int, width: float = 3.6, height: float = 2.8):
@@ -96,7 +93,7 @@ def cdfs(panels: dict, path: Path):
 def influence(params: dict[str, np.ndarray], y: np.ndarray, by_param: dict, ylabel: str, status: np.ndarray,
               path: Path, top: int = 4):
     """The ranking metric against the ``top`` parameters of ``by_param`` (ordered, most
-    influential first; see :func:`diffctrl.sweeps.influence`)."""
+    influential first; see :func:`diffctrl.sweep.summary.influence`)."""
     names = [k for k, r in by_param.items() if r["eta2"] is not None][:top]
     if not names:
         return
@@ -141,15 +138,16 @@ def worst_cases(traj: dict, path: Path):
     _save(fig, path)
 
 
-def all_figures(out: Path, rollouts: dict, summary: dict, traj: dict, rank_by: str):
-    """metrics_hist.png, metrics_cdf.png, influence.png and (if any) worst_cases.png."""
+def all_figures(out: Path, rollouts: dict, params: dict[str, np.ndarray], rank: np.ndarray, by_param: dict,
+                traj: dict, rank_by: str):
+    """metrics_hist.png, metrics_cdf.png, influence.png and (if any) worst_cases.png, from the
+    rows (``metric/<name>`` arrays), the parameter columns, the ranking value per rollout (+inf:
+    failed) and the summary's influence table."""
     out = Path(out)
     panels = _series(rollouts, "metric/")
     histograms(panels, out / "metrics_hist.png")
     cdfs(panels, out / "metrics_cdf.png")
-    y = sweeps.rank_values(rollouts, rank_by)
-    influence(sweeps.columns(rollouts, "param/"), np.where(np.isinf(y), np.nan, y),
-              summary["influence"]["by_param"], f"max_j {rank_by}", rollouts["metric/status"],
-              out / "influence.png")
+    influence(params, np.where(np.isinf(rank), np.nan, rank), by_param, f"max_j {rank_by}",
+              rollouts["metric/status"], out / "influence.png")
     if traj:
         worst_cases(traj, out / "worst_cases.png")

@@ -2,16 +2,14 @@
 from __future__ import annotations
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from diffctrl.jobs import common
+from diffctrl.io import save_figure
 from diffctrl.metrics import RAD2DEG
 
 
 def _save(fig: Figure, path) -> None:
-    FigureCanvasAgg(fig)
-    common._atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=120))
+    save_figure(fig, path, dpi=120)
 
 
 def loss_curves(path, rows: dict) -> None:

@@ -1,0 +1,311 @@
+"""The comparison library behind ``diffctrl compare``: the proposed controller against the
+baselines on one case (the paper's Table 3 and Figures 7–8 by default).
+
+A compare config is a full config (the base case: plant, disturbance, actuator, reference, the
+proposed controller and its observer) plus one ``[compare.<name>]`` table per method, in the
+order they are run and tabulated::
+
+    [compare.nn_adaptive]
+    label = "NN adaptive (RBF)"          # required
+    paper_mae_deg = [0.2144, 2.1308]     # optional: the paper's Table 3 row
+    observer = { use_ndo = false }       # optional: keys override the base [observer]
+    [compare.nn_adaptive.controller]     # optional: replaces the base [controller]
+    kind = "nn_adaptive"
+    gamma = 3000.0
+
+Methods may change only their controller and observer; run, plant, disturbance, noise, actuator,
+reference and task are the base case's for every method, so all of them meet the same plant,
+actuator nonlinearities, disturbance, trajectory and constraint (task.constraint defaults to the
+base controller's k_a).  ``--set compare.<name>.controller.<key>=VALUE`` changes a gain.
+
+Methods whose controller and observer differ only in float values share one compiled loop and run
+as one vmapped batch (floats are parameters; ints, bools and strings change the code path).
+Each method's rollout is stored in ``OUT/runs/<name>.npz`` with a fingerprint of its config: a
+rerun reuses finished methods (a damaged file is recomputed), and refuses a file written by a
+different config (``--fresh`` recomputes).  The folder is a :class:`diffctrl.io.RunFolder` whose
+identity is the shared case (everything but the methods' controllers and observers).  The tables and figures are always rebuilt from those files.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import importlib.resources
+import io as _io
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffctrl import config, core, io, runner
+from diffctrl.config import ConfigError
+from diffctrl.errors import CheckpointError
+
+DEFAULT_CONFIG = "compare_two_link.toml"
+SECTION = "compare"
+METHOD_KEYS = ("label", "paper_mae_deg", "controller", "observer")
+METHOD_SECTIONS = ("controller", "observer")  # what a method may change; the rest is shared
+RUNS = "runs"
+REMEDY = "use --fresh to recompute"
+
+
+class Method(NamedTuple):
+    name: str
+    label: str
+    paper_mae_deg: list | None
+    sim: config.Sim
+
+
+def default_config_path() -> Path:
+    return Path(str(importlib.resources.files("diffctrl.configs").joinpath(DEFAULT_CONFIG)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Config: the base case and one merged config per method.
+
+
+def method_raw(base: dict, table: dict, constraint: list) -> dict:
+    """The raw config of one method: the base, its controller replaced, its observer overridden."""
+    raw = copy.deepcopy(base)
+    if "controller" in table:
+        raw["controller"] = copy.deepcopy(table["controller"])
+    if "observer" in table:
+        raw["observer"] = {**raw.get("observer", {}), **table["observer"]}
+    raw["task"] = {**raw.get("task", {}), "constraint": constraint}
+    return raw
+
+
+def load_methods(raw: dict) -> tuple[config.Sim, list[Method]]:
+    """Validate a compare config; returns the base case and the methods in config order."""
+    tables = raw.get(SECTION)
+    if not isinstance(tables, dict) or not tables:
+        raise ConfigError(f"[{SECTION}] must hold one table per method, got {tables!r}")
+    base_raw = {k: v for k, v in raw.items() if k != SECTION}
+    base = config.build(config.validate(base_raw))
+    constraint = base.config["task"]["constraint"]
+    methods = []
+    for name, table in tables.items():
+        where = f"{SECTION}.{name}"
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where} must be a table (label, controller, observer), got {table!r}")
+        for key in table:
+            if key not in METHOD_KEYS:
+                raise ConfigError(f"unknown key {where}.{key} (known: {', '.join(METHOD_KEYS)}; the plant, "
+                                  f"disturbance, actuator, reference and task are shared by all methods)")
+        if "label" not in table:
+            raise ConfigError(f"{where} has no label (a misspelt method name? methods so far: "
+                              f"{', '.join(m.name for m in methods) or 'none'})")
+        label = table["label"]
+        if not isinstance(label, str) or not label:
+            raise ConfigError(f"{where}.label must be a non-empty string, got {label!r}")
+        paper = table.get("paper_mae_deg")
+        if paper is not None and not (isinstance(paper, list) and len(paper) == len(constraint)
+                                      and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in paper)):
+            raise ConfigError(f"{where}.paper_mae_deg must be a list of {len(constraint)} numbers, got {paper!r}")
+        for sec in ("controller", "observer"):
+            if sec in table and not isinstance(table[sec], dict):
+                raise ConfigError(f"{where}.{sec} must be a table, got {table[sec]!r}")
+        try:
+            sim = config.build(config.validate(method_raw(base_raw, table, constraint)))
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        methods.append(Method(name, label, paper, sim))
+    return base, methods
+
+
+def fingerprint(cfg: dict) -> str:
+    """What fixes a method's numbers: its validated config (seed included)."""
+    return io.fingerprint(cfg)
+
+
+def _static_key(cfg: dict) -> str:
+    """Methods with equal keys share one compiled loop: their configs differ only in floats."""
+    is_float = lambda v: isinstance(v, float) or (isinstance(v, list) and any(isinstance(x, float) for x in v))
+    key = {**cfg, **{s: {k: v for k, v in cfg[s].items() if not is_float(v)} for s in ("controller", "observer")}}
+    return json.dumps(key, sort_keys=True)
+
+
+def identity(base: config.Sim) -> dict:
+    """What a compare folder is for: the shared case (a method's own sections are checked per file)."""
+    return {"shared": {k: v for k, v in base.config.items() if k not in METHOD_SECTIONS}}
+
+
+# ----------------------------------------------------------------------------------------------
+# Running (with resume).
+
+
+def open_folder(out, base: config.Sim, *, fresh: bool = False) -> io.RunFolder:
+    """The compare folder (checked, locked); finished methods in it are reused."""
+    prov = io.provenance(None, base.seed)
+    prov.pop("config")
+    return io.RunFolder.open(out, identity(base), job="compare", resume=True, fresh=fresh, extra=prov)
+
+
+def _run_file(out: Path, name: str) -> Path:
+    return Path(out) / RUNS / f"{name}.npz"
+
+
+def _check_existing(out: Path, methods: list[Method], fresh: bool, log) -> list[Method]:
+    """The methods still to run; refuses a stored run of the same name but another config,
+    recomputes a damaged one."""
+    todo = []
+    for m in methods:
+        path = _run_file(out, m.name)
+        if fresh or not path.exists():
+            todo.append(m)
+            continue
+        try:
+            stored = str(io.read_npz(path).get("fingerprint"))
+        except CheckpointError as exc:
+            log(f"compare: {exc}; recomputing {m.name}")
+            todo.append(m)
+            continue
+        if stored != fingerprint(m.sim.config):
+            raise CheckpointError(f"{path} was written by a different config for method {m.name!r}; "
+                                  f"{REMEDY} or use another --out")
+    return todo
+
+
+def run_methods(out: Path, methods: list[Method], fresh: bool = False, log=print) -> None:
+    """Roll out every method not yet stored in ``out/runs`` (grouped into vmapped batches)."""
+    todo = _check_existing(out, methods, fresh, log)
+    todo_names = {m.name for m in todo}
+    done = [m.name for m in methods if m.name not in todo_names]
+    if done:
+        log(f"compare: reusing {', '.join(done)} from {Path(out) / RUNS}")
+    groups: dict[str, list[Method]] = {}
+    for m in todo:
+        groups.setdefault(_static_key(m.sim.config), []).append(m)
+    for group in groups.values():
+        log(f"compare: running {', '.join(m.name for m in group)}")
+        loop = group[0].sim.loop
+        keys = jnp.stack([jax.random.PRNGKey(m.sim.seed) for m in group])
+        params = jax.tree.map(lambda *xs: jnp.stack(xs), *[m.sim.params for m in group])
+        res = jax.block_until_ready(runner.jitted_batch(loop, True)(params, keys))
+        for i, m in enumerate(group):
+            traj = {f: np.asarray(v[i]) for f, v in res.trajectory._asdict().items()}
+            mets = {f"metric_{k}": np.asarray(v[i]) for k, v in res.metrics.items()}
+            io.write_npz(_run_file(out, m.name), fingerprint=np.asarray(fingerprint(m.sim.config)), **traj, **mets)
+
+
+def load_run(out: Path, name: str) -> tuple[dict, dict]:
+    """(metrics, trajectory) of one stored method."""
+    path = _run_file(out, name)
+    z = io.read_npz(path, remedy=REMEDY)
+    metrics = {k[len("metric_"):]: v for k, v in z.items() if k.startswith("metric_")}
+    needed = {k for _, _, k, _ in COLUMNS if k} | {"chatter_steady", "constraint_violated", "status"}
+    missing = sorted(needed - set(metrics))
+    if missing:
+        raise CheckpointError(f"{path} lacks metric {missing[0]!r} (written by an older diffctrl); {REMEDY}")
+    traj = {k: v for k, v in z.items() if k in core.StepRecord._fields}
+    return metrics, traj
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables.
+
+COLUMNS = (  # (key, header, metric, digits)
+    ("mae", "MAE (deg)", "mae_deg", 4),
+    ("mae_steady", "steady MAE (deg)", "mae_steady_deg", 4),
+    ("paper", "paper Table 3 (deg)", None, 4),
+    ("ratio", "steady MAE / proposed", None, 2),
+    ("rmse", "RMSE (deg)", "rmse_deg", 4),
+    ("rmse_steady", "steady RMSE (deg)", "rmse_steady_deg", 4),
+    ("tau_peak", "peak torque (N.m)", "tau_peak", 2),
+    ("sat", "at limit (% steps)", "sat_frac", 2),
+    ("constraint_ratio", "max abs q / bound", "constraint_ratio", 4),
+)
+
+
+def table_rows(methods: list[Method], reports: dict[str, dict]) -> list[dict]:
+    """One row per method: per-joint values per column, plus the scalars."""
+    ref = np.asarray(reports[methods[0].name]["mae_steady_deg"], float)
+    rows = []
+    for m in methods:
+        r = reports[m.name]
+        row = {"method": m.name, "label": m.label, "kind": m.sim.config["controller"]["kind"]}
+        for key, _, metric, _ in COLUMNS:
+            if key == "paper":
+                row[key] = m.paper_mae_deg
+            elif key == "ratio":
+                row[key] = (np.asarray(r["mae_steady_deg"], float) / ref).tolist()
+            elif key == "sat":
+                row[key] = [100.0 * x for x in r[metric]]
+            else:
+                row[key] = r[metric]
+        row["chatter_steady"] = r["chatter_steady"]
+        row["violated"] = r["constraint_violated"]
+        row["status"] = r["status"]
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict], steady_start: float, reference: str) -> str:
+    """The table, one cell per column holding the joints' values as "q1 / q2 / ..."."""
+    head = ["Method"] + [h for _, h, _, _ in COLUMNS] + ["steady chatter", "violated", "status"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["label"]]
+        cells += ["—" if r[key] is None else " / ".join(f"{v:.{digits}f}" for v in r[key])
+                  for key, _, _, digits in COLUMNS]
+        cells += [f"{r['chatter_steady']:.2e}", "yes" if r["violated"] else "no", r["status"]]
+        lines.append("| " + " | ".join(cells) + " |")
+    note = (f"\nPer-joint values are q1 / q2 / .... Steady MAE is over t >= {steady_start} s and is what the "
+            f"paper's Table 3 is compared with (its columns \"Joint 3 (q3)\" / \"Joint 4 (q4)\" are joints q1 / q2). "
+            f"Ratios are relative to {reference}. Peak torque is the applied torque (after saturation). Steady "
+            f"chatter: mean squared per-step change of the commanded torque over the steady window, (N.m)^2.\n")
+    return "\n".join(lines) + "\n" + note
+
+
+def csv_text(rows: list[dict], n: int) -> str:
+    buf = _io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["method", "label", "kind"] + [f"{k}_q{j + 1}" for k, _, _, _ in COLUMNS for j in range(n)]
+               + ["chatter_steady", "violated", "status"])
+    for r in rows:
+        vals = []
+        for key, _, _, _ in COLUMNS:
+            vals += list(r[key]) if r[key] is not None else [""] * n
+        w.writerow([r["method"], r["label"], r["kind"]] + vals + [r["chatter_steady"], r["violated"], r["status"]])
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole comparison.
+
+
+class Report(NamedTuple):
+    markdown: str  # the table
+    files: list  # names written in the folder
+
+
+def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=print) -> Report:
+    """Validate a raw compare config, run (or reuse) every method in ``out``, and write
+    table.md, table.csv, table.json (with provenance) and Figures 7-8 there."""
+    from diffctrl.plots import compare as plots
+
+    base, methods = load_methods(raw)
+    with open_folder(out, base, fresh=fresh) as folder:
+        out = folder.path
+        run_methods(out, methods, fresh=fresh, log=log)
+        reports, trajs = {}, {}
+        for m in methods:
+            metrics, trajs[m.name] = load_run(out, m.name)
+            reports[m.name] = io.metrics_report(metrics)
+        rows = table_rows(methods, reports)
+        n = len(base.config["task"]["constraint"])
+        steady = base.config["run"]["steady_start"]
+        md = markdown(rows, steady, methods[0].label)
+        io.write_text(out / "table.md", md)
+        io.write_text(out / "table.csv", csv_text(rows, n))
+        io.write_json(out / "table.json", {
+            "rows": rows, "steady_start": steady, "reference_method": methods[0].name, "metrics": reports,
+            "provenance": io.provenance(base.config, base.seed, config_file=None if config_file is None else str(config_file),
+                                        methods={m.name: m.sim.config for m in methods}),
+        })
+        labels = {m.name: m.label for m in methods}
+        plots.figure7(trajs, labels, steady, out / "fig7_trajectories.png")
+        plots.figure8(trajs, labels, steady, out / "fig8_errors.png")
+    return Report(md, ["table.md", "table.csv", "table.json", "fig7_trajectories.png", "fig8_errors.png"])

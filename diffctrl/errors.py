@@ -1,0 +1,27 @@
+"""One error type per kind of failure.  The CLI prints each as one line ``error: ...`` and exits
+with status 2; none of them ever shows a traceback to the user.
+
+* :class:`ConfigError` -- a config field or value is wrong (names the field and the value);
+* :class:`UserError` -- another mistake in the user's input (a flag, a case name, a path);
+* :class:`RunFolderError` -- an output folder cannot be used (a file, read-only, held by another
+  run, holding another run or someone else's files);
+* :class:`CheckpointError` -- a stored result (checkpoint, chunk, manifest, cached run) is damaged
+  or belongs to another config; the message names the file and says what to do.
+"""
+from __future__ import annotations
+
+
+class ConfigError(ValueError):
+    """A user-facing configuration mistake (one line, names the field and value)."""
+
+
+class UserError(Exception):
+    """A mistake in the user's input that is not a config field (exit 2, one line)."""
+
+
+class RunFolderError(UserError):
+    """An output folder that cannot be (re)used for this run."""
+
+
+class CheckpointError(RunFolderError):
+    """A stored file of a run that is damaged or was written by a different config."""

@@ -1,0 +1,111 @@
+"""The loss of the tuner (forward only, or with its gradient by forward or reverse mode).
+
+ℓ of one rollout = Σ_m w_m · metric_m / scale_m over the metrics of :mod:`diffctrl.metrics`
+(and rmse_steady = sqrt(mse_steady)); the batch loss is the mean over ok rollouts plus
+``fail_penalty`` times the failed fraction; failed rollouts carry no gradient.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffctrl import config as config_lib
+from diffctrl import core
+from diffctrl.tune.problem import Problem
+from diffctrl.tune.settings import EPS_FLOOR, LOSS_METRICS, REPORTED
+
+
+def _fields(problem: Problem) -> list[str]:
+    out = list(problem.spec.paths) + list(problem.shapes) + ["observer.eps"]
+    return out + (["task.constraint"] if problem.tie_constraint else [])
+
+
+def smoothing(problem: Problem, theta: dict, eps):
+    """The observer time scale used: eps, floored at EPS_FLOOR·dt·max(l_i) for stability."""
+    g, cfg = problem.gains(theta), problem.cfg_train
+    ls = [jnp.max(jnp.asarray(g.get(f"observer.{k}", cfg["observer"][k]))) for k in ("l1", "l2", "l3")]
+    run = cfg["run"]
+    return jnp.maximum(eps, EPS_FLOOR * run["dt"] * run["sample_every"] * jnp.max(jnp.stack(ls)))
+
+
+def _values(problem: Problem, theta: dict, eps) -> dict:
+    """The config fields one tuning rollout sets: tuned gains, observer.eps, the bound if tied."""
+    g = problem.gains(theta)
+    values = dict(g, **{"observer.eps": smoothing(problem, theta, eps)})
+    if problem.tie_constraint:
+        values["task.constraint"] = g["controller.k_a"]
+    return values
+
+
+def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, scales: dict):
+    """ℓ of one tuning rollout; returns (ℓ, (ℓ, ok, metrics)) (the aux form suits jacfwd too)."""
+    build = config_lib.param_builder(problem.cfg_train, _fields(problem))
+    m = core.rollout(loop, build({**scenario, **_values(problem, theta, eps)}), key).metrics
+    m = dict(m, rmse_steady=jnp.sqrt(m["mse_steady"]))
+    loss = sum(w * m[name] / scales[name] for name, w in problem.weights.items())
+    ok = (m["status"] == 0) & jnp.isfinite(loss)
+    return loss, (loss, ok, {k: m[k] for k in LOSS_METRICS + REPORTED})
+
+
+def _combine(problem: Problem, losses, ok):
+    """Mean over ok rollouts + fail_penalty x failed fraction (failed ones carry no value)."""
+    n_ok = jnp.sum(ok)
+    mean_ok = jnp.sum(jnp.where(ok, losses, 0.0)) / jnp.maximum(n_ok, 1)
+    return mean_ok + problem.settings.fail_penalty * (1.0 - n_ok / ok.shape[0])
+
+
+def batch_loss(problem: Problem, theta: dict, eps, scales: dict, which: str = "train"):
+    """Batch loss of a scenario set (forward only); returns (loss, (ok, metrics))."""
+    vals, keys = problem.sets[which]
+    f = lambda v, k: rollout_loss(problem, problem.loop_forward, theta, eps, v, k, scales)[1]
+    losses, ok, m = jax.vmap(f)(vals, keys)
+    return _combine(problem, losses, ok), (ok, m)
+
+
+def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str | None = None):
+    """Training-batch loss and its gradient in θ, by forward or reverse mode.
+
+    Per-rollout gradients of failed rollouts are dropped by value (``where`` on the gradient,
+    not inside the differentiated function), so NaNs in them never reach the average.  A rollout
+    whose loss is finite but whose gradient is not (it is about to diverge) counts as failed.
+    Returns (loss, grad, (ok, metrics)).
+    """
+    mode = mode or problem.grad_mode
+    vals, keys = problem.sets["train"]
+    if mode == "reverse":
+        def one(v, k):
+            f = lambda th: rollout_loss(problem, problem.loop_reverse, th, eps, v, k, scales)
+            (_, aux), g = jax.value_and_grad(f, has_aux=True)(theta)
+            return g, aux
+    elif mode == "forward":
+        def one(v, k):
+            f = lambda th: rollout_loss(problem, problem.loop_forward, th, eps, v, k, scales)
+            return jax.jacfwd(f, has_aux=True)(theta)
+    else:
+        raise ValueError(f"grad mode must be forward or reverse, got {mode!r}")
+    grads, (losses, ok, m) = jax.vmap(one)(vals, keys)
+    finite_g = [jnp.all(jnp.isfinite(g.reshape(g.shape[0], -1)), axis=1) for g in jax.tree.leaves(grads)]
+    ok = ok & jnp.all(jnp.stack(finite_g), axis=0)  # a rollout with a non-finite gradient failed too
+    n_ok = jnp.maximum(jnp.sum(ok), 1)
+    mask = lambda g: jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0)
+    grad = jax.tree.map(lambda g: jnp.sum(mask(g), axis=0) / n_ok, grads)
+    return _combine(problem, losses, ok), grad, (ok, m)
+
+
+def initial_scales(problem: Problem) -> dict:
+    """Per-metric normalisation: batch mean over ok rollouts at the initial gains and eps_start
+    (1 where that mean is zero or undefined, e.g. no saturation at the start)."""
+    theta0 = problem.theta({p: config_lib.get_field(problem.cfg, p) for p in problem.shapes})
+    ones = {k: jnp.ones((), problem.dtype) for k in problem.weights}
+    _, (ok, m) = jax.jit(functools.partial(batch_loss, problem))(theta0, problem.settings.eps_start, ones)
+    ok = np.asarray(ok)
+    out = {}
+    for k in problem.weights:
+        v = np.asarray(m[k], np.float64)[ok]
+        mean = float(v.mean()) if v.size else 0.0
+        out[k] = mean if (math.isfinite(mean) and mean > 0) else 1.0
+    return out

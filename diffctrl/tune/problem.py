@@ -1,0 +1,112 @@
+"""The tuning problem: the loops (tuning rollouts forward / checkpointed, evaluation), the
+parametrisation, the scenario batches (train / val / eval) and the loss weights."""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffctrl import config as config_lib
+from diffctrl import core, scenarios
+from diffctrl.config import ConfigError
+from diffctrl.tune.params import RESERVED, parametrise, positive, positive_inverse
+from diffctrl.tune.settings import FORWARD_MAX_PARAMS, Settings, parse_settings
+
+
+class Problem(NamedTuple):
+    """Everything a tuner needs: the loops, the parametrisation, the scenario batches, the loss.
+
+    Build it with :func:`make_problem`; every function here is pure and jit-able.
+    """
+
+    settings: Settings
+    cfg: dict  # the evaluation config (validated, without the tune section)
+    cfg_train: dict  # the tuning rollouts' config (tune.run overrides, smooth observer)
+    loop_forward: core.Loop  # tuning rollouts, no checkpointing
+    loop_reverse: core.Loop  # tuning rollouts, checkpointed scan
+    loop_eval: core.Loop  # evaluation rollouts (exact observer as configured)
+    shapes: dict  # path -> shape of θ[path]: (n,) per joint, () shared
+    k_lo: dict  # path -> lower bound added to the positive part (k_a only)
+    tie_constraint: bool  # task.constraint follows the tuned k_a
+    spec: scenarios.Spec
+    sets: dict  # "train" | "val" | "eval" -> (scenario values (B, ...), rollout keys (B, 2))
+    weights: dict
+    grad_mode: str  # "forward" | "reverse" (auto resolved)
+    dtype: Any
+
+    @property
+    def n_params(self) -> int:
+        return sum(math.prod(s) for s in self.shapes.values())
+
+    def gains(self, theta: dict) -> dict:
+        """θ -> physical gains {path: value}: positive, and k_a >= max|x_d| + margin."""
+        tr = self.settings.transform
+        return {p: self.k_lo.get(p, 0.0) + positive(tr, theta[p]) for p in self.shapes}
+
+    def theta(self, gains: dict) -> dict:
+        """Physical gains -> θ (the inverse of :meth:`gains`)."""
+        out = {}
+        for p, shape in self.shapes.items():
+            g = np.asarray(gains[p], np.float64) - np.asarray(self.k_lo.get(p, 0.0))
+            g = g if shape else np.asarray(g).reshape(-1)[0]
+            out[p] = jnp.asarray(positive_inverse(self.settings.transform, g), self.dtype)
+        return out
+
+
+def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
+    """Build the tuning problem from a validated config whose ``tune`` table holds the settings."""
+    settings = parse_settings(cfg.get("tune")) if settings is None else settings
+    base = {k: v for k, v in cfg.items() if k != "tune"}
+    train_raw = copy.deepcopy(base)
+    train_raw["run"].update(dict(settings.run))
+    train_raw["observer"]["smooth"] = True
+    try:
+        cfg_train = config_lib.validate(train_raw)
+    except ConfigError as exc:
+        raise ConfigError(f"tune.run: {exc}") from None
+    dtype = config_lib._dtype(cfg_train)  # raises a ConfigError for float64 without x64
+
+    spec = scenarios.parse(base, settings.vary, where="tune.vary")
+    reserved = set(RESERVED)
+    for path in spec.paths:
+        if path in settings.gains or path in reserved:
+            raise ConfigError(f"tune.vary.{path!r}: a tuned or tuner-controlled field cannot be varied")
+        if path.startswith("reference.") and "controller.k_a" in settings.gains:
+            raise ConfigError(f"tune.vary.{path!r}: k_a cannot be kept feasible when the reference varies")
+    shapes, k_lo = parametrise(base, cfg_train, settings, dtype)
+
+    # MERGE (issue 12 part A): static loops from the widest scenario; with explicit noise /
+    # constraint fields this becomes build_loop(cfg) directly.
+    loop_f = config_lib.build_loop(scenarios.static_config(cfg_train, spec))
+    seg = settings.segment or max(int(round(math.sqrt(loop_f.config.n_steps))), 1)
+    loop_r = loop_f._replace(config=dataclasses.replace(loop_f.config, checkpoint=True,
+                                                        checkpoint_segment=seg))
+    loop_e = config_lib.build_loop(scenarios.static_config(base, spec))
+
+    draw = jax.vmap(scenarios.make_sampler(spec, dtype), in_axes=(None, 0))
+    root = jax.random.PRNGKey(base["run"]["seed"])
+    sets = {}
+    for i, (name, size) in enumerate((("train", settings.batch), ("val", settings.val_batch),
+                                      ("eval", settings.eval_batch))):
+        k = jax.random.fold_in(root, i)
+        idx = jnp.arange(size)
+        vals = draw(jax.random.fold_in(k, 0), idx) if spec.fields else {}
+        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(jax.random.fold_in(k, 1), idx)
+        sets[name] = (vals, keys)
+
+    n_params = sum(math.prod(s) for s in shapes.values())
+    mode = settings.grad_mode
+    if mode == "auto":
+        mode = "forward" if n_params <= FORWARD_MAX_PARAMS else "reverse"
+    # MERGE (issue 12 part A): task.constraint following k_a becomes an explicit config field.
+    tied = base["task"]["constraint"] == base["controller"]["k_a"] if "k_a" in base["controller"] else False
+    return Problem(settings=settings, cfg=base, cfg_train=cfg_train, loop_forward=loop_f,
+                   loop_reverse=loop_r, loop_eval=loop_e, shapes=shapes, k_lo=k_lo,
+                   tie_constraint=bool(tied) and "controller.k_a" in shapes, spec=spec, sets=sets,
+                   weights=dict(settings.weights), grad_mode=mode, dtype=dtype)
+
