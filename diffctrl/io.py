@@ -20,16 +20,11 @@ import contextlib
 import datetime
 import errno
 import fcntl
-import functools
 import hashlib
-import importlib.metadata
 import io
 import json
 import os
-import platform
-import shlex
 import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -39,8 +34,8 @@ import jax
 import numpy as np
 
 from diffctrl.errors import CheckpointError, RunFolderError, UserError
+from diffctrl.provenance import command, git_info, provenance, set_command, versions  # noqa: F401 (re-exported)
 
-PACKAGES = ("diffctrl", "jax", "jaxlib", "numpy", "optax", "matplotlib", "mujoco", "mujoco-mjx")
 TMP_SUFFIX = ".tmp"
 LOCK_NAME = ".diffctrl.lock"
 FORMAT = 1  # of the run record
@@ -94,58 +89,6 @@ def first_difference(a, b, path: str = "") -> str | None:
                 return d
         return None
     return None if a == b else f"{path}: {a!r} there, {b!r} here"
-
-
-# ----------------------------------------------------------------------------------------------
-# Provenance.
-
-_COMMAND: list[str] | None = None
-
-
-def set_command(argv: list[str]) -> None:
-    """Record the command line of this process (the CLI calls it with its full argv)."""
-    global _COMMAND
-    _COMMAND = [str(a) for a in argv]
-
-
-def command() -> list[str]:
-    """The command line that started this run (the CLI's, else ``sys.argv``)."""
-    return list(_COMMAND) if _COMMAND is not None else [sys.executable, *sys.argv]
-
-
-def versions() -> dict:
-    """Python, package versions and the JAX backend."""
-    out = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = None
-    out["backend"] = jax.default_backend()
-    out["devices"] = [str(d) for d in jax.devices()]
-    return out
-
-
-@functools.lru_cache(maxsize=1)
-def git_info() -> dict | None:
-    """{"commit", "dirty"} of the checkout diffctrl runs from; None when not run from one."""
-    root = Path(__file__).resolve().parents[1]
-    if not (root / ".git").exists():
-        return None
-    try:
-        run = lambda *a: subprocess.run(["git", "-C", str(root), *a], capture_output=True, text=True,
-                                        timeout=10, check=True).stdout.strip()
-        return {"commit": run("rev-parse", "HEAD"),
-                "dirty": bool(run("status", "--porcelain", "--untracked-files=no"))}
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def provenance(config: dict, seed: int, **extra) -> dict:
-    """What every results file carries: config, seed, versions, command line, git commit."""
-    argv = command()
-    return {"config": config, "seed": seed, "versions": versions(), "command": shlex.join(argv),
-            "argv": argv, "git": git_info(), **extra}
 
 
 # ----------------------------------------------------------------------------------------------

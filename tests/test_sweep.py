@@ -10,7 +10,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -20,6 +19,7 @@ import pytest
 
 from diffctrl import cli, config, io, metrics as metrics_lib, runner, xla_flags
 from diffctrl import sweep as sweeps
+from diffctrl.errors import RunFolderError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -147,6 +147,38 @@ def test_resume_refuses_another_config(swept, capsys):
     assert rc == 2 and "not a sweep folder" in err and (other / "notes.txt").read_text() == "mine"
 
 
+def test_stopped_sweep_resumes_and_recomputes_a_damaged_chunk(swept, capsys):
+    """on_chunk stops after two chunks; one of them is then truncated: the resume names it,
+    recomputes it and ends with the uninterrupted sweep's rows, bit for bit."""
+    spec, sw, res, out = swept
+    cut = out.parent / "cut"
+    seen = []
+    assert sweeps.sweep(sw, cut, progress=False, on_chunk=lambda done, n: seen.append(done) or done < 128) is None
+    assert seen == [64, 128]
+    chunks = sorted((cut / "chunks").glob("*.npz"))
+    assert len(chunks) == 2
+    data = chunks[0].read_bytes()
+    chunks[0].write_bytes(data[: len(data) // 3])
+    with pytest.raises(RunFolderError, match="already holds this sweep run: pass --resume"):
+        sweeps.sweep(sw, cut, progress=False)
+    capsys.readouterr()
+    again = sweeps.sweep(sw, cut, resume=True, progress=False, plots=False)
+    err = capsys.readouterr().err
+    assert f"{chunks[0]} is damaged" in err and "recomputed" in err
+    for k, v in res.rollouts.items():
+        assert np.array_equal(again.rollouts[k], v, equal_nan=True), k
+
+
+def test_damaged_manifest_is_named_before_any_compute(swept, tmp_path, capsys):
+    spec, sw, _, out = swept
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "sweep.json").write_text('{"format": 1, "finger')
+    rc = cli.main(["sweep", "--config", str(spec), "--out", str(bad), "--resume"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and f"{bad / 'sweep.json'} is damaged" in err and "--fresh" in err
+
+
 def test_influence_sees_monotone_and_non_monotone_effects():
     rng = np.random.default_rng(0)
     x = rng.uniform(-1, 1, (3, 5000))
@@ -182,22 +214,28 @@ def _stored_row_overrides(res, i):
     return [f"{k[6:]}={np.asarray(v[i]).tolist()}" for k, v in res.rollouts.items() if k.startswith("param/")]
 
 
+KILL_AFTER_3_CHUNKS = """
+import os, signal, sys
+from diffctrl import sweep
+sw = sweep.load(sys.argv[1])
+kill = lambda done, n: os.kill(os.getpid(), signal.SIGKILL) if done >= 3 * sw.options["batch"] else True
+sweep.sweep(sw, sys.argv[2], progress=False, plots=False, on_chunk=kill)
+"""
+
+
 def test_kill_then_resume_equals_uninterrupted(tmp_path):
-    spec = write_spec(tmp_path / "spec.toml", n=1600, batch=16, horizon=1.0, trajectories=0)
+    """A real SIGKILL after the third chunk (from the sweep's own callback, no wall-clock
+    polling), then `diffctrl sweep --resume`: the same bits as an uninterrupted run."""
+    spec = write_spec(tmp_path / "spec.toml", n=160, batch=16, horizon=1.0, trajectories=0)
     args = ["--config", spec, "--no-plots", "--no-progress"]
     ref = run_cli(*args, "--out", tmp_path / "ref")
-    victim = run_cli(*args, "--out", tmp_path / "cut")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    victim = subprocess.run([sys.executable, "-c", KILL_AFTER_3_CHUNKS, str(spec), str(tmp_path / "cut")],
+                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert victim.returncode == -signal.SIGKILL, victim.stderr[-2000:]
     chunks = tmp_path / "cut" / "chunks"
-    deadline = time.time() + 600
-    while time.time() < deadline and victim.poll() is None:
-        if chunks.is_dir() and len(list(chunks.glob("*.npz"))) >= 3:
-            break
-        time.sleep(0.05)
-    assert victim.poll() is None, "the sweep ended before it could be killed"
-    victim.send_signal(signal.SIGKILL)
-    victim.wait()
     done = sorted(chunks.glob("*.npz"))
-    assert 3 <= len(done) < 100 and not (tmp_path / "cut" / "rollouts.npz").exists()
+    assert len(done) == 3 and not (tmp_path / "cut" / "rollouts.npz").exists()
     finish(ref)
     finish(run_cli(*args, "--out", tmp_path / "cut", "--resume"))
     a, b = io.read_npz(tmp_path / "ref" / "rollouts.npz"), io.read_npz(tmp_path / "cut" / "rollouts.npz")
@@ -207,7 +245,7 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
     sa, sb = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("ref", "cut"))
     assert sa == sb
     sessions = json.loads((tmp_path / "cut" / "sweep.json").read_text())["sessions"]
-    assert len(sessions) == 1 and 0 < sessions[0]["rollouts"] < 1600  # the resumed part only
+    assert len(sessions) == 1 and sessions[0]["rollouts"] == 160 - 48  # the resumed part only
 
 
 def test_one_and_four_devices_agree(tmp_path):

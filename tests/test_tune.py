@@ -176,6 +176,13 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
     with pytest.raises(errors.CheckpointError, match="different config"):
         tuning.tune(other, out=tmp_path / "b", resume=True, progress=False)
 
+    # a damaged checkpoint is named when the resume starts, before any step is recomputed
+    ckpt = tmp_path / "b" / "checkpoint.npz"
+    ckpt.write_bytes(ckpt.read_bytes()[:200])
+    with pytest.raises(errors.CheckpointError, match=f"{ckpt} is damaged .*--fresh"):
+        tuning.tune(short, out=tmp_path / "b", resume=True, progress=False,
+                    callback=lambda step, row: pytest.fail("stepped before checking the checkpoint"))
+
 
 NAN_VARY = 'tune.vary={"disturbance.amplitude" = {dist = "grid", values = [10.0, 1.0e200]}}'
 
@@ -271,3 +278,8 @@ def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, capsys):
     assert err.startswith("error: ") and "--resume" in err and "\n" not in err
     assert cli.main(args + sets + ["--set", "tune.lr=0.07", "--resume"]) == 2
     assert "different config" in capsys.readouterr().err
+    assert cli.main(args + sets + ["--set", "tune.lr=0.07"]) == 2  # another run on the same --out
+    err = capsys.readouterr().err
+    assert "holds a run of a different config (tune.lr: 0.05 there, 0.07 here)" in err and "--fresh" in err
+    assert json.loads((tmp_path / "result.json").read_text()) == result  # the first run's results kept
+    assert result["command"].startswith("diffctrl tune --config") and "tune.steps=2" in result["command"]
