@@ -243,6 +243,9 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
     for k in a:
         assert np.array_equal(a[k], b[k], equal_nan=True), k
     sa, sb = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("ref", "cut"))
+    assert sb["provenance"]["argv"][-1] == "--resume"
+    for s in (sa, sb):  # the command lines differ (--out, --resume); nothing else does
+        del s["provenance"]["argv"], s["provenance"]["command"]
     assert sa == sb
     sessions = json.loads((tmp_path / "cut" / "sweep.json").read_text())["sessions"]
     assert len(sessions) == 1 and sessions[0]["rollouts"] == 160 - 48  # the resumed part only

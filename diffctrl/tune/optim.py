@@ -72,7 +72,9 @@ def backtrack_on_failure(inner: optax.GradientTransformation,
         step = jax.tree.map(lambda x: state.trust * x, u)
         back = n_ok < state.n_ok_ref
         good = ~back & jnp.isfinite(loss) & _finite(grads) & _finite(optax.apply_updates(params, step)) & (n_ok > 0)
-        retreat = jax.tree.map(lambda r, t: 0.5 * (r - t), state.ref, params)
+        # to halfway between ref and θ, written h - θ so that θ + (h - θ) is h exactly whenever
+        # h and θ are within a factor 2 of each other (Sterbenz), as with the former direct update
+        retreat = jax.tree.map(lambda r, t: (r + 0.5 * (t - r)) - t, state.ref, params)
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(good, x, y), a, b)
         new = BacktrackState(inner=pick(inner_state, state.inner),
                              ref=pick(params, state.ref),
