@@ -183,3 +183,16 @@ def test_provenance_carries_the_command_line_and_the_commit(tmp_path, capsys, mo
     assert prov["seed"] == 3 and prov["versions"]["numpy"] == np.__version__
     if (ROOT / ".git").exists():
         assert re.fullmatch(r"[0-9a-f]{40}", prov["git"]["commit"])
+
+
+@pytest.mark.parametrize("job", [
+    ["compare", "--set", "run.horizon=0.5", "--set", "run.steady_start=0.1"],
+    ["sweep", "--config", str(ROOT / "configs" / "sweep_two_link.toml"), "--set", "sweep.n=8", "--no-progress"],
+    ["tune", "--config", str(ROOT / "configs" / "tune_two_link.toml"), "--no-progress"],
+], ids=lambda a: a[0])
+def test_every_job_refuses_an_out_under_a_file(tmp_path, capsys, job):
+    (tmp_path / "f").write_text("x")
+    assert cli.main([*job, "--out", str(tmp_path / "f" / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: cannot create output folder") and err.count("\n") == 1
+    assert f"{tmp_path / 'f'} is a file" in err
