@@ -63,7 +63,7 @@ def test_components_import_with_config_jobs_and_cli_blocked():
         "class Block(importlib.abc.MetaPathFinder):\n"
         "    def find_spec(self, name, path, target=None):\n"
         "        for up in ('diffctrl.config', 'diffctrl.jobs', 'diffctrl.cli', 'diffctrl.tune', 'diffctrl.sweep',\n"
-        "                   'diffctrl.tuning', 'diffctrl.sweeps', 'diffctrl.scenarios', 'diffctrl.plots'):\n"
+        "                   'diffctrl.scenarios', 'diffctrl.plots'):\n"
         "            if name == up or name.startswith(up + '.'):\n"
         "                raise ImportError('blocked: ' + name)\n"
         "sys.meta_path.insert(0, Block())\n"
@@ -95,8 +95,6 @@ def test_no_import_circles():
     files = {module_name(p): p for p in PKG.rglob("*.py")}
     graph = {m: {i for i in diffctrl_imports(p) if i in files and i != m} for m, p in files.items()}
     graph["diffctrl"] = set()  # the package __init__ re-exports; every module's parent, not a cycle
-    # the one circle left, sweeps.py <-> plots/sweep.py, goes with the sweep engine's own split
-    graph.get("diffctrl.plots.sweep", set()).discard("diffctrl.sweeps")
     state = {}
 
     def visit(m, stack):

@@ -1,4 +1,4 @@
-"""Monte-Carlo sweeps (diffctrl.sweeps, `diffctrl sweep`): reproducible per index, exact rerun,
+"""Monte-Carlo sweeps (diffctrl.sweep, `diffctrl sweep`): reproducible per index, exact rerun,
 resume after SIGKILL, 1 vs 4 devices, one-line errors for malformed specs.
 
 Short horizons (0.5-1 s at dt = 1e-3): the cost is the compile, not the rollouts.
@@ -10,7 +10,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -18,8 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffctrl import cli, config, metrics as metrics_lib, sweeps, xla_flags
-from diffctrl.jobs import common
+from diffctrl import cli, config, io, metrics as metrics_lib, runner, xla_flags
+from diffctrl import sweep as sweeps
+from diffctrl.errors import RunFolderError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,7 +83,7 @@ def swept(tmp_path_factory):
 
 def test_outputs_count_every_rollout(swept):
     spec, sw, res, out = swept
-    data = common.read_npz(out / "rollouts.npz")
+    data = io.read_npz(out / "rollouts.npz")
     assert np.array_equal(data["index"], np.arange(250))
     for k, v in res.rollouts.items():
         assert np.array_equal(data[k], v, equal_nan=True), k
@@ -108,7 +108,7 @@ def test_outputs_count_every_rollout(swept):
     assert np.all(data["param/plant.q0"] == np.float32([0.1, 0.0]))
     for name in ("metrics_hist.png", "metrics_cdf.png", "influence.png", "worst_cases.png"):
         assert (out / name).stat().st_size > 10_000
-    traj = common.read_npz(out / "trajectories.npz")
+    traj = io.read_npz(out / "trajectories.npz")
     assert traj["index"][0] == s["worst"][0]["index"] and traj["traj/q"].shape == (1, 500, 2)
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["fingerprint"] == sw.fingerprint and manifest["versions"]["jax"] == jax.__version__
@@ -150,6 +150,38 @@ def test_resume_refuses_another_config(swept, capsys):
     assert rc == 2 and "not a sweep folder" in err and (other / "notes.txt").read_text() == "mine"
 
 
+def test_stopped_sweep_resumes_and_recomputes_a_damaged_chunk(swept, capsys):
+    """on_chunk stops after two chunks; one of them is then truncated: the resume names it,
+    recomputes it and ends with the uninterrupted sweep's rows, bit for bit."""
+    spec, sw, res, out = swept
+    cut = out.parent / "cut"
+    seen = []
+    assert sweeps.sweep(sw, cut, progress=False, on_chunk=lambda done, n: seen.append(done) or done < 128) is None
+    assert seen == [64, 128]
+    chunks = sorted((cut / "chunks").glob("*.npz"))
+    assert len(chunks) == 2
+    data = chunks[0].read_bytes()
+    chunks[0].write_bytes(data[: len(data) // 3])
+    with pytest.raises(RunFolderError, match="already holds this sweep run: pass --resume"):
+        sweeps.sweep(sw, cut, progress=False)
+    capsys.readouterr()
+    again = sweeps.sweep(sw, cut, resume=True, progress=False, plots=False)
+    err = capsys.readouterr().err
+    assert f"{chunks[0]} is damaged" in err and "recomputed" in err
+    for k, v in res.rollouts.items():
+        assert np.array_equal(again.rollouts[k], v, equal_nan=True), k
+
+
+def test_damaged_manifest_is_named_before_any_compute(swept, tmp_path, capsys):
+    spec, sw, _, out = swept
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "sweep.json").write_text('{"format": 1, "finger')
+    rc = cli.main(["sweep", "--config", str(spec), "--out", str(bad), "--resume"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and f"{bad / 'sweep.json'} is damaged" in err and "--fresh" in err
+
+
 def test_influence_sees_monotone_and_non_monotone_effects():
     rng = np.random.default_rng(0)
     x = rng.uniform(-1, 1, (3, 5000))
@@ -174,7 +206,7 @@ def test_sweep_equals_rollouts_one_by_one(tmp_path):
         for i in (0, 1, 77, 200, 255):
             sim = config.build(config.validate(config.apply_overrides(raw, _stored_row_overrides(res, i))))
             assert sim.config["task"]["constraint"] == sim.config["controller"]["k_a"]
-            one = common.run(sim, key=jax.random.fold_in(k_noise, i)).metrics
+            one = runner.run(sim, key=jax.random.fold_in(k_noise, i)).metrics
             for name in sw.metrics:
                 np.testing.assert_allclose(one[name], res.rollouts[f"metric/{name}"][i], rtol=1e-8, atol=1e-12,
                                            err_msg=f"rollout {i}: {name}")
@@ -185,32 +217,41 @@ def _stored_row_overrides(res, i):
     return [f"{k[6:]}={np.asarray(v[i]).tolist()}" for k, v in res.rollouts.items() if k.startswith("param/")]
 
 
+KILL_AFTER_3_CHUNKS = """
+import os, signal, sys
+from diffctrl import sweep
+sw = sweep.load(sys.argv[1])
+kill = lambda done, n: os.kill(os.getpid(), signal.SIGKILL) if done >= 3 * sw.options["batch"] else True
+sweep.sweep(sw, sys.argv[2], progress=False, plots=False, on_chunk=kill)
+"""
+
+
 def test_kill_then_resume_equals_uninterrupted(tmp_path):
-    spec = write_spec(tmp_path / "spec.toml", n=1600, batch=16, horizon=1.0, trajectories=0)
+    """A real SIGKILL after the third chunk (from the sweep's own callback, no wall-clock
+    polling), then `diffctrl sweep --resume`: the same bits as an uninterrupted run."""
+    spec = write_spec(tmp_path / "spec.toml", n=160, batch=16, horizon=1.0, trajectories=0)
     args = ["--config", spec, "--no-plots", "--no-progress"]
     ref = run_cli(*args, "--out", tmp_path / "ref")
-    victim = run_cli(*args, "--out", tmp_path / "cut")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    victim = subprocess.run([sys.executable, "-c", KILL_AFTER_3_CHUNKS, str(spec), str(tmp_path / "cut")],
+                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert victim.returncode == -signal.SIGKILL, victim.stderr[-2000:]
     chunks = tmp_path / "cut" / "chunks"
-    deadline = time.time() + 600
-    while time.time() < deadline and victim.poll() is None:
-        if chunks.is_dir() and len(list(chunks.glob("*.npz"))) >= 3:
-            break
-        time.sleep(0.05)
-    assert victim.poll() is None, "the sweep ended before it could be killed"
-    victim.send_signal(signal.SIGKILL)
-    victim.wait()
     done = sorted(chunks.glob("*.npz"))
-    assert 3 <= len(done) < 100 and not (tmp_path / "cut" / "rollouts.npz").exists()
+    assert len(done) == 3 and not (tmp_path / "cut" / "rollouts.npz").exists()
     finish(ref)
     finish(run_cli(*args, "--out", tmp_path / "cut", "--resume"))
-    a, b = common.read_npz(tmp_path / "ref" / "rollouts.npz"), common.read_npz(tmp_path / "cut" / "rollouts.npz")
+    a, b = io.read_npz(tmp_path / "ref" / "rollouts.npz"), io.read_npz(tmp_path / "cut" / "rollouts.npz")
     assert a.keys() == b.keys()
     for k in a:
         assert np.array_equal(a[k], b[k], equal_nan=True), k
     sa, sb = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("ref", "cut"))
+    assert sb["provenance"]["argv"][-1] == "--resume"
+    for s in (sa, sb):  # the command lines differ (--out, --resume); nothing else does
+        del s["provenance"]["argv"], s["provenance"]["command"]
     assert sa == sb
     sessions = json.loads((tmp_path / "cut" / "sweep.json").read_text())["sessions"]
-    assert len(sessions) == 1 and 0 < sessions[0]["rollouts"] < 1600  # the resumed part only
+    assert len(sessions) == 1 and sessions[0]["rollouts"] == 160 - 48  # the resumed part only
 
 
 def test_one_and_four_devices_agree(tmp_path):
@@ -222,7 +263,7 @@ def test_one_and_four_devices_agree(tmp_path):
     one = run_cli(*args, "--out", tmp_path / "d1")
     assert "on 4 cpu device(s)" in finish(four)
     assert "on 1 cpu device(s)" in finish(one)
-    a, b = common.read_npz(tmp_path / "d1" / "rollouts.npz"), common.read_npz(tmp_path / "d4" / "rollouts.npz")
+    a, b = io.read_npz(tmp_path / "d1" / "rollouts.npz"), io.read_npz(tmp_path / "d4" / "rollouts.npz")
     assert np.all(a["devices"] == 1) and np.all(b["devices"] == 4)
     for k in a:
         if k.startswith("param/") or k in ("index", "metric/status"):
@@ -247,7 +288,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path):
     assert "on 2 cpu device(s)" in outs[0] and "rollouts" not in outs[1]  # only process 0 reports
     finish(run_cli(*args, "--out", tmp_path / "one",
                    env_extra={"XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2"}))
-    a, b = common.read_npz(tmp_path / "mh" / "rollouts.npz"), common.read_npz(tmp_path / "one" / "rollouts.npz")
+    a, b = io.read_npz(tmp_path / "mh" / "rollouts.npz"), io.read_npz(tmp_path / "one" / "rollouts.npz")
     assert a.keys() == b.keys() and np.all(a["devices"] == 2)
     for k in a:
         assert np.array_equal(a[k], b[k], equal_nan=True), k

@@ -152,8 +152,6 @@ def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[d
     """
     fields = tuple(fields)
     for path in fields:
-        if path == "task.constraint" and cfg["task"]["follow_k_a"]:
-            continue  # accepted for now: sets the bound explicitly (see constraint_follows_k_a)
         check_traceable(cfg, path)
     dtype = _dtype(cfg)
 
@@ -169,8 +167,6 @@ def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[d
             if isinstance(base, list) and v.ndim == 0:
                 v = jnp.broadcast_to(v, (len(base),))
             c[sec][key] = v
-        if "task.constraint" in values and cfg["task"]["follow_k_a"]:
-            c["task"] = dict(c["task"], follow_k_a=False)
         return build_params(c)
 
     return make
