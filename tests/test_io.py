@@ -19,6 +19,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
+def restore_x64():
+    """The tune config asks for float64, which the CLI turns on process-wide: restore it."""
+    import jax
+
+    before = jax.config.jax_enable_x64
+    yield
+    jax.config.update("jax_enable_x64", before)
+
+
+@pytest.fixture
 def umask():
     """Set a umask for one test, restored afterwards."""
     saved = []
@@ -190,7 +200,7 @@ def test_provenance_carries_the_command_line_and_the_commit(tmp_path, capsys, mo
     ["sweep", "--config", str(ROOT / "configs" / "sweep_two_link.toml"), "--set", "sweep.n=8", "--no-progress"],
     ["tune", "--config", str(ROOT / "configs" / "tune_two_link.toml"), "--no-progress"],
 ], ids=lambda a: a[0])
-def test_every_job_refuses_an_out_under_a_file(tmp_path, capsys, job):
+def test_every_job_refuses_an_out_under_a_file(tmp_path, capsys, restore_x64, job):
     (tmp_path / "f").write_text("x")
     assert cli.main([*job, "--out", str(tmp_path / "f" / "out")]) == 2
     err = capsys.readouterr().err
