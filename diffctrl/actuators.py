@@ -13,8 +13,10 @@ Deadzone forms (Eq. (8): U(u) = D_r(u) for u ≥ b_r, 0 for b_l < u < b_r, D_l(u
 * ``"paper"``: Eq. (50), D_r(u) = 2 (u − b_r)(sin u + 1), D_l(u) = (u − b_l)³.  D_r is not
   monotone (zero again at u = 3π/2 + 2πk); its compensation takes the *smallest* root of
   D_r(u) = w, which lies on the rising branch of the first hump of D_r whose peak reaches w
-  (humps located once per rollout; root by safeguarded Newton, warm-started from the
-  previous step's root when it lies on the same branch).  D_l is inverted exactly, u = b_l + cbrt(w).
+  (humps located once per rollout; root by a fixed number of safeguarded Newton steps,
+  started from the previous step's root when that lies on the same branch and is closer).
+  Tolerance |D_r(D_r⁻¹(w)) − w| <= INVERSE_TOL · max(1, |w|) on every path (1e-6 in float64,
+  2e-6 in float32).  D_l is inverted exactly, u = b_l + cbrt(w).
 * ``"linear"``: the standard slope form, D_r(u) = m_r (u − b_r), D_l(u) = m_l (u − b_l).
 * ``"none"``.
 
@@ -34,6 +36,8 @@ import jax.numpy as jnp
 from diffctrl.core import ActuatorOutput, Component
 
 DEADZONE_FORMS = ("none", "paper", "linear")
+# stated tolerance of the paper-form inverse, relative to max(1, |w|) (see _paper_right_inverse)
+INVERSE_TOL = {"float64": 1e-6, "float32": 2e-6}
 
 
 class DeadzoneParams(NamedTuple):
@@ -71,8 +75,8 @@ class ActuatorConfig:
     saturation: bool = True
     inverse_humps: int = 4  # paper form: humps of D_r searched for the smallest root (covers
     # w up to the 4th peak, about 4 (3π/2 + 6π − b_r) N·m: ~70 N·m for b_r = 2.5)
-    newton_steps: int = 3  # paper-form inverse: safeguarded Newton steps from the previous root
-    newton_steps_cold: int = 6  # ... and from the secant / peak-model start
+    newton_steps: int = 6  # paper-form inverse: safeguarded Newton steps, on every path (warm or
+    # cold start): what the stated tolerance needs from the cold start (see _paper_right_inverse)
 
     def __post_init__(self):
         if self.deadzone not in DEADZONE_FORMS:
@@ -138,9 +142,17 @@ def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w, u_warm=None):
     """Smallest u >= b_r with D_r(u) = w, for w > 0 (all joints): safeguarded Newton on the
     rising branch of the first hump whose peak reaches w.
 
-    With ``u_warm`` (the previous step's root) Newton starts there when it lies on the same
-    branch and runs ``cfg.newton_steps`` steps; otherwise it starts from the secant / peak model
-    and runs ``cfg.newton_steps_cold`` steps when no warm start is given at all."""
+    Tolerance, on every path (cold, warm start accepted, warm start rejected):
+    |D_r(u) − w| <= INVERSE_TOL[dtype] · max(1, |w|) — 1e-6 in float64 (reached: ~1e-14) and
+    2e-6 in float32 (reached: ~1e-6, the float32 evaluation floor of D_r near u ~ 20) — for w up to
+    the last located peak (w above it is clipped to that peak: the covered range is
+    ``cfg.inverse_humps``).  The iteration count is fixed (``cfg.newton_steps``, the same on
+    every path), so the cost does not depend on the data and the function jits, vmaps and
+    differentiates (the last step is a Newton step, whose derivative is 1/D_r'(u)).
+
+    The start is the better (smaller residual) of two points of the branch: the secant / peak
+    model, and ``u_warm`` (the previous step's root) when it lies on this branch.  A rejected
+    warm start (w crossed a peak onto another hump, or jumped) thus costs nothing in accuracy."""
     start, peak_u, peak, curv = humps
     # the first hump whose peak reaches w (select chain, not a gather: it vectorises and fuses)
     lo, hi, top, c = start[:, -1], peak_u[:, -1], peak[:, -1], curv[:, -1]
@@ -154,15 +166,15 @@ def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w, u_warm=None):
     secant = lo + (hi - lo) * w / jnp.maximum(top, 1e-12)
     quad = jnp.clip(hi - jnp.sqrt(2.0 * (top - w) / c), lo, hi)
     u = jnp.where(w > 0.5 * top, quad, secant)
-    if u_warm is None:
-        steps = cfg.newton_steps_cold
-    else:
-        steps = cfg.newton_steps
-        u = jnp.where((u_warm >= lo) & (u_warm <= hi), u_warm, u)
-    for _ in range(steps):
+    if u_warm is not None:
+        on_branch = (u_warm >= lo) & (u_warm <= hi)
+        better = jnp.abs(_D_r(u_warm, b_r) - w) < jnp.abs(_D_r(u, b_r) - w)
+        u = jnp.where(on_branch & better, u_warm, u)
+    for _ in range(cfg.newton_steps):
         r = _D_r(u, b_r) - w
         lo, hi = jnp.where(r < 0, u, lo), jnp.where(r < 0, hi, u)
-        nxt = u - r / jnp.where(jnp.abs(_dD_r(u, b_r)) > 1e-9, _dD_r(u, b_r), 1e-9)
+        d = _dD_r(u, b_r)
+        nxt = u - r / jnp.where(jnp.abs(d) > 1e-9, d, 1e-9)
         u = jnp.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi))
     return u
 

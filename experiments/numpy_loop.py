@@ -94,9 +94,9 @@ def reference(P, t):
     return (P.off + (P.amp * s).sum(-1), (P.amp * P.w * c).sum(-1), -(P.amp * P.w * P.w * s).sum(-1))
 
 
-def deadzone_inverse(P, w, u_warm, newton_steps=3):
-    """Smallest-root inverse of the paper deadzone (hump + safeguarded Newton warm-started from
-    the previous command), (B, 2)."""
+def deadzone_inverse(P, w, u_warm, newton_steps=6):
+    """Smallest-root inverse of the paper deadzone (hump + 6 safeguarded Newton steps from the
+    better of the previous command and the secant / peak model), (B, 2)."""
     start, peak_u, peak, curv = P.humps
     pos = w > 0
     ww = np.where(pos, w, 1.0)
@@ -107,7 +107,8 @@ def deadzone_inverse(P, w, u_warm, newton_steps=3):
     secant = lo + (hi - lo) * ww / np.maximum(top, 1e-12)
     quad = np.clip(hi - np.sqrt(2 * (top - ww) / c), lo, hi)
     u = np.where(ww > 0.5 * top, quad, secant)
-    u = np.where((u_warm >= lo) & (u_warm <= hi), u_warm, u)
+    better = np.abs(_D(u_warm, P.b_r) - ww) < np.abs(_D(u, P.b_r) - ww)
+    u = np.where((u_warm >= lo) & (u_warm <= hi) & better, u_warm, u)
     for _ in range(newton_steps):
         r = _D(u, P.b_r) - ww
         lo, hi = np.where(r < 0, u, lo), np.where(r < 0, hi, u)

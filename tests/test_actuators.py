@@ -74,15 +74,48 @@ def test_hysteresis_loop_is_rate_independent_and_encloses_area(x64):
     assert np.all(np.isfinite(phi)) and np.max(np.abs(phi)) < 20.0
 
 
+def _warm_chain(cfg, p, w):
+    """The loop's use of the inverse: warm-started from the previous answer, step by step."""
+    humps = actuators.paper_humps(cfg, p.b_r)
+    step = lambda u_prev, wi: (lambda u: (u, u[0]))(actuators.deadzone_inverse(cfg, p, wi[None], humps, u_prev))
+    return jax.lax.scan(step, jnp.zeros(1, w.dtype), w)[1]
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_inverse_meets_its_tolerance_on_the_warm_path_across_hump_peaks(x64, dtype):
+    """Sweeping w slowly up and down through the first three hump peaks (1.349, 22.1, 46.9 N·m)
+    and with random jumps, warm-started as in the loop: |D(D⁻¹(w)) − w| <= tol·max(1, |w|) at
+    every step (the cold path too), and the root is the smallest one."""
+    cfg = actuators.ActuatorConfig(deadzone="paper", inverse_humps=5)
+    dt = jnp.dtype(dtype)
+    v = lambda x: jnp.full((1,), x, dt)
+    p = actuators.DeadzoneParams(v(2.5), v(-4.5), v(1.0), v(1.0))
+    tol = actuators.INVERSE_TOL[dtype]
+    peaks = np.asarray(actuators.paper_humps(cfg, p.b_r)[2])[0, :3]
+    near = np.concatenate([pk + np.linspace(-2e-3, 2e-3, 401) for pk in peaks])  # slow crossings
+    up = np.sort(np.concatenate([np.linspace(0.01, 55.0, 20001), near]))
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(np.concatenate([up, up[::-1], rng.uniform(0.01, 55.0, 4000)]), dt)
+    D = jax.vmap(lambda u: actuators.deadzone("paper", p, u[None])[0])
+    for u in (_warm_chain(cfg, p, w), jax.vmap(lambda x: actuators.deadzone_inverse(cfg, p, x[None])[0])(w)):
+        err = np.abs(np.asarray(D(u), np.float64) - np.asarray(w, np.float64))
+        assert np.all(err <= tol * np.maximum(1.0, np.abs(np.asarray(w)))), (err.max(), np.asarray(w)[err.argmax()])
+        # smallest root: D_r stays below w on [b_r, u) (it crosses w for the first time at u)
+        uu = np.asarray(u, np.float64)[::50]
+        ww = np.asarray(w, np.float64)[::50]
+        s = np.linspace(0.0, 1.0, 2001)[None, :]
+        grid = 2.5 + (uu[:, None] - 2.5) * s[:, :-10]  # up to 0.5 % below the root
+        below = 2 * (grid - 2.5) * (np.sin(grid) + 1)
+        assert np.all(below < ww[:, None] * (1 + 1e-9)), "a smaller root was skipped"
+
+
 def test_warm_started_compensation_in_a_loop(x64):
-    """Stepping a torque demand that crosses hump peaks: applied = demanded, exactly except for
-    one or two steps at each switch to another hump of D_r (cold start, < 0.1 N·m)."""
+    """Stepping a torque demand that crosses hump peaks through the actuator component:
+    applied = demanded at every step, hump switches included (no tolerance for a switch)."""
     act = actuators.make_actuator(actuators.ActuatorConfig(deadzone="paper", inverse_humps=5))
     p = params(n=1)
     t = jnp.arange(0.0, 1.0, 1e-4)
     w = (30 * jnp.sin(2 * np.pi * t) + 20 * jnp.sin(7 * t))[:, None]
     _, applied = jax.lax.scan(lambda s, x: (lambda r: (r[0], r[1].applied))(act.step(p, s, x)), act.init(p), w)
     err = np.abs(np.asarray(applied - w))[:, 0]
-    assert err.max() < 0.1
-    bad = np.flatnonzero(err > 1e-6)
-    assert len(bad) <= 8, bad  # 5 hump switches of this demand, at most 2 steps each
+    assert err.max() <= actuators.INVERSE_TOL["float64"] * 50.0, err.max()
