@@ -141,7 +141,7 @@ RUN = {
     "steady_start": Field("float", 5.0, nonneg=True, doc="start of the steady-state window (s)"),
     "save_every": Field("int", 100, positive=True, doc="trajectory decimation for plots"),
     "dtype": Field("str", "float32", choices=("float32", "float64")),
-    "seed": Field("int", 0, nonneg=True),
+    "seed": Field("int", 0, nonneg=True, doc="in [0, 2^32)"),
     "unroll": Field("int", 1, positive=True, doc="lax.scan unroll factor"),
 }
 DISTURBANCE = {
@@ -181,7 +181,9 @@ REFERENCE = {
     "offset": Field("vec", []), "amplitude": Field("matrix", []),
     "omega": Field("matrix", []), "phase": Field("matrix", []),
 }
-TASK = {"constraint": Field("vec", [], doc="output bound |q_i| < constraint_i (default: k_a)")}
+TASK = {"constraint": Field("vec", [], doc="output bound |q_i| < constraint_i (default: k_a)"),
+        "track_fail_deg": Field("float", 180.0, positive=True,
+                                doc="status 'tracking lost' when some |e_i| exceeds this in the steady window")}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -387,6 +389,11 @@ def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
     if run["steady_start"] >= run["horizon"]:
         raise ConfigError(f"run.steady_start = {run['steady_start']} must be below run.horizon = {run['horizon']}")
     steps = int(round(n_steps))
+    if math.ceil(run["steady_start"] / run["dt"] - 1e-9) >= steps:  # no step k with k dt >= steady_start
+        raise ConfigError(f"run.steady_start = {run['steady_start']} leaves the steady window empty: the last step "
+                          f"starts at {(steps - 1) * run['dt']:g} s (run.horizon = {run['horizon']}, run.dt = {run['dt']})")
+    if run["seed"] >= 2 ** 32:
+        raise ConfigError(f"run.seed must be in [0, 2^32), got {run['seed']}")
     if steps % run["save_every"]:
         raise ConfigError(f"run.save_every = {run['save_every']} must divide the {steps} steps of the horizon")
 
@@ -493,7 +500,7 @@ def build_loop(cfg: dict) -> core.Loop:
     loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
                                sample_every=run["sample_every"], steady_start=run["steady_start"],
                                save_every=run["save_every"], noise=cfg["noise"]["position_std"] > 0,
-                               unroll=run["unroll"])
+                               unroll=run["unroll"], track_fail_deg=cfg["task"]["track_fail_deg"])
     return core.make_loop(loop_cfg, plant=plant, actuator=actuators.make_actuator(acfg),
                           observer=hybrid.make_hybrid_observer(ocfg, model), controller=controller,
                           reference=references.sum_of_sines)

@@ -14,7 +14,9 @@ path (sizes, flags, integrator choices) lives in the frozen, hashable config clo
 factory.
 
 :func:`make_loop` wires reference -> observer -> controller -> actuator -> plant into one step,
-and :func:`rollout` runs it with ``lax.scan``.  Time stepping per control step k (t_k = k dt):
+and :func:`rollout` runs it with ``lax.scan``.  Time stepping per control step k (t_k = k dt,
+k counted from ``LoopConfig.k0``; t_k is exact whatever the dtype: an integer step count turned
+into a compensated :class:`~diffctrl.timebase.Time`, which the plant and the time signals get):
 
 1. measure y_k = q(t_k) (+ noise), held for ``sample_every`` control steps (multi-rate sampling);
 2. advance the observer (explicit Euler) with y_k and the model torque of step k-1;
@@ -28,12 +30,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from diffctrl import metrics as metrics_lib
+from diffctrl import timebase
 
 
 class Component(NamedTuple):
@@ -70,7 +74,7 @@ class ObserverOutput(NamedTuple):
 
 
 class ControllerInput(NamedTuple):
-    t: jax.Array  # () time
+    t: jax.Array  # () time, rounded to the dtype (the reference is already evaluated exactly)
     y: jax.Array  # (n,) latest measurement
     obs: ObserverOutput
     ref: Reference
@@ -86,7 +90,7 @@ class ActuatorOutput(NamedTuple):
 
 class PlantInput(NamedTuple):
     tau: jax.Array  # (n,) applied joint torque, held over the step
-    t: jax.Array  # () start time of the step
+    t: Any  # start time of the step: a timebase.Time in the loop (t + c works), or a float
 
 
 class PlantOutput(NamedTuple):
@@ -116,10 +120,23 @@ class LoopConfig:
     # per step, memory ∝ n_steps); S > 1 remats segments of S steps (one carry per segment plus
     # one segment's residuals, memory ∝ n_steps/S + S, smallest near S = √n_steps).
     checkpoint_segment: int = 0
+    # index of the first control step: the run covers t in [k0 dt, (k0 + n_steps) dt), with the
+    # plant starting from its initial state at t = k0 dt; the steady window starts steady_start
+    # after the run's start (long-time behaviour in a short run; k0 + n_steps < 2^31)
+    k0: int = 0
+    track_fail_deg: float = metrics_lib.TRACK_FAIL_DEG  # status "tracking lost" when a steady |e_i| exceeds it
 
     def __post_init__(self):
         if self.n_steps % self.save_every:
             raise ValueError(f"n_steps={self.n_steps} is not a multiple of save_every={self.save_every}")
+        if not 0 <= self.k0 < 2 ** 31 - self.n_steps:
+            raise ValueError(f"k0={self.k0} must lie in [0, 2^31 - n_steps)")
+
+    @property
+    def steady_step(self) -> int:
+        """First step of the steady window: the smallest k >= 0 with k dt >= steady_start (a
+        steady_start within 1e-9 dt of a step counts as that step); n_steps if none."""
+        return min(self.n_steps, max(0, math.ceil(self.steady_start / self.dt - 1e-9)))
 
 
 class LoopParams(NamedTuple):
@@ -207,7 +224,8 @@ def _init_carry(loop: Loop, params: LoopParams) -> Carry:
 def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, StepRecord]:
     cfg = loop.config
     dtype = carry.y_held.dtype
-    t = (k * cfg.dt).astype(dtype)
+    time = timebase.at_step(k + cfg.k0, cfg.dt, dtype)  # exact t_k (integer step count)
+    t = time.value
 
     # 1. measurement (zero-order-held every `sample_every` steps)
     q_true, qd_true = carry.plant.q, carry.plant.qd
@@ -225,19 +243,19 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, 
     obs_state, obs = loop.observer.step(params.observer, carry.observer,
                                         ObserverInput(y=y, tau=carry.tau_model, fresh=fresh))
     # 3. control at t_k
-    ref = loop.reference(params.reference, t)
+    ref = loop.reference(params.reference, time)
     ctrl_state, tau_cmd = loop.controller.step(params.controller, carry.controller,
                                                ControllerInput(t=t, y=y, obs=obs, ref=ref))
     # 4. actuator chain
     act_state, act = loop.actuator.step(params.actuator, carry.actuator, tau_cmd)
     # 5. plant over [t_k, t_k + dt]
-    plant_state, pout = loop.plant.step(params.plant, carry.plant, PlantInput(tau=act.applied, t=t))
+    plant_state, pout = loop.plant.step(params.plant, carry.plant, PlantInput(tau=act.applied, t=time))
 
     # lumped disturbance actually felt at step k-1 (acceleration level), for the observer error
     d_true = carry.qdd_prev - obs.f
     e = q_true - ref.xd
     acc = metrics_lib.update(
-        carry.acc, t=t, steady_start=cfg.steady_start, e=e, q=q_true, constraint=params.constraint,
+        carry.acc, steady=k >= cfg.steady_step, e=e, q=q_true, constraint=params.constraint,
         qd_err=obs.qd_hat - qd_true, qdd_err=obs.qdd_hat - pout.qdd, d_err=obs.d_hat - d_true,
         tau_cmd=tau_cmd, tau_prev=carry.tau_prev, tau_applied=act.applied, saturated=act.saturated, excess=act.excess,
         first=(k == 0))
@@ -298,5 +316,77 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
         carry, _ = jax.lax.scan(body_no_rec, carry, ks, unroll=cfg.unroll)
         traj = None
     m = metrics_lib.finalize(carry.acc, n_steps=cfg.n_steps, dt=cfg.dt, steady_start=cfg.steady_start,
-                             constraint=params.constraint)
+                             constraint=params.constraint, track_fail_deg=cfg.track_fail_deg)
     return RolloutResult(metrics=m, trajectory=traj)
+
+
+# ----------------------------------------------------------------------------------------------
+# Memory needed by a rollout, checked before anything is allocated or compiled.
+
+
+class ResourceError(ValueError):
+    """A run that cannot fit in memory (one line naming the fields to change)."""
+
+
+HOST_COPIES = 2  # a recorded trajectory lives on the device and once more on the host (np.asarray)
+
+
+def estimate_rollout_bytes(config: LoopConfig, dtype, *, batch: int = 1, trajectory: bool = True) -> int:
+    """Bytes the recorded output of ``batch`` rollouts takes: (n_steps / save_every) saved
+    samples × the :class:`StepRecord` fields (``t`` a scalar, the others (n,)) × the dtype size
+    × batch.  Metrics mode keeps no trajectory: its carry (a few kB) is not counted."""
+    if not trajectory:
+        return 0
+    n_saved = config.n_steps // config.save_every
+    per_sample = 1 + (len(StepRecord._fields) - 1) * config.n_joints
+    return int(n_saved) * per_sample * jnp.dtype(dtype).itemsize * int(batch)
+
+
+def available_memory_bytes() -> int | None:
+    """Memory a run may use now: the host's MemAvailable (/proc/meminfo, else os.sysconf), and
+    on an accelerator also the device's free memory; the smaller.  None if unknown."""
+    import os
+
+    host = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    host = int(line.split()[1]) * 1024
+                    break
+    except OSError:
+        pass
+    if host is None:
+        try:
+            host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            host = None
+    sizes = [host] if host else []
+    try:
+        dev = jax.devices()[0]
+        stats = dev.memory_stats() if dev.platform != "cpu" else None
+        if stats and "bytes_limit" in stats:
+            sizes.append(int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)))
+    except Exception:  # noqa: BLE001 (a backend without memory stats: the host figure stands)
+        pass
+    return min(sizes) if sizes else None
+
+
+def _gb(x: float) -> str:
+    return f"{x / 1e9:.2f} GB" if x >= 1e8 else f"{x / 1e6:.1f} MB"
+
+
+def check_rollout_memory(config: LoopConfig, dtype, *, batch: int = 1, trajectory: bool = True,
+                         available: int | None = None, fraction: float = 0.8) -> int:
+    """Refuse (:class:`ResourceError`, one line) a rollout whose recorded output, device and host
+    copy (:data:`HOST_COPIES`), would exceed ``fraction`` of the available memory; returns the
+    estimate in bytes.  Call it before jitting (it only reads the config)."""
+    need = HOST_COPIES * estimate_rollout_bytes(config, dtype, batch=batch, trajectory=trajectory)
+    avail = available_memory_bytes() if available is None else available
+    if avail is not None and need > fraction * avail:
+        n_saved = config.n_steps // config.save_every
+        raise ResourceError(
+            f"run.horizon = {config.n_steps * config.dt:g} s with run.save_every = {config.save_every} records "
+            f"{n_saved} samples per rollout: the trajectory of {batch} rollout(s) needs ~{_gb(need)} "
+            f"(device + host copy) but {_gb(avail)} is available: raise run.save_every or shorten run.horizon")
+    return need

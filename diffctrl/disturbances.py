@@ -13,6 +13,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffctrl import timebase
+
 
 class DisturbanceParams(NamedTuple):
     amplitude: jax.Array  # (n,) N·m
@@ -22,5 +24,7 @@ class DisturbanceParams(NamedTuple):
 
 
 def external_torque(p: DisturbanceParams, t) -> jax.Array:
-    """τ_d(t) of Eq. (48), shape (n,)."""
-    return p.amplitude * (1.0 - jnp.exp(-p.rise_rate * t)) * jnp.sin(p.omega * t + p.phase)
+    """τ_d(t) of Eq. (48), shape (n,); t a float or an exact :class:`~diffctrl.timebase.Time`
+    (then the phase is reduced mod 2π exactly, see :func:`diffctrl.timebase.phase`)."""
+    t_val = t.value if isinstance(t, timebase.Time) else t
+    return p.amplitude * (1.0 - jnp.exp(-p.rise_rate * t_val)) * jnp.sin(timebase.phase(p.omega, t, p.phase))

@@ -4,6 +4,7 @@ All sums are per joint, shape (n,).  :func:`finalize` turns them into the report
 
 * ``mae_deg``, ``rmse_deg``: mean absolute / root-mean-square tracking error over the whole run;
 * ``mae_steady_deg``, ``rmse_steady_deg``: the same over the window t >= ``steady_start``;
+  ``max_err_steady_deg``: the largest |e_i| over that window;
 * ``max_abs_q`` and ``constraint_ratio`` (max |q_i| / bound_i), ``constraint_violated``;
 * ``tau_peak``, ``tau_rms`` (applied torque), ``sat_frac`` (fraction of steps at the limit);
 * ``qd_err_rms``, ``qdd_err_rms``, ``d_err_rms`` (observer errors, steady window);
@@ -11,7 +12,20 @@ All sums are per joint, shape (n,).  :func:`finalize` turns them into the report
   ``chatter`` (mean (Delta tau_cmd)^2), ``chatter_steady`` (the same over the steady window),
   ``overload`` (mean squared excess of the demanded torque over the actuator limit),
   ``breach`` (mean squared excess of |q| over the bound);
-* ``status``: 0 ok, 1 non-finite, 2 barrier breached (non-finite wins).
+* ``status`` (:data:`STATUS_NAMES`), the first that applies of: 1 non-finite, 2 barrier
+  breached, 4 empty steady window (no step with t >= ``steady_start``: the steady metrics are
+  NaN, never 0; config validation refuses such a window), 3 tracking lost (some joint's error
+  |e_i| exceeds ``track_fail_deg`` inside the steady window), else 0 ok.  Every status but ok
+  is a failure.
+
+Tracking lost: an arm that spins or falls away from the reference with |q| still inside a loose
+barrier (the default k_a = 100 rad) is not a result to average.  The threshold
+(``task.track_fail_deg``, default :data:`TRACK_FAIL_DEG` = 180°) is half a turn: no joint that
+still follows the reference is that far from it after the transient (the paper case starts 115°
+away and is within 0.01° after 5 s; short test windows that open inside the start-up transient
+stay below it), while a joint that spins passes it within one turn.  A steady-MAE criterion
+was rejected: any threshold low enough to be useful (1–10°) flags short runs whose window
+still holds the start-up transient.
 """
 from __future__ import annotations
 
@@ -20,8 +34,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-STATUS_OK, STATUS_NONFINITE, STATUS_BREACHED = 0, 1, 2
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_NONFINITE: "non-finite", STATUS_BREACHED: "barrier breached"}
+STATUS_OK, STATUS_NONFINITE, STATUS_BREACHED, STATUS_TRACKING_LOST, STATUS_NO_WINDOW = 0, 1, 2, 3, 4
+STATUS_NAMES = {STATUS_OK: "ok", STATUS_NONFINITE: "non-finite", STATUS_BREACHED: "barrier breached",
+                STATUS_TRACKING_LOST: "tracking lost", STATUS_NO_WINDOW: "empty steady window"}
+N_STATUS = len(STATUS_NAMES)  # codes are 0 .. N_STATUS - 1 (np.bincount(status, minlength=N_STATUS))
+TRACK_FAIL_DEG = 180.0  # default tracking-failure threshold on max |e_i| over the steady window (see above)
 RAD2DEG = 180.0 / 3.141592653589793
 
 
@@ -45,17 +62,19 @@ class Accumulator(NamedTuple):
     sum_sq_d_err: jax.Array
     finite: jax.Array
     sum_sq_dtau_ss: jax.Array
+    max_abs_e_ss: jax.Array  # max |e| over the steady window (tracking-lost status)
 
 
 def init(n: int, dtype) -> Accumulator:
     z = jnp.zeros((n,), dtype)
     return Accumulator(z, z, z, z, jnp.zeros((), dtype), z, z, z, z, z, z, z, z, z, z, z, z,
-                       jnp.ones((), bool), z)
+                       jnp.ones((), bool), z, z)
 
 
-def update(acc: Accumulator, *, t, steady_start, e, q, constraint, qd_err, qdd_err, d_err,
+def update(acc: Accumulator, *, steady, e, q, constraint, qd_err, qdd_err, d_err,
            tau_cmd, tau_prev, tau_applied, saturated, excess, first) -> Accumulator:
-    ss = (t >= steady_start).astype(e.dtype)
+    """Add one control step; ``steady`` (bool) says whether it lies in the steady window."""
+    ss = jnp.asarray(steady).astype(e.dtype)
     ratio = jnp.abs(q) / constraint
     dtau = jnp.where(first, 0.0, tau_cmd - tau_prev)
     finite = acc.finite & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(tau_cmd))
@@ -79,20 +98,31 @@ def update(acc: Accumulator, *, t, steady_start, e, q, constraint, qd_err, qdd_e
         sum_sq_d_err=acc.sum_sq_d_err + ss * d_err * d_err,
         finite=finite,
         sum_sq_dtau_ss=acc.sum_sq_dtau_ss + ss * dtau * dtau,
+        max_abs_e_ss=jnp.maximum(acc.max_abs_e_ss, ss * jnp.abs(e)),
     )
 
 
-def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, constraint) -> dict:
-    """Turn the sums into metrics (a dict of arrays; per joint where it makes sense)."""
+def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, constraint,
+             track_fail_deg: float = TRACK_FAIL_DEG) -> dict:
+    """Turn the sums into metrics (a dict of arrays; per joint where it makes sense).
+
+    An empty steady window gives NaN steady metrics and status "empty steady window"."""
     n = jnp.asarray(n_steps, acc.sum_abs_e.dtype)
-    n_ss = jnp.maximum(acc.n_ss, 1.0)
+    empty = acc.n_ss <= 0
+    n_ss = jnp.where(empty, jnp.nan, acc.n_ss)
     violated = jnp.any(acc.max_ratio >= 1.0)
     finite = acc.finite & jnp.all(jnp.isfinite(acc.sum_sq_e))
-    status = jnp.where(~finite, STATUS_NONFINITE, jnp.where(violated, STATUS_BREACHED, STATUS_OK))
+    mae_steady = acc.sum_abs_e_ss / n_ss * RAD2DEG
+    max_err_steady = acc.max_abs_e_ss * RAD2DEG
+    lost = jnp.max(max_err_steady) > track_fail_deg
+    status = jnp.where(~finite, STATUS_NONFINITE, jnp.where(
+        violated, STATUS_BREACHED, jnp.where(empty, STATUS_NO_WINDOW, jnp.where(
+            lost, STATUS_TRACKING_LOST, STATUS_OK))))
     return {
         "mae_deg": acc.sum_abs_e / n * RAD2DEG,
         "rmse_deg": jnp.sqrt(acc.sum_sq_e / n) * RAD2DEG,
-        "mae_steady_deg": acc.sum_abs_e_ss / n_ss * RAD2DEG,
+        "mae_steady_deg": mae_steady,
+        "max_err_steady_deg": jnp.where(empty, jnp.nan, max_err_steady),
         "rmse_steady_deg": jnp.sqrt(acc.sum_sq_e_ss / n_ss) * RAD2DEG,
         "mse": jnp.mean(acc.sum_sq_e / n),
         "mse_steady": jnp.mean(acc.sum_sq_e_ss / n_ss),
@@ -113,3 +143,11 @@ def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, 
         "d_err_rms": jnp.sqrt(acc.sum_sq_d_err / n_ss),
         "status": status.astype(jnp.int32),
     }
+
+
+def status_counts(status) -> dict:
+    """{status name: count} over an array of status codes, every status listed (0 included)."""
+    import numpy as np
+
+    counts = np.bincount(np.asarray(status, np.int64).ravel(), minlength=N_STATUS)
+    return {STATUS_NAMES[s]: int(counts[s]) for s in range(N_STATUS)}

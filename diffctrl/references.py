@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffctrl import timebase
 from diffctrl.core import Reference
 
 
@@ -29,8 +30,11 @@ class SumOfSinesParams(NamedTuple):
 
 
 def sum_of_sines(p: SumOfSinesParams, t) -> Reference:
-    """x_d, ẋ_d, ẍ_d at time t, each (n,)."""
-    arg = p.omega * t + p.phase
+    """x_d, ẋ_d, ẍ_d at time t (a float or an exact :class:`~diffctrl.timebase.Time`), each (n,).
+
+    With a Time the phases ω t + φ are reduced mod 2π in compensated arithmetic, so a float32
+    reference is as accurate at t = 1e4 s as at t = 1 s."""
+    arg = timebase.phase(p.omega, t, p.phase)
     s, c = jnp.sin(arg), jnp.cos(arg)
     xd = p.offset + jnp.sum(p.amplitude * s, axis=-1)
     xd_dot = jnp.sum(p.amplitude * p.omega * c, axis=-1)
