@@ -1,0 +1,44 @@
+"""A representative subset of the bad-input corpus (experiments/bad_inputs_cases.py), run in
+process through diffctrl.cli.main: exit 2, one line ``error: ...``, no traceback.  The whole
+corpus (88 cases, subprocesses, kills, damaged checkpoints) is experiments/bad_inputs.py."""
+import sys
+from pathlib import Path
+
+import pytest
+
+from diffctrl import cli
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import bad_inputs_cases  # noqa: E402
+
+BY_NAME = {c.name: c for c in bad_inputs_cases.CASES}
+PENDING = {  # defects owned by other parts of the redesign; strict=False: they pass once merged
+    "toml_non_utf8": "config loading (part A): UnicodeDecodeError",
+    "type_custom_reference_without_offset": "config validation (part A): custom reference keys",
+    "nan_in_reference_matrix": "config validation (part A): NaN in reference matrices",
+    "out_is_an_existing_file": "output folders (part B): --out checked before compiling",
+}
+SUBSET = ["toml_unclosed_table", "toml_duplicate_key", "toml_non_utf8", "config_unknown_key",
+          "type_horizon_string", "type_custom_reference_without_offset", "set_without_equals",
+          "nan_gain", "nan_in_reference_matrix", "bound_steady_start_in_last_step", "bound_seed_2_32",
+          "bound_seed_2_63", "bound_k_a_below_reference", "out_is_an_existing_file"]
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=PENDING[n], strict=False))
+                                  if n in PENDING else n for n in SUBSET])
+def test_bad_input_gives_one_error_line_and_exit_2(name, tmp_path, monkeypatch, capsys):
+    case = BY_NAME[name]
+    assert case.cli and case.expect == "error"
+    monkeypatch.chdir(tmp_path)
+    prep = case.setup(tmp_path) if case.setup else None
+    argv = case.argv(tmp_path, prep) if callable(case.argv) else list(case.argv)
+    rc = cli.main(argv)  # an exception escaping here is the traceback the user would see
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == 2, err
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert "Traceback" not in err[0]
+
+
+def test_the_corpus_is_large_and_named_uniquely():
+    names = [c.name for c in bad_inputs_cases.CASES]
+    assert len(names) >= 60 and len(set(names)) == len(names)
