@@ -68,7 +68,8 @@ def build_loop(cfg: dict) -> core.Loop:
     make = lambda name: kinds.SECTIONS[name].make(cfg[name], ctx)
     loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
                                sample_every=run["sample_every"], steady_start=run["steady_start"],
-                               save_every=run["save_every"], noise=cfg["noise"]["enabled"], unroll=run["unroll"])
+                               save_every=run["save_every"], noise=cfg["noise"]["enabled"], unroll=run["unroll"],
+                               track_fail_deg=cfg["task"]["track_fail_deg"])
     return core.make_loop(loop_cfg, plant=plant, actuator=make("actuator"), observer=make("observer"),
                           controller=kinds.controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx),
                           reference=make("reference"))

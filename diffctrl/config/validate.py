@@ -2,6 +2,8 @@
 fields, defaults filled, cross-section facts checked (horizon / dt, the barrier's feasibility)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from diffctrl.config import kinds
@@ -26,6 +28,9 @@ def _run(raw: dict) -> dict:
     if run["steady_start"] >= run["horizon"]:
         raise ConfigError(f"run.steady_start = {run['steady_start']} must be below run.horizon = {run['horizon']}")
     steps = int(round(n_steps))
+    if math.ceil(run["steady_start"] / run["dt"] - 1e-9) >= steps:  # no step k with k dt >= steady_start
+        raise ConfigError(f"run.steady_start = {run['steady_start']} leaves the steady window empty: the last step "
+                          f"starts at {(steps - 1) * run['dt']:g} s (run.horizon = {run['horizon']}, run.dt = {run['dt']})")
     if steps % run["save_every"]:
         raise ConfigError(f"run.save_every = {run['save_every']} must divide the {steps} steps of the horizon")
     return run

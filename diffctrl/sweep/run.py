@@ -80,7 +80,7 @@ def _sweep(sw, store, resume, fresh, devices, progress, plots, on_chunk):
         t0 = time.perf_counter()
         compiled, sharded = chunk_fn(sw, mesh, width)
         timing["compile_s"] = time.perf_counter() - t0
-        status = np.zeros(3, np.int64)
+        status = np.zeros(metrics_lib.N_STATUS, np.int64)
         bar = tqdm(total=n, initial=n - n_todo, unit="rollout", dynamic_ncols=True,
                    desc="sweep", disable=not (progress and lead), smoothing=0.1)
         t0 = time.perf_counter()
@@ -97,7 +97,7 @@ def _sweep(sw, store, resume, fresh, devices, progress, plots, on_chunk):
                 store.write_chunk(lo, hi, rows)
             elif not store:
                 memory.append(rows)
-            status += np.bincount(rows["metric/status"], minlength=3)[:3]
+            status += np.bincount(rows["metric/status"], minlength=metrics_lib.N_STATUS)
             count += hi - lo
             bar.update(hi - lo)
             bar.set_postfix({metrics_lib.STATUS_NAMES[s]: int(c) for s, c in enumerate(status)}, refresh=False)

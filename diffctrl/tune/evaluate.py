@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import config as config_lib
-from diffctrl import core, io
+from diffctrl import core, io, metrics as metrics_lib
 from diffctrl.tune.problem import Problem
 
 
@@ -70,6 +70,6 @@ def report(problem: Problem, res: dict) -> dict:
             "mae_steady_deg": h["mae_steady_deg"],
             "tau_peak_max": h["tau_peak"].max(axis=0),
             "constraint_ratio_max": h["constraint_ratio"].max(axis=0),
-            "breached": int(np.sum(h["status"] == 2)),
+            "breached": int(np.sum(h["status"] == metrics_lib.STATUS_BREACHED)),
         }
     return io.to_jsonable(out)
