@@ -82,13 +82,13 @@ def test_tracking_lost_in_a_batch_counts_as_failure():
 
 @pytest.mark.parametrize("seed", [2 ** 32, 2 ** 32 + 5, 2 ** 63, 2 ** 70])
 def test_seeds_outside_the_documented_range_are_refused(seed):
-    with pytest.raises(config.ConfigError, match=r"run.seed must be in \[0, 2\^32\)"):
+    with pytest.raises(config.ConfigError, match=r"run.seed must be in \[0, 4294967296\)"):
         config.load(None, SHORT + [f"run.seed={seed}"])
 
 
 def test_largest_seed_is_accepted_and_distinct_from_seed_zero():
-    a = config.load(None, SHORT + ["run.seed=4294967295", "noise.position_std=1e-3"])
-    b = config.load(None, SHORT + ["run.seed=0", "noise.position_std=1e-3"])
+    a = config.load(None, SHORT + ["run.seed=4294967295", "noise.enabled=true", "noise.position_std=1e-3"])
+    b = config.load(None, SHORT + ["run.seed=0", "noise.enabled=true", "noise.position_std=1e-3"])
     run = lambda s: jax.jit(lambda p, k: core.rollout(s.loop, p, k).metrics)(s.params, jax.random.PRNGKey(s.seed))
     assert float(run(a)["mae_deg"][0]) != float(run(b)["mae_deg"][0])
 
