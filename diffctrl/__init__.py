@@ -9,21 +9,61 @@ Quick start::
 
 Components are factories returning pure ``(init, step)`` pairs (see :mod:`diffctrl.core`);
 ``rollout`` composes them with ``lax.scan``; batch with ``jax.vmap``, differentiate with
-``jax.grad`` — ``param_builder`` maps config fields (e.g. ``"controller.k_1"``) to params.
+``jax.grad`` — ``param_builder`` maps config fields (e.g. ``"controller.k_1"``) to params, and
+``check_grad`` compares a gradient with central differences.
+
+``import diffctrl`` has no side effects: it imports neither jax nor any submodule until a name
+is first used (PEP 562), and it never touches ``XLA_FLAGS``.  The ``diffctrl`` command applies
+diffctrl's default XLA flags itself; a library user gets the same with
+``from diffctrl import xla_flags; xla_flags.apply_defaults()`` *before* importing jax (see
+:mod:`diffctrl.xla_flags`).
 """
-import sys as _sys
+from __future__ import annotations
 
-if "jax" not in _sys.modules:  # XLA reads its flags when jax is first imported
-    from diffctrl import xla_flags as _xla_flags
+import importlib as _importlib
+import importlib.metadata as _metadata
 
-    _xla_flags.apply_defaults()
+try:  # one version, from the package metadata (pyproject.toml)
+    __version__ = _metadata.version("diffctrl")
+except _metadata.PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
 
-from diffctrl.config import ConfigError, build, build_loop, build_params, param_builder, validate
-from diffctrl.config import load as load_config
-from diffctrl.core import Component, LoopConfig, LoopParams, RolloutResult, make_loop, rollout
+# name -> (module, attribute); None: the name is the module itself
+_ATTRS = {
+    "Component": ("diffctrl.core", "Component"),
+    "LoopConfig": ("diffctrl.core", "LoopConfig"),
+    "LoopParams": ("diffctrl.core", "LoopParams"),
+    "RolloutResult": ("diffctrl.core", "RolloutResult"),
+    "make_loop": ("diffctrl.core", "make_loop"),
+    "rollout": ("diffctrl.core", "rollout"),
+    "ConfigError": ("diffctrl.config", "ConfigError"),
+    "build": ("diffctrl.config", "build"),
+    "build_loop": ("diffctrl.config", "build_loop"),
+    "build_params": ("diffctrl.config", "build_params"),
+    "load_config": ("diffctrl.config", "load"),
+    "param_builder": ("diffctrl.config", "param_builder"),
+    "validate": ("diffctrl.config", "validate"),
+    "check_grad": ("diffctrl.gradcheck", "check_grad"),
+    "GradCheckError": ("diffctrl.gradcheck", "GradCheckError"),
+    "GradReport": ("diffctrl.gradcheck", "GradReport"),
+}
+_MODULES = ("actuators", "config", "controllers", "core", "disturbances", "gradcheck", "metrics",
+            "observers", "plants", "references", "scenarios", "sweeps", "tuning", "xla_flags")
 
-__all__ = [
-    "Component", "ConfigError", "LoopConfig", "LoopParams", "RolloutResult", "build", "build_loop",
-    "build_params", "load_config", "make_loop", "param_builder", "rollout", "validate",
-]
-__version__ = "0.1.0"
+__all__ = sorted(_ATTRS) + list(_MODULES) + ["__version__"]
+
+
+def __getattr__(name: str):
+    if name in _ATTRS:
+        module, attr = _ATTRS[name]
+        value = getattr(_importlib.import_module(module), attr)
+    elif name in _MODULES:
+        value = _importlib.import_module(f"diffctrl.{name}")
+    else:
+        raise AttributeError(f"module 'diffctrl' has no attribute {name!r}")
+    globals()[name] = value  # resolved once
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -1,16 +1,24 @@
 """The ``diffctrl`` command.  Each sub-command is a module in :mod:`diffctrl.jobs` exposing
 ``HELP`` (one line), ``add_arguments(parser)`` and ``main(args) -> int``.
 
-A user mistake (bad config, bad flag value, missing file) prints one line ``error: ...`` and
-exits with status 2; it never shows a traceback.
+A user mistake (bad config, bad flag value, missing file, a missing optional dependency) prints
+one line ``error: ...`` and exits with status 2; it never shows a traceback.
+
+Messages go through :mod:`logging` (logger ``diffctrl`` and its children, e.g.
+``logging.getLogger(__name__)`` in a job): INFO and DEBUG to stdout, WARNING and above to
+stderr as ``warning: ...`` / ``error: ...``.  ``-v`` shows DEBUG, ``-q`` only warnings and
+errors, ``-qq`` only errors.  This module imports no jax at import time: :func:`main` applies
+diffctrl's default XLA flags (:mod:`diffctrl.xla_flags`) before anything imports jax.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
-import diffctrl  # noqa: F401  (applies the default XLA flags before jax is imported)
+import diffctrl
+from diffctrl import xla_flags
 
 JOBS = {
     "reproduce": "diffctrl.jobs.reproduce",
@@ -19,15 +27,61 @@ JOBS = {
     "sweep": "diffctrl.jobs.sweep",
     "tune": "diffctrl.jobs.tune",
 }
+# optional dependencies (top-level module -> the extra that installs it)
+EXTRAS = {"mujoco": "jaka", "mujoco_mjx": "jaka", "cma": "cmaes"}
+
+log = logging.getLogger("diffctrl")
 
 
 class UserError(Exception):
     """A mistake in the user's input that is not a config field (exit 2, one line)."""
 
 
+class _Handler(logging.Handler):
+    """INFO/DEBUG to stdout, WARNING+ to stderr with a ``level: `` prefix; the streams are looked
+    up per record, so redirected or captured sys.stdout / sys.stderr are honoured."""
+
+    def emit(self, record):
+        try:
+            msg = self.format(record)
+            if record.levelno >= logging.WARNING:
+                stream, msg = sys.stderr, f"{record.levelname.lower()}: {msg}"
+            else:
+                stream = sys.stdout
+            stream.write(msg + "\n")
+            stream.flush()
+        except Exception:  # noqa: BLE001  (logging must never raise)
+            self.handleError(record)
+
+
+def setup_logging(verbosity: int = 0) -> logging.Logger:
+    """Configure the ``diffctrl`` logger for the command line: verbosity 1 DEBUG, 0 INFO,
+    -1 WARNING, -2 ERROR.  Idempotent (one handler however often it is called)."""
+    level = {1: logging.DEBUG, 0: logging.INFO, -1: logging.WARNING}.get(
+        max(-2, min(1, verbosity)), logging.ERROR)
+    for h in [h for h in log.handlers if isinstance(h, _Handler)]:
+        log.removeHandler(h)
+    log.addHandler(_Handler())
+    log.setLevel(level)
+    return log
+
+
+def _missing_extra(exc: ModuleNotFoundError) -> str | None:
+    root = (exc.name or "").split(".")[0]
+    if root in EXTRAS:
+        return (f"this needs the optional dependency {root.replace('_', '-')}: "
+                f"pip install 'diffctrl[{EXTRAS[root]}]'")
+    return None
+
+
 def main(argv=None) -> int:
+    xla_flags.apply_defaults()  # before any job module imports jax
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="diffctrl", description="Differentiable robot control and gain tuning.")
+    parser.add_argument("--version", action="version", version=f"diffctrl {diffctrl.__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more messages (debug)")
+    parser.add_argument("-q", "--quiet", action="count", default=0,
+                        help="fewer messages: -q warnings and errors only, -qq errors only")
     sub = parser.add_subparsers(dest="job", metavar="JOB")
     sub.required = True
     modules = {}
@@ -42,16 +96,23 @@ def main(argv=None) -> int:
         mod.add_arguments(p)
         modules[name] = mod
     args = parser.parse_args(argv)
+    setup_logging(args.verbose - args.quiet)
 
     from diffctrl.config import ConfigError
 
     try:
         return int(modules[args.job].main(args) or 0)
     except (ConfigError, UserError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        log.error("%s", exc)
+        return 2
+    except ModuleNotFoundError as exc:
+        msg = _missing_extra(exc)
+        if msg is None:
+            raise
+        log.error("%s", msg)
         return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        log.error("interrupted")
         return 130
 
 
