@@ -16,7 +16,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import diffctrl  # noqa: E402,F401  (first: applies the default XLA flags before jax is imported)
+from diffctrl import xla_flags  # noqa: E402
+
+xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -22,7 +22,9 @@ import argparse
 import itertools
 import time
 
-import diffctrl  # noqa: E402,F401  (first: applies the default XLA flags before jax is imported)
+from diffctrl import xla_flags  # noqa: E402
+
+xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

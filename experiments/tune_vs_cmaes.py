@@ -25,7 +25,9 @@ import argparse
 import time
 from pathlib import Path
 
-import diffctrl  # noqa: F401,E402  (sets the default XLA flags before jax starts)
+from diffctrl import xla_flags  # noqa: E402
+
+xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 
 import jax  # noqa: E402
 

@@ -1,4 +1,6 @@
-import diffctrl  # noqa: F401  (first: applies the default XLA flags before jax is imported)
+from diffctrl import xla_flags
+
+xla_flags.apply_defaults()  # first, before jax: the suite runs with the CLI's XLA flags
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
