@@ -75,7 +75,8 @@ def _missing_extra(exc: ModuleNotFoundError) -> str | None:
 
 
 def main(argv=None) -> int:
-    xla_flags.apply_defaults()  # before any job module imports jax
+    if "jax" not in sys.modules:  # as a command: before any job module imports jax
+        xla_flags.apply_defaults()
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="diffctrl", description="Differentiable robot control and gain tuning.")
     parser.add_argument("--version", action="version", version=f"diffctrl {diffctrl.__version__}")

@@ -1,0 +1,130 @@
+"""The package around the science: no import side effects, one version, the public names, the
+optional extras, the CLI's XLA defaults and logging."""
+import importlib.metadata
+import json
+import logging
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+import diffctrl
+from diffctrl import cli, xla_flags
+
+ROOT = Path(__file__).resolve().parents[1]
+# run a snippet with diffctrl from this checkout, XLA_FLAGS unset, optional modules blocked
+BLOCK = "import sys; sys.modules.update({m: None for m in %r})\n"
+
+
+def run_py(code: str, *args, block=(), env_extra=None):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(env_extra or {})
+    src = (BLOCK % (list(block),) if block else "") + textwrap.dedent(code)
+    return subprocess.run([sys.executable, "-c", src, *map(str, args)], capture_output=True, text=True,
+                          env=env, cwd=ROOT, timeout=600)
+
+
+def test_import_has_no_side_effects():
+    out = run_py("""
+        import os, sys, json
+        import diffctrl, diffctrl.cli, diffctrl.xla_flags
+        before = ("jax" in sys.modules, os.environ.get("XLA_FLAGS"))
+        diffctrl.load_config  # first use imports jax, still without touching XLA_FLAGS
+        print(json.dumps([before, ["jax" in sys.modules, os.environ.get("XLA_FLAGS")]]))
+    """)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == [[False, None], [True, None]]
+
+
+def test_cli_applies_the_xla_defaults_before_jax():
+    out = run_py("""
+        import os, sys
+        from diffctrl import cli, xla_flags
+        assert "jax" not in sys.modules
+        try:
+            cli.main(["--version"])
+        except SystemExit:
+            pass
+        print(repr(os.environ.get("XLA_FLAGS")), repr(xla_flags.default_flags()))
+    """)
+    assert out.returncode == 0, out.stderr
+    got, want = out.stdout.splitlines()[-1].split()  # after the --version line
+    assert got == (want if want != "''" else "None")
+
+
+def test_default_flags_respect_the_switch_and_a_users_flags(monkeypatch):
+    monkeypatch.setenv("DIFFCTRL_XLA_DEFAULTS", "0")
+    assert xla_flags.default_flags() == ""
+    monkeypatch.delenv("DIFFCTRL_XLA_DEFAULTS")
+    monkeypatch.setenv("XLA_FLAGS", "--my_flag")
+    assert xla_flags.apply_defaults() is False and os.environ["XLA_FLAGS"] == "--my_flag"
+
+
+def test_one_version(capsys):
+    assert diffctrl.__version__ == importlib.metadata.version("diffctrl")
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"diffctrl {diffctrl.__version__}"
+
+
+def test_public_names_resolve():
+    for name in diffctrl.__all__:
+        assert getattr(diffctrl, name) is not None, name
+    for module in ("plants", "observers", "controllers", "actuators", "references", "metrics", "sweeps", "tuning"):
+        assert module in diffctrl.__all__
+    assert diffctrl.load_config is diffctrl.config.load
+    with pytest.raises(AttributeError):
+        diffctrl.no_such_name  # noqa: B018
+    assert (ROOT / "diffctrl" / "py.typed").is_file()
+
+
+def test_2dof_core_runs_without_the_optional_extras(tmp_path):
+    """mujoco / mujoco-mjx (extra `jaka`) and cma (extra `cmaes`) blocked: every 2-DOF module
+    imports, simulate runs, and the JAKA job says in one line what to install (exit 2)."""
+    code = """
+        import importlib, pkgutil, sys
+        import diffctrl, diffctrl.jobs, diffctrl.plots
+        skip = {"diffctrl.plants.mjx_arm"}  # the JAKA plant: needs the extra
+        for pkg in ("diffctrl", "diffctrl.jobs", "diffctrl.plots", "diffctrl.plants", "diffctrl.observers",
+                    "diffctrl.controllers"):
+            for m in pkgutil.iter_modules(importlib.import_module(pkg).__path__, pkg + "."):
+                if m.name not in skip:
+                    importlib.import_module(m.name)
+        from diffctrl import cli
+        sys.exit(cli.main(sys.argv[1:]))
+    """
+    block = ("mujoco", "mujoco.mjx", "cma")
+    short = ["--set", "run.horizon=0.2", "--set", "run.dt=1e-3", "--set", "run.steady_start=0.1",
+             "--set", "run.save_every=1"]
+    ok = run_py(code, "simulate", *short, "--no-plots", "--out", tmp_path / "sim", block=block)
+    assert ok.returncode == 0, ok.stderr
+    assert (tmp_path / "sim" / "metrics.json").is_file()
+    jaka = run_py(code, "reproduce", "jaka", "--out", tmp_path / "jaka", block=block)
+    assert jaka.returncode == 2, jaka.stderr
+    assert jaka.stderr.strip() == "error: this needs the optional dependency mujoco: pip install 'diffctrl[jaka]'"
+
+
+def test_verbosity_flags_set_the_diffctrl_logger(capsys):
+    log = logging.getLogger("diffctrl.jobs.example")
+    try:
+        for verbosity, level in ((1, logging.DEBUG), (0, logging.INFO), (-1, logging.WARNING), (-2, logging.ERROR)):
+            cli.setup_logging(verbosity)
+            assert logging.getLogger("diffctrl").level == level
+        cli.setup_logging(-1)
+        log.info("hidden")
+        log.warning("shown")
+        out = capsys.readouterr()
+        assert out.out == "" and out.err == "warning: shown\n"
+        cli.setup_logging(0)
+        log.info("wrote x")
+        assert capsys.readouterr().out == "wrote x\n"
+        assert sum(isinstance(h, cli._Handler) for h in logging.getLogger("diffctrl").handlers) == 1
+    finally:
+        cli.setup_logging(0)
+    with pytest.raises(SystemExit):
+        cli.main(["-q", "-v", "--help"])
