@@ -38,7 +38,18 @@ class TwoLinkParams(NamedTuple):
 
 
 def default_params(dtype=None) -> TwoLinkParams:
-    """Table 1: m1 = 1.950 kg, m2 = 1.835 kg, l1 = 303.5 mm, l2 = 208 mm; g = 9.81 m/s²."""
+    """The arm of Table 1: m1 = 1.950 kg, m2 = 1.835 kg, l1 = 303.5 mm, l2 = 208 mm; g = 9.81 m/s².
+
+    Parameters
+    ----------
+    dtype : jax dtype, optional
+        Of the returned scalars (default: jax's default float).
+
+    Returns
+    -------
+    TwoLinkParams
+        Masses in kg, lengths in m, g in m/s², each a () array.
+    """
     f = lambda x: jnp.asarray(x, dtype)
     return TwoLinkParams(m1=f(1.950), m2=f(1.835), l1=f(0.3035), l2=f(0.208), g=f(9.81))
 
@@ -61,30 +72,70 @@ def _terms(p: TwoLinkParams, q, qd, v):
 
 
 def mass_matrix(params: TwoLinkParams, q) -> jax.Array:
-    """M(q) of Eq. (46), (2, 2), symmetric positive definite."""
+    """The inertia matrix M(q) of Eq. (46).
+
+    Parameters
+    ----------
+    params : TwoLinkParams
+        Masses (kg), lengths (m), g (m/s²).
+    q : array, (2,)
+        Joint angles (rad), measured from the horizontal.
+
+    Returns
+    -------
+    jax.Array, (2, 2)
+        M(q) in kg·m², symmetric positive definite.
+    """
     return _terms(params, q, jnp.zeros_like(q), jnp.zeros_like(q))[0]
 
 
 def coriolis_matrix(params: TwoLinkParams, q, qd) -> jax.Array:
-    """C(q, q̇) of Eq. (46) with the corrected sign of C21, (2, 2)."""
+    """The Coriolis/centrifugal matrix C(q, q̇) of Eq. (46), with the corrected sign of C21
+    (Ṁ − 2C is skew-symmetric).
+
+    Parameters
+    ----------
+    params : TwoLinkParams
+        Masses (kg), lengths (m), g (m/s²).
+    q, qd : array, (2,)
+        Joint angles (rad) and velocities (rad/s).
+
+    Returns
+    -------
+    jax.Array, (2, 2)
+        C(q, q̇) in kg·m²/s; C(q, q̇) q̇ is a torque (N·m).
+    """
     h = params.m2 * params.l1 * params.l2 * jnp.sin(q[1])
     return jnp.stack([jnp.stack([-h * qd[1], -h * (qd[0] + qd[1])]),
                       jnp.stack([h * qd[0], jnp.zeros_like(h)])])
 
 
 def gravity(params: TwoLinkParams, q) -> jax.Array:
-    """G(q) of Eq. (46) with the corrected G1, (2,)."""
+    """The gravity torque G(q) of Eq. (46), with the corrected G1 = (m1 + m2) l1 g cos q1 + m2 l2 g cos(q1 + q2).
+
+    Parameters
+    ----------
+    params : TwoLinkParams
+        Masses (kg), lengths (m), g (m/s²).
+    q : array, (2,)
+        Joint angles (rad).
+
+    Returns
+    -------
+    jax.Array, (2,)
+        G(q) in N·m (= ∂V/∂q, see :func:`potential_energy`).
+    """
     return _terms(params, q, jnp.zeros_like(q), jnp.zeros_like(q))[2]
 
 
 def potential_energy(params: TwoLinkParams, q) -> jax.Array:
-    """V(q) with ∂V/∂q = G(q): (m1 + m2) g l1 sin q1 + m2 g l2 sin(q1 + q2)."""
+    """V(q) with ∂V/∂q = G(q): (m1 + m2) g l1 sin q1 + m2 g l2 sin(q1 + q2), in J; q (2,) in rad."""
     return ((params.m1 + params.m2) * params.g * params.l1 * jnp.sin(q[0])
             + params.m2 * params.g * params.l2 * jnp.sin(q[0] + q[1]))
 
 
 def energy(params: TwoLinkParams, q, qd) -> jax.Array:
-    """Total mechanical energy ½ q̇ᵀ M q̇ + V(q)."""
+    """Total mechanical energy ½ q̇ᵀ M q̇ + V(q), in J; q (2,) in rad, qd (2,) in rad/s."""
     return 0.5 * qd @ mass_matrix(params, q) @ qd + potential_energy(params, q)
 
 
@@ -122,7 +173,24 @@ class PlantState(NamedTuple):
 
 
 def acceleration(p: PlantParams, q, qd, tau, t) -> jax.Array:
-    """q̈ of the true plant (Eq. (46)–(49)) under applied torque tau at time t."""
+    """q̈ of the true plant, (1 + δ)(M q̈ + C q̇ + G) + b q̇ = τ + τ_d(t) (Eq. (46)–(49)).
+
+    Parameters
+    ----------
+    p : PlantParams
+        The true arm, δ, viscous friction b (N·m·s/rad) and the disturbance of Eq. (48).
+    q, qd : array, (2,)
+        Joint angles (rad) and velocities (rad/s).
+    tau : array, (2,)
+        Applied joint torque (N·m).
+    t : scalar
+        Time (s), for τ_d(t).
+
+    Returns
+    -------
+    jax.Array, (2,)
+        q̈ in rad/s².
+    """
     M, Cqd, G = _terms(p.model, q, qd, qd)
     ext = external_torque(p.disturbance, t)
     rhs = (tau + ext - p.viscous * qd) / (1.0 + p.delta) - Cqd - G
@@ -130,7 +198,16 @@ def acceleration(p: PlantParams, q, qd, tau, t) -> jax.Array:
 
 
 def make_plant(config: PlantConfig) -> Component:
-    """Plant component: fixed-step RK4 with the torque held over the control period."""
+    """The true plant as a loop component: fixed-step RK4, ``config.substeps`` steps per control
+    period ``config.dt`` (s), the torque held (zero-order hold).
+
+    Returns
+    -------
+    Component
+        ``init(PlantParams) -> PlantState`` (q, q̇ from q0, qd0) and
+        ``step(PlantParams, PlantState, PlantInput) -> (PlantState, PlantOutput)`` (q, q̇ and q̈
+        at the start of the step, rad, rad/s, rad/s²).
+    """
     h = config.dt / config.substeps
 
     def init(params: PlantParams) -> PlantState:
