@@ -1,0 +1,55 @@
+"""A small gradient tuning run from Python: tune the paper's 8 shared gains against the
+steady-state error over randomised scenarios, then compare before and after.
+
+Uses the repository's tuning config (configs/tune_two_link.toml: scenarios, loss weights,
+Adam on log-gains, float64 rollouts with the smoothed observer) with a short horizon, few
+scenarios and few steps.  The same at full size, checkpointed and resumable:
+``diffctrl tune --config configs/tune_two_link.toml`` (see docs/tuning.md).
+
+    python examples/tune_gains.py            # 10 steps x 4 scenarios of 1 s (~40 s on 2 cores)
+    python examples/tune_gains.py --tiny     # 2 steps x 2 scenarios of 0.3 s (the test)
+"""
+import argparse
+from pathlib import Path
+
+from diffctrl import xla_flags
+
+xla_flags.apply_defaults()  # the CLI's XLA flags, before jax is imported
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from diffctrl import config, tuning  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "tune_two_link.toml"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tiny", action="store_true", help="a few short steps (for tests)")
+    args = ap.parse_args(argv)
+    steps, batch, horizon = (2, 2, 0.3) if args.tiny else (10, 4, 1.0)
+    jax.config.update("jax_enable_x64", True)  # the tuning rollouts are float64 (tune.run.dtype)
+    raw = config.load_raw(CONFIG, [
+        f"tune.steps={steps}", f"tune.batch={batch}", f"tune.val_batch={batch}", f"tune.val_every={steps}",
+        "tune.eval_batch=2",
+        f"tune.run.horizon={horizon}", f"tune.run.steady_start={horizon / 2}", "tune.run.dt=5e-4",
+        # the evaluation case (float32, exact observer), shortened too
+        f"run.horizon={2 * horizon}", f"run.steady_start={horizon}", "run.save_every=10"])
+    problem = tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
+    result = tuning.tune(problem, progress=False)  # no `out`: nothing written
+    loss = result.history.rows["loss"]
+    print(f"training loss: {loss[0]:.4g} -> {loss[-1]:.4g} over {len(loss)} steps (selected step {result.selected_step})")
+    print(f"{'gain':22s} {'before':>10s} {'after':>10s}")
+    for path, before in result.initial_gains.items():
+        after = result.gains[path]
+        print(f"{path:22s} {np.mean(before):10.4g} {np.mean(after):10.4g}")
+    before, after = tuning.evaluate(problem, [result.initial_gains, result.gains])
+    for name, res in (("before", before), ("after", after)):
+        mae = np.asarray(res["nominal"]["mae_steady_deg"])
+        print(f"nominal case {name}: steady MAE {np.array2string(mae, precision=4)} deg")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,47 @@
+"""The worked examples under examples/ run (with --tiny) and show what they say they show."""
+import importlib.util
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def run_example(name: str):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    old = jax.config.jax_enable_x64
+    try:
+        spec.loader.exec_module(module)
+        return module.main(["--tiny"])
+    finally:
+        jax.config.update("jax_enable_x64", old)
+
+
+def test_sweep_study(capsys):
+    res = run_example("sweep_study")
+    assert len(res.rollouts["index"]) == 8
+    out = capsys.readouterr().out
+    assert "8 rollouts" in out and "joint 2: steady MAE" in out and "eta²" in out
+
+
+def test_tune_gains(capsys):
+    res = run_example("tune_gains")
+    assert len(res.history.rows["loss"]) == 2 and np.all(np.isfinite(res.history.rows["loss"]))
+    assert set(res.gains) == set(res.initial_gains)
+    assert "nominal case after" in capsys.readouterr().out
+
+
+def test_research_gradient(capsys):
+    report = run_example("research_gradient")  # check_grad raises on a mismatch
+    assert report.passed and report.names == ["k_d[0]", "k_d[1]"]
+    out = capsys.readouterr().out
+    assert "central diff" in out and "step 2" in out
+
+
+@pytest.mark.parametrize("name", ["sweep_study", "tune_gains", "research_gradient"])
+def test_example_documents_its_use(name):
+    text = (EXAMPLES / f"{name}.py").read_text()
+    assert text.startswith('"""') and "--tiny" in text
