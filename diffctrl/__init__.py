@@ -50,6 +50,9 @@ _ATTRS = {
 _MODULES = ("actuators", "config", "controllers", "core", "disturbances", "gradcheck", "metrics",
             "observers", "plants", "references", "scenarios", "sweeps", "tuning", "xla_flags")
 
+_PACKAGES = ("controllers", "observers", "plants")
+_OPTIONAL = {"diffctrl.plants.mjx_arm"}  # needs the `jaka` extra: `from diffctrl.plants import mjx_arm`
+
 __all__ = sorted(_ATTRS) + list(_MODULES) + ["__version__"]
 
 
@@ -59,6 +62,12 @@ def __getattr__(name: str):
         value = getattr(_importlib.import_module(module), attr)
     elif name in _MODULES:
         value = _importlib.import_module(f"diffctrl.{name}")
+        if name in _PACKAGES:  # diffctrl.plants.two_link etc. work after a plain `import diffctrl`
+            import pkgutil
+
+            for info in pkgutil.iter_modules(value.__path__, value.__name__ + "."):
+                if info.name not in _OPTIONAL:
+                    _importlib.import_module(info.name)
     else:
         raise AttributeError(f"module 'diffctrl' has no attribute {name!r}")
     globals()[name] = value  # resolved once

@@ -128,3 +128,15 @@ def test_verbosity_flags_set_the_diffctrl_logger(capsys):
         cli.setup_logging(0)
     with pytest.raises(SystemExit):
         cli.main(["-q", "-v", "--help"])
+
+
+def test_subpackages_expose_their_modules_after_import_diffctrl():
+    out = run_py("""
+        import sys
+        import diffctrl
+        q = [0.1, 0.2]
+        print(diffctrl.plants.two_link.mass_matrix(diffctrl.plants.two_link.default_params(), __import__("jax").numpy.array(q)).shape,
+              diffctrl.observers.hybrid.__name__, diffctrl.controllers.blf.__name__, "mujoco" in sys.modules)
+    """)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["(2,", "2)", "diffctrl.observers.hybrid", "diffctrl.controllers.blf", "False"]
