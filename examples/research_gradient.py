@@ -59,13 +59,23 @@ def main(argv=None):
     print("d loss / d k_d, automatic vs central differences (deg per N·m·s/rad):")
     print(report)
 
+    # a few gradient steps on k_d, halving the step when the error grows (backtracking)
     value_and_grad = jax.jit(jax.value_and_grad(loss))
-    lr = 0.1 / float(jnp.max(jnp.abs(jnp.asarray(report.ad))))  # first step moves k_d by 0.1 at most
-    for i in range(3):
-        value, g = value_and_grad(k_d)
-        print(f"step {i}: k_d = [{', '.join(f'{v:.4f}' for v in k_d.tolist())}] N·m·s/rad, "
-              f"steady RMS error {float(value):.5g} deg")
-        k_d = jnp.maximum(k_d - lr * g, 0.0)
+    lr = 0.1 / float(jnp.max(jnp.abs(jnp.asarray(report.ad))))  # the first step moves k_d by 0.1 at most
+    value, g = value_and_grad(k_d)
+    print(f"k_d = [{', '.join(f'{v:.4f}' for v in k_d.tolist())}] N·m·s/rad: steady RMS error {float(value):.6g} deg")
+    for _ in range(3):
+        trial = jnp.maximum(k_d - lr * g, 0.0)
+        v_trial, g_trial = value_and_grad(trial)
+        if v_trial < value:
+            k_d, value, g = trial, v_trial, g_trial
+            print(f"k_d = [{', '.join(f'{v:.4f}' for v in k_d.tolist())}] N·m·s/rad: steady RMS error {float(value):.6g} deg")
+        else:
+            lr /= 2
+            print(f"  (step rejected: error {float(v_trial):.6g} deg; halving the step)")
+    rel = float(jnp.max(jnp.abs(jnp.asarray(report.ad)))) / report.value
+    print(f"max |d error / d k_d| / error = {rel:.2g} per N·m·s/rad: the extra damping "
+          f"{'barely changes' if rel < 1e-2 else 'changes'} the steady error of this loop")
     return report
 
 

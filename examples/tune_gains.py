@@ -34,8 +34,8 @@ def main(argv=None):
         f"tune.steps={steps}", f"tune.batch={batch}", f"tune.val_batch={batch}", f"tune.val_every={steps}",
         "tune.eval_batch=2",
         f"tune.run.horizon={horizon}", f"tune.run.steady_start={horizon / 2}", "tune.run.dt=5e-4",
-        # the evaluation case (float32, exact observer), shortened too
-        f"run.horizon={2 * horizon}", f"run.steady_start={horizon}", "run.save_every=10"])
+        # the evaluation case: the tuning rollouts' horizon, but float32 and the exact observer
+        f"run.horizon={horizon}", f"run.steady_start={horizon / 2}", "run.save_every=10"])
     problem = tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
     result = tuning.tune(problem, progress=False)  # no `out`: nothing written
     loss = result.history.rows["loss"]
@@ -48,6 +48,8 @@ def main(argv=None):
     for name, res in (("before", before), ("after", after)):
         mae = np.asarray(res["nominal"]["mae_steady_deg"])
         print(f"nominal case {name}: steady MAE {np.array2string(mae, precision=4)} deg")
+    print("(a short run on few scenarios: docs/tuning.md tunes 150 steps on 32 scenarios of 4 s and selects by "
+          "validation before claiming anything)")
     return result
 
 

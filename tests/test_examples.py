@@ -38,7 +38,7 @@ def test_research_gradient(capsys):
     report = run_example("research_gradient")  # check_grad raises on a mismatch
     assert report.passed and report.names == ["k_d[0]", "k_d[1]"]
     out = capsys.readouterr().out
-    assert "central diff" in out and "step 2" in out
+    assert "central diff" in out and out.count("steady RMS error") >= 2
 
 
 @pytest.mark.parametrize("name", ["sweep_study", "tune_gains", "research_gradient"])
