@@ -6,7 +6,7 @@ short horizon and a coarse step, in memory, and prints the status counts, the sp
 steady-state error and which drawn field explains most of it.  The same sweep at full size,
 resumable and with figures: ``diffctrl sweep --config configs/sweep_two_link.toml``.
 
-    python examples/sweep_study.py            # 64 rollouts of 2 s at dt = 5e-4 (~20 s on 2 cores)
+    python examples/sweep_study.py            # 64 rollouts of 2 s at dt = 5e-4 (8 s CPU time, measured on a loaded machine)
     python examples/sweep_study.py --tiny     # 8 rollouts of 0.3 s (the test)
 """
 import argparse

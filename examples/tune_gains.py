@@ -6,7 +6,7 @@ Adam on log-gains, float64 rollouts with the smoothed observer) with a short hor
 scenarios and few steps.  The same at full size, checkpointed and resumable:
 ``diffctrl tune --config configs/tune_two_link.toml`` (see docs/tuning.md).
 
-    python examples/tune_gains.py            # 10 steps x 4 scenarios of 1 s (~40 s on 2 cores)
+    python examples/tune_gains.py            # 10 steps x 4 scenarios of 1 s (23 s CPU time, measured on a loaded machine)
     python examples/tune_gains.py --tiny     # 2 steps x 2 scenarios of 0.3 s (the test)
 """
 import argparse
