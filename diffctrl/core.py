@@ -199,6 +199,24 @@ class RolloutResult(NamedTuple):
 
 def make_loop(config: LoopConfig, *, plant: Component, actuator: Component, observer: Component,
               controller: Component, reference: Callable[[Any, jax.Array], Reference]) -> Loop:
+    """Wire components into a closed loop (reference -> observer -> controller -> actuator -> plant).
+
+    Parameters
+    ----------
+    config : LoopConfig
+        Static run settings: joints, control period ``dt`` (s), ``n_steps``, sampling, the
+        steady window start (s), trajectory decimation, noise, unroll, remat.
+    plant, actuator, observer, controller : Component
+        ``(init, step)`` pairs; the plant state must have ``.q`` (rad) and ``.qd`` (rad/s).
+        Torques are N·m, angles rad; see the signal NamedTuples of this module.
+    reference : callable
+        ``reference(params, t) -> Reference`` (x_d in rad and its first two time derivatives).
+
+    Returns
+    -------
+    Loop
+        Pass it with a :class:`LoopParams` to :func:`rollout`.
+    """
     return Loop(config, plant, actuator, observer, controller, reference)
 
 
@@ -271,8 +289,30 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
             trajectory: bool = False) -> RolloutResult:
     """Run one closed-loop rollout with ``lax.scan``; pure, so ``jit``/``vmap``/``grad`` apply.
 
-    Returns the per-rollout metrics (see :mod:`diffctrl.metrics`) and, with ``trajectory=True``,
-    a :class:`StepRecord` of arrays sampled every ``config.save_every`` steps.
+    Parameters
+    ----------
+    loop : Loop
+        From :func:`make_loop` or ``diffctrl.load_config(...).loop``.
+    params : LoopParams
+        Every number of the scenario (a pytree of float arrays: differentiate or vmap over it;
+        :func:`diffctrl.param_builder` makes one from config fields).
+    key : jax.Array, optional
+        PRNG key for the measurement noise; required when ``loop.config.noise``.
+    trajectory : bool
+        Also record the trajectory (costs memory ∝ n_steps / save_every; remat is off then).
+
+    Returns
+    -------
+    RolloutResult
+        ``metrics``: a dict of arrays, per joint (n,) or scalar, units in docs/metrics.md
+        (e.g. ``mae_steady_deg`` in deg, ``mse_steady`` in rad², ``status`` 0 ok / 1 non-finite
+        / 2 barrier breached); ``trajectory``: a :class:`StepRecord` of arrays (n_steps /
+        save_every, ...) with t in s, angles in rad, torques in N·m, or None.
+
+    Raises
+    ------
+    ValueError
+        ``loop.config.noise`` without a ``key``.
     """
     cfg = loop.config
     if key is None:

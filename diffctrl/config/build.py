@@ -69,7 +69,8 @@ def build_loop(cfg: dict) -> core.Loop:
     loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
                                sample_every=run["sample_every"], steady_start=run["steady_start"],
                                save_every=run["save_every"], noise=cfg["noise"]["enabled"], unroll=run["unroll"],
-                               track_fail_deg=cfg["task"]["track_fail_deg"])
+                               track_fail_deg=cfg["task"]["track_fail_deg"], checkpoint=run["checkpoint"],
+                               checkpoint_segment=run["checkpoint_segment"])
     return core.make_loop(loop_cfg, plant=plant, actuator=make("actuator"), observer=make("observer"),
                           controller=kinds.controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx),
                           reference=make("reference"))
@@ -94,7 +95,18 @@ def build_params(cfg: dict) -> core.LoopParams:
 
 
 def build(cfg: dict) -> Sim:
-    """Build the loop and its parameter pytree from a *validated* config."""
+    """Build the loop and its parameter pytree from a *validated* config.
+
+    Parameters
+    ----------
+    cfg : dict
+        The output of :func:`validate`.
+
+    Returns
+    -------
+    Sim
+        ``(loop, params, config, seed)``; see :func:`~diffctrl.config.load`.
+    """
     return Sim(loop=build_loop(cfg), params=build_params(cfg), config=cfg, seed=cfg["run"]["seed"])
 
 
@@ -150,6 +162,25 @@ def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[d
     Static fields (kinds, flags, rates, run.*) are refused with a ConfigError, as is
     ``noise.position_std`` while noise is disabled; with ``task.follow_k_a`` the constraint
     follows a given ``controller.k_a``.
+
+    Parameters
+    ----------
+    cfg : dict
+        A validated config (``sim.config``).
+    fields : list of str
+        The traceable fields to expose, e.g. ``["controller.k_1", "plant.err_m2"]``.
+
+    Returns
+    -------
+    callable
+        ``make(values) -> LoopParams``: ``values`` maps a subset of ``fields`` to numbers or
+        arrays in the field's unit (the config's: rad, s, N·m, ...); per-joint fields take shape
+        (n,) or a scalar (broadcast).  Undeclared keys raise ConfigError.
+
+    Raises
+    ------
+    ConfigError
+        A field that does not exist, is not numeric, or is static.
     """
     fields = tuple(fields)
     for path in fields:

@@ -84,7 +84,30 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | None = None)
 
 def load(path: str | Path | None = None, overrides: list[str] | None = None,
          extra_sections: tuple[str, ...] = ()):
-    """Read, validate and build a config in one call (the packaged paper case by default)."""
+    """Read, validate and build a config in one call (``diffctrl.load_config``).
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        A TOML config; None: the packaged paper case (``two_link_paper.toml``).
+    overrides : list of str, optional
+        ``"section.key=value"`` items, values parsed as TOML (``"controller.k_1=50"``,
+        ``"run.dtype='float64'"``), applied before validation — the CLI's ``--set``.
+    extra_sections : tuple of str
+        Top-level sections a caller handles itself (``"tune"``, ``"sweep"``), passed through.
+
+    Returns
+    -------
+    Sim
+        ``loop`` (static), ``params`` (a LoopParams pytree), ``config`` (the validated dict,
+        every default filled in) and ``seed``.  Units are SI (rad, s, N·m, kg, m).
+
+    Raises
+    ------
+    ConfigError
+        A one-line message naming the field and the value (unknown key, wrong type, infeasible
+        barrier, ``run.dtype = "float64"`` without ``jax_enable_x64``, ...).
+    """
     from diffctrl.config.build import build
     from diffctrl.config.validate import validate
 

@@ -15,6 +15,8 @@ RUN = {
     "dtype": Field("str", "float32", choices=("float32", "float64")),
     "seed": Field("int", 0, ge=0, lt=2 ** 32, doc="PRNG seed (noise, scenarios)"),
     "unroll": Field("int", 1, gt=0, doc="lax.scan unroll factor"),
+    "checkpoint": Field("bool", False, doc="remat the time loop (jax.checkpoint): reverse-mode memory bounded"),
+    "checkpoint_segment": Field("int", 0, ge=0, doc="remat segments of S steps (memory ∝ n/S + S); 0 or 1: every step"),
 }
 NOISE = {
     "enabled": Field("bool", False, doc="add Gaussian position-measurement noise (compiled into the loop)"),
