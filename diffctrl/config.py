@@ -174,6 +174,9 @@ OBSERVER = {
     "smooth": Field("bool", False),
     "eps": Field("float", 1e-2, positive=True, doc="smoothing time scale (s), smooth = true only"),
     "aligned": Field("bool", True, doc="controller gets the estimate at t_k (false: the prediction for t_k+1)"),
+    "discretization": Field("str", "explicit", choices=("explicit", "implicit"),
+                            doc="state observer: explicit (Livne-Levant Euler) or implicit (chattering-free; smooth ignored)"),
+    "ndo_discretization": Field("str", "euler", choices=("euler", "implicit", "exact"), doc="NDO Eq. (19) step"),
 }
 REFERENCE = {
     "kind": Field("str", "sum_of_sines", choices=("sum_of_sines",)),
@@ -488,7 +491,8 @@ def build_loop(cfg: dict) -> core.Loop:
     ob = cfg["observer"]
     ocfg = hybrid.HybridConfig(dt=ctx.dt, smooth=ob["smooth"], use_ndo=ob["use_ndo"],
                                model_input=ob["model_input"], sample_every=run["sample_every"],
-                               aligned=ob["aligned"])
+                               aligned=ob["aligned"], discretization=ob["discretization"],
+                               ndo_discretization=ob["ndo_discretization"])
     controller = controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx)
     loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
                                sample_every=run["sample_every"], steady_start=run["steady_start"],

@@ -13,6 +13,19 @@ the state after the step is the estimate at t_{k+1}.  ``aligned=False`` hands ov
 one-step prediction instead: compared with x_d(t_k) it is a systematic dt·q̇ error (0.01° on
 the paper case at dt = 1e-4), but at coarse rates (100 Hz control, 20 Hz sampling) its phase
 lead is what keeps the loop stable with the gains of ``configs/jaka_paper.toml``.
+
+``discretization="implicit"`` (:mod:`diffctrl.observers.levant_implicit`, Eq. (I1)–(I4)) shifts
+the step by one: the state is the estimate at t_{k−1}, and step k
+
+1. f_{k−1} = M0⁻¹(τ_{k−1} − C0 q̂̇ − G0) at the estimates of t_{k−1}: τ_{k−1} is the torque that
+   acted over [t_{k−1}, t_k], so model and torque refer to the same interval (no one-step lag);
+2. advances the implicit differentiator over [t_{k−1}, t_k] with a = f_{k−1} + d̂_{k−1} and the
+   sample y_k, and the NDO with q̂̇ and f at t_{k−1};
+3. outputs the estimates at t_k, which already use y_k (``aligned=False``: their one-step
+   Taylor prediction for t_{k+1}).
+
+``ndo_discretization`` picks the NDO step of Eq. (19): "euler", "implicit" or "exact"
+(:mod:`diffctrl.observers.ndo`).  ``smooth`` applies to the explicit form only.
 """
 from __future__ import annotations
 
@@ -22,7 +35,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from diffctrl.core import Component, ObserverOutput
-from diffctrl.observers import levant, ndo
+from diffctrl.observers import levant, levant_implicit, ndo
 from diffctrl.plants.common import RigidBodyModel, solve_spd
 
 
@@ -45,9 +58,20 @@ class HybridConfig:
     model_input: bool = True  # state observer driven by f + d̂ (False: the plain (52) form)
     sample_every: int = 1
     aligned: bool = True  # output the estimate at t_k (True) or the one-step prediction for t_{k+1}
+    discretization: str = "explicit"  # state observer: "explicit" (Livne-Levant Euler) or "implicit"
+    ndo_discretization: str = "euler"  # NDO Eq. (19): "euler", "implicit" or "exact"
+
+    def __post_init__(self):
+        if self.discretization not in ("explicit", "implicit"):
+            raise ValueError(f"discretization={self.discretization!r} (known: explicit, implicit)")
+        if self.ndo_discretization not in ndo.DISCRETIZATIONS:
+            raise ValueError(f"ndo_discretization={self.ndo_discretization!r} (known: {ndo.DISCRETIZATIONS})")
 
 
 def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
+    if cfg.discretization == "implicit":
+        return _make_implicit(cfg, model)
+    ndo_step = ndo.make_step(cfg.ndo_discretization)
     lcfg = levant.LevantConfig(dt=cfg.dt, smooth=cfg.smooth, sample_every=cfg.sample_every)
 
     def init(params: HybridParams, y0) -> HybridState:
@@ -64,12 +88,41 @@ def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
             d_hat = jnp.zeros_like(f)
         a = f + d_hat if cfg.model_input else jnp.zeros_like(f)
         ls, pred = levant.step(lcfg, params.levant, state.levant, inputs.y, a, inputs.fresh)
-        ns = ndo.step(cfg.dt, params.ndo, state.ndo, qd_hat, f) if cfg.use_ndo else state.ndo
+        ns = ndo_step(cfg.dt, params.ndo, state.ndo, qd_hat, f) if cfg.use_ndo else state.ndo
         if cfg.aligned:  # the estimates at t_k; the state has advanced to t_{k+1}
             out = ObserverOutput(q_hat=q_hat, qd_hat=qd_hat, qdd_hat=state.levant.z2 + a, d_hat=d_hat, f=f)
         else:  # the one-step prediction for t_{k+1} (a phase lead at coarse rates)
             d_next = ndo.estimate(params.ndo, ns, pred[1]) if cfg.use_ndo else d_hat
             out = ObserverOutput(q_hat=pred[0], qd_hat=pred[1], qdd_hat=pred[2], d_hat=d_next, f=f)
+        return HybridState(levant=ls, ndo=ns), out
+
+    return Component(init, step)
+
+
+def _make_implicit(cfg: HybridConfig, model: RigidBodyModel) -> Component:
+    """The hybrid observer around the implicit differentiator (module docstring, steps 1–3)."""
+    icfg = levant_implicit.ImplicitConfig(dt=cfg.dt, sample_every=cfg.sample_every)
+    ndo_step = ndo.make_step(cfg.ndo_discretization)
+
+    def init(params: HybridParams, y0) -> HybridState:
+        ls = levant_implicit.init(params.levant, y0)
+        return HybridState(levant=ls, ndo=ndo.init(params.ndo, levant_implicit.outputs(icfg, ls)[1]))
+
+    def step(params: HybridParams, state: HybridState, inputs):
+        q_hat, qd_hat, _ = levant_implicit.outputs(icfg, state.levant)  # at t_{k-1}
+        M0, Cqd, G0 = model.terms(params.model, q_hat, qd_hat, qd_hat)
+        f = solve_spd(M0, inputs.tau - Cqd - G0)
+        d_hat = ndo.estimate(params.ndo, state.ndo, qd_hat) if cfg.use_ndo else jnp.zeros_like(f)
+        a = f + d_hat if cfg.model_input else jnp.zeros_like(f)
+        ls, (q1, qd1, qdd1) = levant_implicit.step(icfg, params.levant, state.levant, inputs.y, a, inputs.fresh)
+        ns = ndo_step(cfg.dt, params.ndo, state.ndo, qd_hat, f) if cfg.use_ndo else state.ndo
+        d1 = ndo.estimate(params.ndo, ns, qd1) if cfg.use_ndo else d_hat
+        if cfg.aligned:  # the estimates at t_k
+            out = ObserverOutput(q_hat=q1, qd_hat=qd1, qdd_hat=qdd1, d_hat=d1, f=f)
+        else:  # their one-step prediction for t_{k+1}
+            h = cfg.dt
+            out = ObserverOutput(q_hat=q1 + h * qd1 + 0.5 * h * h * qdd1, qd_hat=qd1 + h * qdd1,
+                                 qdd_hat=qdd1, d_hat=d1, f=f)
         return HybridState(levant=ls, ndo=ns), out
 
     return Component(init, step)
