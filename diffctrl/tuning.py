@@ -259,7 +259,7 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
     base = {k: v for k, v in cfg.items() if k != "tune"}
     train_raw = copy.deepcopy(base)
     train_raw["run"].update(dict(settings.run))
-    train_raw["observer"]["smooth"] = True
+    train_raw["observer"]["smooth"] = base["observer"]["discretization"] == "explicit"  # implicit: exact loop
     try:
         cfg_train = config_lib.validate(train_raw)
     except ConfigError as exc:

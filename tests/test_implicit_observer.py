@@ -128,6 +128,13 @@ def test_ndo_exact_step_is_the_matrix_exponential(x64, c1, c2):
     ref = jax.scipy.linalg.expm(A * h) @ jnp.array([s.oa[0], s.ob[0], 1.0])
     got = ndo.step_exact(h, p, s, x2, f)
     np.testing.assert_allclose([got.oa[0], got.ob[0]], ref[:2], rtol=1e-10, atol=1e-12)
+    # first-order hold: x2 linear from x2 to x2_next, u(t) = u0 + u1 t; augmented state (O2, 1, t)
+    x2n = jnp.array([-0.4])
+    u1a, u1b = (c2 - c1 * c1) * (x2n - x2)[0] / h, -c2 * c1 * (x2n - x2)[0] / h
+    A4 = jnp.array([[-c1, 1.0, ua[0], u1a], [-c2, 0.0, ub[0], u1b], [0, 0, 0, 0], [0, 0, 1.0, 0]])
+    ref = jax.scipy.linalg.expm(A4 * h) @ jnp.array([s.oa[0], s.ob[0], 1.0, 0.0])
+    got = ndo.step_exact(h, p, s, x2, f, x2n)
+    np.testing.assert_allclose([got.oa[0], got.ob[0]], ref[:2], rtol=1e-10, atol=1e-12)
 
 
 def test_ndo_exact_and_implicit_are_stable_at_any_step(x64):

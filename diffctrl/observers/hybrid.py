@@ -115,7 +115,7 @@ def _make_implicit(cfg: HybridConfig, model: RigidBodyModel) -> Component:
         d_hat = ndo.estimate(params.ndo, state.ndo, qd_hat) if cfg.use_ndo else jnp.zeros_like(f)
         a = f + d_hat if cfg.model_input else jnp.zeros_like(f)
         ls, (q1, qd1, qdd1) = levant_implicit.step(icfg, params.levant, state.levant, inputs.y, a, inputs.fresh)
-        ns = ndo_step(cfg.dt, params.ndo, state.ndo, qd_hat, f) if cfg.use_ndo else state.ndo
+        ns = ndo_step(cfg.dt, params.ndo, state.ndo, qd_hat, f, qd1) if cfg.use_ndo else state.ndo
         d1 = ndo.estimate(params.ndo, ns, qd1) if cfg.use_ndo else d_hat
         if cfg.aligned:  # the estimates at t_k
             out = ObserverOutput(q_hat=q1, qd_hat=qd1, qdd_hat=qdd1, d_hat=d1, f=f)

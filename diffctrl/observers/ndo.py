@@ -17,8 +17,9 @@ Discretization over a step h with x2 and f held (zero-order hold), O2 = (oa, ob)
 * ``"euler"`` (:func:`step`): O2 += h (A O2 + u), stable only while h c1 ≲ 2 (the paper's record);
 * ``"implicit"`` (:func:`step_implicit`): backward Euler, O2⁺ = (I − hA)⁻¹ (O2 + h u),
   det(I − hA) = 1 + h c1 + h² c2 > 0: stable for any c1, c2 > 0 at any h;
-* ``"exact"`` (:func:`step_exact`): O2⁺ = O2* + e^{Ah} (O2 − O2*), O2* = −A⁻¹ u the held
-  equilibrium, with the closed-form 2×2 exponential e^{Ah} = e^{μh}[C I + S (A − μI)],
+* ``"exact"`` (:func:`step_exact`): the exact solution for f held and x2 varying linearly
+  over the step (first-order hold, when the end value is known — the implicit hybrid observer
+  knows it — else held: O2⁺ = O2* + e^{Ah} (O2 − O2*), O2* = −A⁻¹ u), with the closed-form 2×2 exponential e^{Ah} = e^{μh}[C I + S (A − μI)],
   μ = −c1/2, ω² = c1²/4 − c2, C = cosh(ωh), S = sinh(ωh)/ω (cos/sin for ω² < 0, a series
   near ω² = 0 — the paper's double pole c1² = 4 c2).  Exact for held inputs, stable for any
   c1, c2 > 0 at any h, smooth in c1, c2 (gradients through the series branch are finite).
@@ -53,10 +54,10 @@ def estimate(params: NDOParams, state: NDOState, x2):
     return state.oa + params.c1 * x2
 
 
-def step(dt: float, params: NDOParams, state: NDOState, x2, f) -> NDOState:
+def step(dt: float, params: NDOParams, state: NDOState, x2, f, x2_next=None) -> NDOState:
     """One explicit-Euler step of Eq. (19) from time t_k: x2 and f must both be at t_k (mixing
     time levels here would leak f into d̂ at O(dt c1²)).  Read d̂ at t_{k+1} with
-    :func:`estimate` and the latest velocity estimate."""
+    :func:`estimate` and the latest velocity estimate.  (``x2_next`` is not used.)"""
     wa = state.oa + params.c1 * x2
     wb = state.ob + params.c2 * x2
     innov = f + wa
@@ -68,10 +69,11 @@ def _forcing(params: NDOParams, x2, f):
     return c2 * x2 - c1 * f - c1 * c1 * x2, -c2 * (f + c1 * x2)
 
 
-def step_implicit(dt: float, params: NDOParams, state: NDOState, x2, f) -> NDOState:
-    """Backward-Euler step of Eq. (19): (I − hA) O2⁺ = O2 + h u, solved in closed form."""
+def step_implicit(dt: float, params: NDOParams, state: NDOState, x2, f, x2_next=None) -> NDOState:
+    """Backward-Euler step of Eq. (19): (I − hA) O2⁺ = O2 + h u, solved in closed form; u at the
+    step's end (x2 = ``x2_next`` when given, f held)."""
     c1, c2 = params.c1, params.c2
-    ua, ub = _forcing(params, x2, f)
+    ua, ub = _forcing(params, x2 if x2_next is None else x2_next, f)
     ra, rb = state.oa + dt * ua, state.ob + dt * ub
     det = 1.0 + dt * c1 + dt * dt * c2  # (I − hA) = [[1 + h c1, −h], [h c2, 1]]
     return NDOState(oa=(ra + dt * rb) / det, ob=((1.0 + dt * c1) * rb - dt * c2 * ra) / det)
@@ -100,19 +102,29 @@ def _exp_coeffs(c1, c2, h):
     return mu, C, S
 
 
-def step_exact(dt: float, params: NDOParams, state: NDOState, x2, f) -> NDOState:
-    """Exact step of Eq. (19) with x2 and f held over the step (module docstring)."""
+def _ainv(c1, c2, va, vb):
+    """A⁻¹ v, A⁻¹ = [[0, −1], [c2, −c1]] / c2."""
+    return -vb / c2, (c2 * va - c1 * vb) / c2
+
+
+def step_exact(dt: float, params: NDOParams, state: NDOState, x2, f, x2_next=None) -> NDOState:
+    """Exact step of Eq. (19) with f held and x2 linear over the step, from x2 to ``x2_next``
+    (first-order hold; None: x2 held).  With u(t) = u0 + u1 t the particular solution is
+    P0 + P1 t, P1 = −A⁻¹ u1, P0 = A⁻¹ (P1 − u0), and O2⁺ = P0 + P1 h + e^{Ah} (O2 − P0)."""
     c1, c2 = params.c1, params.c2
     ua, ub = _forcing(params, x2, f)
-    # equilibrium O2* = −A⁻¹ u, A⁻¹ = [[0, −1], [c2, −c1]] / c2
-    sa = ub / c2
-    sb = -(c2 * ua - c1 * ub) / c2
+    if x2_next is None:
+        p1a = p1b = jnp.zeros_like(ua)
+    else:
+        rate = (x2_next - x2) / dt
+        p1a, p1b = _ainv(c1, c2, -(c2 - c1 * c1) * rate, c2 * c1 * rate)
+    p0a, p0b = _ainv(c1, c2, p1a - ua, p1b - ub)
     mu, C, S = _exp_coeffs(c1, c2, dt)
-    da, db = state.oa - sa, state.ob - sb
+    da, db = state.oa - p0a, state.ob - p0b
     # (A − μI) = [[−c1 − μ, 1], [−c2, −μ]]
     na = C * da + S * ((-c1 - mu) * da + db)
     nb = C * db + S * (-c2 * da - mu * db)
-    return NDOState(oa=sa + na, ob=sb + nb)
+    return NDOState(oa=p0a + dt * p1a + na, ob=p0b + dt * p1b + nb)
 
 
 def make_step(discretization: str):
