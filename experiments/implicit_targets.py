@@ -50,6 +50,7 @@ def part_mae(args):
     print(f"{'form':9} {'NDO':8} {'dt':>7} {'joint 1':>9} {'joint 2':>9} {'/ base 1':>9} {'/ base 2':>9} status")
     rows = [("explicit", 1e-4, "euler")] + [("implicit", dt, n) for dt in (1e-3, 2e-3, 5e-3)
                                             for n in ("euler", "implicit", "exact")]
+    rows += [("implicit", dt, "euler") for dt in (2.5e-3, 4e-3, 1e-2)]
     rows += [("explicit", 5e-4, "euler"), ("explicit", 1e-3, "euler")]
     base = None
     for disc, dt, ndo in rows:
