@@ -192,3 +192,14 @@ def test_explicit_path_is_unchanged_by_default():
     assert sim.config["observer"]["ndo_discretization"] == "euler"
     with pytest.raises(config.ConfigError, match="observer.discretization"):
         short_sim("observer.discretization='backward'")
+
+
+def test_multirate_closed_loop_still_tracks():
+    """The implicit loop sampled every 5th step (200 Hz at dt = 1 ms) stays within a few times
+    the every-step error (the explicit form needs 10 kHz for that, tests/test_loop.py)."""
+    from diffctrl.jobs import common
+    imp = "observer.discretization='implicit'"
+    fast = common.run(short_sim(imp)).metrics
+    slow = common.run(short_sim("run.sample_every=5", imp)).metrics
+    assert int(slow["status"]) == 0 and int(fast["status"]) == 0
+    assert np.all(np.asarray(slow["mae_steady_deg"]) < 3.0 * np.asarray(fast["mae_steady_deg"]))

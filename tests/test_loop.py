@@ -13,8 +13,9 @@ GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "obs
 
 
 def test_paper_case_meets_table3():
-    """`diffctrl reproduce`'s case: steady-state MAE at or below Table 3's Proposed row."""
-    sim = config.load()
+    """The paper's record: the explicit (Livne-Levant) observer at dt = 1e-4 reaches Table 3's
+    Proposed row (steady-state MAE at or below it)."""
+    sim = config.load(overrides=["observer.discretization='explicit'", "run.dt=1e-4", "run.save_every=100"])
     m = common.run(sim).metrics
     assert int(m["status"]) == 0 and not bool(m["constraint_violated"])
     mae = np.asarray(m["mae_steady_deg"])
@@ -54,7 +55,7 @@ def test_vmap_equals_python_loop():
 
 
 def test_a_bad_rollout_does_not_poison_the_batch():
-    sim = short_sim()
+    sim = short_sim("observer.discretization='explicit'")  # L = 1e12 breaks the explicit form only
     build = config.param_builder(sim.config, ["observer.lipschitz"])
     batched = jax.vmap(build)({"observer.lipschitz": jnp.array([100.0, 1e12])})
     m = common.jitted_batch(sim.loop)(batched, jax.random.split(jax.random.PRNGKey(0), 2)).metrics
@@ -123,7 +124,8 @@ def test_reference_derivatives_are_exact(x64):
 
 def test_multirate_sampling_holds_the_measurement():
     """Position sampled every 5th control step: still tracks, and worse than every step."""
-    fast = common.run(short_sim()).metrics
-    slow = common.run(short_sim("run.sample_every=5")).metrics
+    exp_ = "observer.discretization='explicit'"  # the implicit form: tests/test_implicit_observer.py
+    fast = common.run(short_sim(exp_)).metrics
+    slow = common.run(short_sim("run.sample_every=5", exp_)).metrics
     assert int(slow["status"]) == 0
     assert np.all(np.asarray(slow["mae_steady_deg"]) > np.asarray(fast["mae_steady_deg"]))
