@@ -17,7 +17,7 @@ BAD = [
     (["run.dt=0"], "run.dt must be > 0, got 0"),
     (["run.dt=-1e-4"], "run.dt must be > 0, got -0.0001"),
     (["controller.k_a=2.0"], "controller.k_a = [2.0, 2.0] must exceed max |x_d| = [3.0, 2.0]"),
-    (["run.horizon=1.00005"], "run.horizon = 1.00005 is not a multiple of run.dt = 0.0001"),
+    (["run.dt=1e-4", "run.horizon=1.00005"], "run.horizon = 1.00005 is not a multiple of run.dt = 0.0001"),
     (["observer.smooth=3"], "observer.smooth must be true or false, got 3"),
     (["run.substeps=1.5"], "run.substeps must be an integer, got 1.5"),
     (["actuator.deadzone='cubic'"], "actuator.deadzone must be one of none, paper, linear, got 'cubic'"),

@@ -13,7 +13,7 @@ import numpy_loop  # noqa: E402
 
 def test_numpy_loop_matches_jax_loop(x64):
     base = ["run.horizon=0.5", "run.dt=1e-4", "run.steady_start=0.1", "run.save_every=1"]
-    sim = short_sim("run.dtype='float64'", base=base)
+    sim = short_sim("run.dtype='float64'", "observer.discretization='explicit'", base=base)  # numpy_loop is explicit
     traj = common.run(sim, trajectory=True).trajectory
     qs, mae = numpy_loop.run(numpy_loop.Paper(sim.config), B=2)
     # 1e-6 rad: a warm-start bracket test can flip on a 1e-16 difference (one step, ~1e-2 N·m)
