@@ -211,27 +211,32 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, 
 
     # 1. measurement (zero-order-held every `sample_every` steps)
     q_true, qd_true = carry.plant.q, carry.plant.qd
-    y = q_true
-    if cfg.noise:
-        y = y + params.noise_std * jax.random.normal(jax.random.fold_in(key, k), y.shape, dtype)
-    if cfg.sample_every > 1:
-        fresh = (k % cfg.sample_every == 0)
-        y = jnp.where(fresh, y, carry.y_held)
-        fresh = fresh.astype(dtype)
-    else:
-        fresh = jnp.ones((), dtype)
+    with jax.named_scope("measurement"):
+        y = q_true
+        if cfg.noise:
+            y = y + params.noise_std * jax.random.normal(jax.random.fold_in(key, k), y.shape, dtype)
+        if cfg.sample_every > 1:
+            fresh = (k % cfg.sample_every == 0)
+            y = jnp.where(fresh, y, carry.y_held)
+            fresh = fresh.astype(dtype)
+        else:
+            fresh = jnp.ones((), dtype)
 
     # 2. observer, with the model torque of the previous step
-    obs_state, obs = loop.observer.step(params.observer, carry.observer,
-                                        ObserverInput(y=y, tau=carry.tau_model, fresh=fresh))
+    with jax.named_scope("observer"):
+        obs_state, obs = loop.observer.step(params.observer, carry.observer,
+                                            ObserverInput(y=y, tau=carry.tau_model, fresh=fresh))
     # 3. control at t_k
-    ref = loop.reference(params.reference, t)
-    ctrl_state, tau_cmd = loop.controller.step(params.controller, carry.controller,
-                                               ControllerInput(t=t, y=y, obs=obs, ref=ref))
+    with jax.named_scope("controller"):
+        ref = loop.reference(params.reference, t)
+        ctrl_state, tau_cmd = loop.controller.step(params.controller, carry.controller,
+                                                   ControllerInput(t=t, y=y, obs=obs, ref=ref))
     # 4. actuator chain
-    act_state, act = loop.actuator.step(params.actuator, carry.actuator, tau_cmd)
+    with jax.named_scope("actuator"):
+        act_state, act = loop.actuator.step(params.actuator, carry.actuator, tau_cmd)
     # 5. plant over [t_k, t_k + dt]
-    plant_state, pout = loop.plant.step(params.plant, carry.plant, PlantInput(tau=act.applied, t=t))
+    with jax.named_scope("plant"):
+        plant_state, pout = loop.plant.step(params.plant, carry.plant, PlantInput(tau=act.applied, t=t))
 
     # lumped disturbance actually felt at step k-1 (acceleration level), for the observer error
     d_true = carry.qdd_prev - obs.f

@@ -120,6 +120,59 @@ def test_mass_matrix_and_bias_match_mujoco(nominal):
         np.testing.assert_allclose(nominal.gravity(p, f32(q)), G, rtol=1e-6, atol=1e-6)
 
 
+def test_observer_call_of_terms_matches_the_general_path_and_mujoco(nominal):
+    """terms(p, q, q̇, q̇) with v the very array q̇ takes the two-pass path (C q̇ = bias(q̇) − G);
+    it must agree with the three-pass polarisation (same values, another array) and with plain
+    MuJoCo's bias force."""
+    mj, p = scaled_mujoco()
+    d = mujoco.MjData(mj)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    fast = jax.jit(lambda p_, q, qd: nominal.terms(p_, q, qd, qd))
+    general = jax.jit(lambda p_, q, qd: nominal.terms(p_, q, qd, qd * 1.0 + 0.0 * q))
+    for q, qd, _ in random_states(5, np.random.default_rng(SEED + 1)):
+        d.qpos[:], d.qvel[:] = q, qd
+        mujoco.mj_forward(mj, d)
+        M, Cqd, G = fast(p, f32(q), f32(qd))
+        M2, Cqd2, G2 = general(p, f32(q), f32(qd))
+        scale = np.abs(d.qfrc_bias).max()
+        np.testing.assert_allclose(M, M2, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(G, G2, rtol=1e-6, atol=1e-6 * scale)
+        np.testing.assert_allclose(Cqd, Cqd2, atol=1e-5 * scale)
+        np.testing.assert_allclose(np.asarray(Cqd + G), d.qfrc_bias, atol=1e-4 * scale)
+        np.testing.assert_allclose(G, d.qfrc_bias - christoffel_cv(mj, q, qd, qd), atol=2e-4 * scale)
+
+
+def test_physics_solver_flags_leave_the_step_unchanged():
+    """The plant's solver settings (springs and dampers off) against MuJoCo's defaults: one
+    mjx.step, as the plant steps it (mjx.Data rebuilt from the template), from every state of an
+    arm falling open loop for 1 s onto its joint limits (limits active in many of them) agrees
+    to float32 round-off (a few ulp: the zero passive force is no longer added)."""
+    from mujoco import mjx
+
+    new = mjx_arm.physics_mj_model(mjx_arm.PlantConfig(dt=1e-3))
+    old = copy.copy(new)
+    old.opt.disableflags = mjx_arm.load_mj_model().opt.disableflags
+    assert new.opt.disableflags != old.opt.disableflags
+    m_new, d0 = mjx_arm.put(new, jnp.float32)
+    m_old, _ = mjx_arm.put(old, jnp.float32)
+
+    def one(m, q, qd):
+        d = mjx.step(m, d0.replace(qpos=q, qvel=qd, ctrl=jnp.zeros(6)))
+        return d.qpos, d.qvel, d._impl.efc_force
+
+    def step(x, _):
+        q, qd, f = one(m_new, *x)
+        return (q, qd), (x[0], x[1], f)
+
+    x0 = (jnp.asarray([0.3, 0.5, -0.4, 0.2, 0.6, 0.1], jnp.float32), jnp.zeros(6, jnp.float32))
+    Q, QD, F = jax.jit(lambda: jax.lax.scan(step, x0, None, length=1000)[1])()
+    assert np.sum(np.abs(np.asarray(F)).max(axis=1) > 0) > 100  # many steps with a limit active
+    a = jax.jit(jax.vmap(lambda q, qd: one(m_new, q, qd)))(Q, QD)
+    b = jax.jit(jax.vmap(lambda q, qd: one(m_old, q, qd)))(Q, QD)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
+
+
 def _plant(**overrides):
     """A 1 kHz true plant (masses +10 %, inertias -10 %) without friction or disturbance."""
     plant = mjx_arm.make_plant(mjx_arm.PlantConfig(dt=1e-3), jnp.float32)

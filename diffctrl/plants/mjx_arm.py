@@ -13,8 +13,9 @@ Nominal model (what the observer and controller see), M(q) q̈ + C(q, q̇) q̇ +
 * G(q) is MJX's bias force (recursive Newton–Euler) at q̇ = 0;
 * C(q, q̇) v with the Christoffel C (the choice that makes Ṁ − 2C skew-symmetric): the
   velocity part of the bias, c(q, a) = C(q, a) a = Σ_jk Γ_ijk a_j a_k, is a quadratic form with
-  Γ symmetric in (j, k), so by polarisation C(q, q̇) v = ¼ [c(q, q̇ + v) − c(q, q̇ − v)].  Three
-  Newton–Euler passes (velocities 0, q̇ + v, q̇ − v) share one kinematics pass.
+  Γ symmetric in (j, k), so by polarisation C(q, q̇) v = ¼ [c(q, q̇ + v) − c(q, q̇ − v)].  G and
+  the two velocity passes (q̇ ± v) share one kinematics pass.  For v = q̇ (the observer's C q̇)
+  one velocity pass suffices: C q̇ = bias(q̇) − G.  G alone needs no velocity pass.
 
 True plant (what the controller acts on): the same arm with link masses and inertias
 (1 + error) × nominal, joint friction τ_f = b q̇ + f_c tanh(q̇ / v_c) (viscous and smoothed
@@ -98,18 +99,34 @@ def make_model(m: mjx.Model, d0: mjx.Data) -> RigidBodyModel:
         d = mjx.com_pos(mp, mjx.kinematics(mp, d0.replace(qpos=q)))
         return mp, d
 
+    def gravity_of(mp, d):
+        """G(q): Newton–Euler at q̇ = 0.  ``d`` has qvel = cvel = cdof_dot = 0 (d0's zeros), so
+        no velocity pass (com_vel) is needed."""
+        return mjx.rne(mp, d).qfrc_bias
+
     def bias(mp, d, qvel):
         """qfrc_bias = C(q, q̇) q̇ + G(q) at velocity qvel (batched over leading axes of qvel)."""
         f = lambda v: mjx.rne(mp, mjx.com_vel(mp, d.replace(qvel=v))).qfrc_bias
         return jax.vmap(f)(qvel)
+
+    def velocity_terms(mp, d, qd, v):
+        """(C(q, q̇) v, G(q)) from one batched Newton–Euler call.  v is q̇ (the observer's call):
+        velocities (0, q̇), C q̇ = c(q, q̇) = bias(q̇) − G.  Otherwise velocities (0, q̇ + v,
+        q̇ − v) and the polarisation.  ``v is qd`` is a trace-time identity test: equal values
+        in different arrays take the general path, which gives the same result.  (One batched
+        call beats G apart from the velocity passes: experiments/profile_jaka.py.)"""
+        if v is qd:
+            b = bias(mp, d, jnp.stack([jnp.zeros_like(qd), qd]))
+            return b[1] - b[0], b[0]
+        b = bias(mp, d, jnp.stack([jnp.zeros_like(qd), qd + v, qd - v]))
+        return 0.25 * (b[1] - b[2]), b[0]
 
     def mass_matrix(p, q):
         mp, d = position_pass(p, q)
         return mjx.full_m(mp, mjx.crb(mp, d))
 
     def gravity(p, q):
-        mp, d = position_pass(p, q)
-        return bias(mp, d, jnp.zeros_like(q)[None])[0]
+        return gravity_of(*position_pass(p, q))
 
     def coriolis(p, q, qd, v):
         mp, d = position_pass(p, q)
@@ -119,8 +136,8 @@ def make_model(m: mjx.Model, d0: mjx.Data) -> RigidBodyModel:
     def terms(p, q, qd, v):
         mp, d = position_pass(p, q)
         M = mjx.full_m(mp, mjx.crb(mp, d))
-        b = bias(mp, d, jnp.stack([jnp.zeros_like(q), qd + v, qd - v]))
-        return M, 0.25 * (b[1] - b[2]), b[0]
+        Cv, G = velocity_terms(mp, d, qd, v)
+        return M, Cv, G
 
     return RigidBodyModel(n=m.nv, mass_matrix=mass_matrix, coriolis=coriolis, gravity=gravity, terms=terms)
 
@@ -152,15 +169,28 @@ class PlantState(NamedTuple):
 
 
 def physics_model(cfg: PlantConfig, dtype) -> tuple[mjx.Model, mjx.Data]:
-    """The true plant's mjx.Model: timestep dt / substeps; joint limits solved by one Newton
-    iteration (``while_loop``-free, so reverse-mode differentiable) or switched off."""
+    """The true plant's mjx.Model (see :func:`physics_mj_model`) and template mjx.Data."""
+    return put(physics_mj_model(cfg), dtype)
+
+
+def physics_mj_model(cfg: PlantConfig) -> mujoco.MjModel:
+    """The true plant's MjModel (unscaled inertia): timestep dt / substeps; joint limits solved by
+    one Newton iteration (``while_loop``-free, so reverse-mode differentiable) or switched off."""
     mj = copy.copy(load_mj_model())
     mj.opt.timestep = cfg.dt / cfg.substeps
     mj.opt.iterations = 1
     mj.opt.ls_iterations = 4
+    # Springs and dampers: the model has none (stiffness and damping 0), so their pass is skipped
+    # (the step is bit-identical, tests/test_jaka.py); contacts and Euler's implicit damping are
+    # already off in the MJCF (no geoms, no damping).  The warm start stays: each control step
+    # rebuilds mjx.Data from the template (qacc_warmstart = 0), and with a joint limit active the
+    # solver's one Newton iteration from q̈ = 0 or from the unconstrained q̈ differ (up to 1 rad/s
+    # in one step when the arm hits a limit at speed), so switching it off would change results.
+    if not np.any(mj.jnt_stiffness) and not np.any(mj.dof_damping):
+        mj.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SPRING | mujoco.mjtDisableBit.mjDSBL_DAMPER
     if not cfg.joint_limits:
         mj.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_LIMIT
-    return put(mj, dtype)
+    return mj
 
 
 def friction(p: PlantParams, qd) -> jax.Array:
