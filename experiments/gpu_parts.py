@@ -8,13 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-import resource
-import shutil
-import signal
-import subprocess
 import sys
-import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -129,7 +123,7 @@ def part_profile(rec, smoke):
     B = 16 if smoke else 65536
     rec.data["meta"] = {**device_info(), "batch": B, "config": "jaka_1khz.toml"}
     emit = lambda rows: (rec.data.__setitem__("rows", rows), rec.write())
-    only = [0, 8] if smoke else None
+    only = 1 if smoke else None
     profile_jaka.profile(ROOT / "configs/jaka_1khz.toml", B, iters=5 if smoke else 25, steps=5 if smoke else 50,
                          warm=5, legacy=not smoke, repeat=1 if smoke else 2, deadline=rec.deadline - 20,
                          emit=emit, only=only)
@@ -153,7 +147,7 @@ def part_jaka(rec, smoke):
         make = config.param_builder(cfg, ["plant.mass_error", "controller.k_1"])
         k_1 = float(np.asarray(cfg["controller"]["k_1"]).reshape(-1)[0])
         run = jax.vmap(lambda v: core.rollout(loop, make(v)).metrics)
-        logs = [4] if smoke else ([8, 10, 12, 14, 16, 17, 18, 19, 20] if i == 0 else [10, 13, 16, 17, 18, 19])
+        logs = [4] if smoke else ([8, 12, 16, 17, 18, 19, 20] if i == 0 else [12, 16, 17, 18])
         last = None
         for lg in logs:
             B = 2 ** lg
@@ -197,7 +191,7 @@ def part_rollout(rec, smoke):
 
     nthread = os.cpu_count()
     rec.data["meta"] = {"nthread": nthread, "mujoco": mujoco.__version__}
-    for name, file, _, _ in JAKA_CASES:
+    for ci, (name, file, _, _) in enumerate(JAKA_CASES):
         raw = config.load_raw(ROOT / "configs" / file, [])
         cfg = config.validate(raw)
         run, plant = cfg["run"], cfg["plant"]
@@ -214,8 +208,10 @@ def part_rollout(rec, smoke):
         mujoco.mj_forward(mj, d)
         s0 = np.zeros(nstate)
         mujoco.mj_getState(mj, d, s0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        for B in ([64] if smoke else [1024, 4096, 16384]):
-            if rec.left() < 10:
+        last = 0.0
+        for B in ([64] if smoke else ([1024, 4096, 16384] if ci == 0 else [4096])):  # both: 1 ms physics
+            if rec.left() < 1 + 5 * last:  # the next is 4x the last one's work, plus the warm-up
+                rec.note(f"{name}: batch {B} skipped (time)")
                 break
             data = [mujoco.MjData(mj) for _ in range(nthread)]
             state0 = np.tile(s0, (B, 1))
@@ -225,6 +221,7 @@ def part_rollout(rec, smoke):
                 t0 = time.perf_counter()
                 r.rollout(mj, data, state0, ctrl)
                 sec = time.perf_counter() - t0
+            last = sec
             rec.add({"case": name, "timestep": mj.opt.timestep, "batch": B, "steps": steps, "nthread": nthread,
                      "run_s": sec, "physics_steps_per_s": B * steps / sec})
 
@@ -234,8 +231,12 @@ def part_rollout(rec, smoke):
 
 
 def _two_link(steps, extra=()):
-    return config.load(overrides=[f"run.horizon={steps * 1e-4}", "run.steady_start=0.0", "run.save_every=1",
-                                  *extra])
+    """The paper's 2-DOF case with ``steps`` control steps (at its dt, or at a run.dt in extra)."""
+    dt = config.load(overrides=["run.steady_start=0.0", "run.save_every=1", *extra]).loop.config.dt
+    sim = config.load(overrides=[f"run.horizon={steps * dt!r}", "run.steady_start=0.0", "run.save_every=1",
+                                 *extra])
+    assert sim.loop.config.n_steps == steps, (sim.loop.config.n_steps, steps)
+    return sim
 
 
 def has_implicit_observer() -> bool:
@@ -293,7 +294,7 @@ def part_two_link(rec, smoke):
         my_batches = batches if vi == 0 else batches[-3:]
         for lg in my_batches:
             B = 2 ** lg
-            if rec.left() < (15 if smoke else 25) * (len(variants) - vi):
+            if rec.left() < (15 if smoke else 25) * (len(variants) - vi - 1) + 5:
                 rec.note(f"{name}: batch scan stopped before {B} (time)")
                 break
             try:
@@ -306,7 +307,7 @@ def part_two_link(rec, smoke):
                      "roofline_fraction_carry": eps * 2 * costs["carry_bytes"] / bw,
                      "roofline_fraction_cost_bytes": eps * costs["batch1024_per_env"]["bytes_accessed"] / bw})
         for steps in (horizons if vi == 0 else []):
-            if rec.left() < 15 * (len(variants) - vi):
+            if rec.left() < (15 if smoke else 25) * (len(variants) - vi - 1) + 5:
                 rec.note(f"horizon scan stopped before {steps} steps (time)")
                 break
             sim = _two_link(steps, extra)
@@ -349,104 +350,7 @@ def part_grad(rec, smoke):
                  "bytes_x_forward": (r["bytes"] / base["bytes"]) if r["bytes"] and base["bytes"] else None})
 
 
-# ----------------------------------------------------------------------------------------------
-# (e) The CLI end to end: `diffctrl sweep` (1e6 rollouts) and `diffctrl tune` (default config).
-
-
-def _gpu_mem_poller(stop, out):
-    if not shutil.which("nvidia-smi"):
-        return
-    while not stop.is_set():
-        try:
-            v = subprocess.run(["nvidia-smi", "--query-gpu=memory.used", "--format=csv,noheader,nounits"],
-                               capture_output=True, text=True, timeout=5).stdout.split()
-            out.append(max(int(x) for x in v))
-        except Exception:  # noqa: BLE001
-            pass
-        stop.wait(1.0)
-
-
-def run_cli(rec, argv, timeout):
-    """Run ``python -m diffctrl.cli ARGV``; wall-clock, exit status, output tail, GPU memory."""
-    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false", "PYTHONUNBUFFERED": "1"}
-    if "SUITE_JAX_PLATFORMS" in env:  # this process was kept off the GPU; the CLI gets it back
-        orig = env.pop("SUITE_JAX_PLATFORMS")
-        env.pop("JAX_PLATFORMS", None)
-        if orig:
-            env["JAX_PLATFORMS"] = orig
-    env["PYTHONPATH"] = os.pathsep.join(x for x in (str(ROOT), env.get("PYTHONPATH", "")) if x)
-    mem, stop = [], threading.Event()
-    th = threading.Thread(target=_gpu_mem_poller, args=(stop, mem), daemon=True)
-    th.start()
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "diffctrl.cli", *argv], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        out, _ = proc.communicate(timeout=max(timeout, 1))
-        rc = proc.returncode
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, _ = proc.communicate()
-        rc = "timeout"
-    wall = time.perf_counter() - t0
-    stop.set()
-    th.join(timeout=2)
-    return {"argv": argv, "rc": rc, "wall_s": wall, "gpu_mem_used_mib_max": max(mem) if mem else None,
-            "host_peak_rss_mib_children": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
-            "output_tail": out[-3000:].replace("\r", "\n")[-1500:]}
-
-
-def part_sweep(rec, smoke):
-    tmp = Path(tempfile.mkdtemp(prefix="suite_sweep_"))
-    n, batch = (64, 32) if smoke else (1_000_000, 262_144)
-    sets = [f"sweep.n={n}", f"sweep.batch={batch}", "sweep.trajectories=0"]
-    if smoke:
-        sets += ["run.horizon=0.05", "run.steady_start=0.02"]
-    argv = ["sweep", "--config", "configs/sweep_two_link.toml", "--out", str(tmp / "sweep"), "--no-progress",
-            *[a for s in sets for a in ("--set", s)]]
-    r = run_cli(rec, argv, rec.left() - 3)
-    man = tmp / "sweep" / "sweep.json"
-    if man.exists():
-        sessions = json.loads(man.read_text()).get("sessions", [])
-        if sessions:
-            r["timing"] = sessions[-1]
-    summ = tmp / "sweep" / "summary.json"
-    if summ.exists():
-        s = json.loads(summ.read_text())
-        r["summary_status"] = s.get("status")
-    r["n"], r["rollouts_per_s_end_to_end"] = n, n / r["wall_s"]
-    rec.add(r)
-    shutil.rmtree(tmp, ignore_errors=True)
-
-
-def part_tune(rec, smoke):
-    tmp = Path(tempfile.mkdtemp(prefix="suite_tune_"))
-    sets = []
-    if smoke:
-        sets = ["tune.steps=2", "tune.batch=2", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2",
-                "tune.run.horizon=0.04", "tune.run.steady_start=0.02", "run.horizon=0.05", "run.steady_start=0.02"]
-    argv = ["tune", "--config", "configs/tune_two_link.toml", "--out", str(tmp / "tune"),
-            *[a for s in sets for a in ("--set", s)]]
-    r = run_cli(rec, argv, rec.left() - 3)
-    res = tmp / "tune" / "result.json"
-    if res.exists():
-        d = json.loads(res.read_text())
-        ho = d.get("after", {}).get("held_out", {})
-        r.update(grad_mode=d.get("grad_mode"), n_params=d.get("n_params"), selected_step=d.get("selected_step"),
-                 held_out_mae_steady_deg_mean=ho.get("mae_steady_deg_mean"), held_out_ok=ho.get("n_ok"),
-                 tuned_gains=d.get("tuned_gains"))
-        ref = ROOT / "experiments/results/tune_two_link_result.json"
-        if ref.exists() and not smoke:
-            cpu = json.loads(ref.read_text())["after"]["held_out"]["mae_steady_deg_mean"]
-            r["cpu_held_out_mae_steady_deg_mean"] = cpu
-            if ho.get("mae_steady_deg_mean"):
-                r["held_out_ratio_gpu_over_cpu"] = [a / b for a, b in zip(ho["mae_steady_deg_mean"], cpu)]
-    hist = tmp / "tune" / "history.json"
-    if hist.exists():
-        r["steps_done"] = len(json.loads(hist.read_text()).get("rows", []))
-    rec.add(r)
-    shutil.rmtree(tmp, ignore_errors=True)
-
+from gpu_cli_parts import part_sweep, part_tune  # noqa: E402  (the CLI parts, (e))
 
 PARTS = {"profile": part_profile, "jaka": part_jaka, "rollout": part_rollout, "two_link": part_two_link,
          "grad": part_grad, "sweep": part_sweep, "tune": part_tune}

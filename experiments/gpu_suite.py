@@ -39,7 +39,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-WEIGHTS = {"profile": 75, "jaka": 150, "rollout": 15, "two_link": 70, "grad": 45, "sweep": 65, "tune": 120}
+WEIGHTS = {"profile": 85, "jaka": 165, "rollout": 25, "two_link": 70, "grad": 45, "sweep": 60, "tune": 90}
 CLI_PARTS = ("sweep", "tune")  # these run the CLI in a subprocess: their own process keeps off the GPU
 
 
@@ -98,6 +98,13 @@ def run_part(name, limit, args):
     return {"part": name, "rc": rc, "wall_s": wall, "limit_s": limit, "status": data.get("status")}, data
 
 
+def preflight() -> list[str]:
+    """Modules the parts import that a bare device image may lack (checked without importing jax)."""
+    import importlib.util
+    return [m for m in ("jax", "mujoco", "mujoco.mjx", "optax", "tqdm", "matplotlib")
+            if importlib.util.find_spec(m.split(".")[0]) is None]
+
+
 def g(x, fmt="%.3g"):
     return "-" if x is None else (fmt % x)
 
@@ -154,7 +161,7 @@ def summary_lines(res: dict) -> list[str]:
                 s += (f", {r['n']} rollouts: compile {g(t.get('compile_s'))} s, run {g(t.get('run_s'))} s, "
                       f"{g(t.get('rollouts_per_s'))} rollouts/s in the run, {r['rollouts_per_s_end_to_end']:.3g} end to end")
             else:
-                s += (f", {r.get('steps_done')} steps, {r.get('grad_mode')} mode; held-out mae_steady "
+                s += (f", {r.get('history_rows')} history rows, {r.get('grad_mode')} mode; held-out mae_steady "
                       f"{r.get('held_out_mae_steady_deg_mean')} deg (CPU {r.get('cpu_held_out_mae_steady_deg_mean')})")
             L.append(s)
     return L
@@ -178,6 +185,10 @@ def main():
         print(f"error: --parts: unknown part(s) {unknown}; known: {list(WEIGHTS)}", file=sys.stderr)
         return 2
     t_start = time.time()
+    missing = preflight()
+    if missing:
+        print(f"preflight: not importable here: {', '.join(missing)} (parts needing them will fail; "
+              "tune and grad need optax, sweep and tune need tqdm and matplotlib)", flush=True)
     done, results = [], {}
     for i, name in enumerate(parts):
         left = args.budget_s - (time.time() - t_start)
@@ -194,7 +205,8 @@ def main():
             f"{time.time() - t_start:.0f} s of a {args.budget_s:.0f} s budget")
     path = Path(args.out) / "suite.json"
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"argv": sys.argv[1:], "parts": done, "table": [head, *lines]}, indent=1))
+    tmp.write_text(json.dumps({"argv": sys.argv[1:], "missing_modules": missing, "parts": done,
+                               "table": [head, *lines]}, indent=1))
     os.replace(tmp, path)
     print("\n" + head)
     for d in done:

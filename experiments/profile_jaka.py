@@ -120,7 +120,9 @@ def bcast(tree, B):
 
 def profile(config_path, batch, *, iters=25, steps=50, warm=20, legacy=False, repeat=3, deadline=None,
             emit=None, only=None):
-    """Rows {stage, seconds_per_call, per_env_us, compile_s, ...}; ``emit(rows)`` after each."""
+    """Rows {stage, seconds_per_call, per_env_ns, compile_s, ...}, the whole step first; ``emit(rows)``
+    after the compiles and after the timing.  Stages come in order of importance: a deadline
+    (checked before each compile) drops the last ones; ``only=k`` keeps the first k."""
     cfg = config.validate(config.load_raw(config_path, ["run.horizon=1.0", "run.steady_start=0.0",
                                                         "run.save_every=1"]))
     sim = config.build(cfg)
@@ -151,17 +153,12 @@ def profile(config_path, batch, *, iters=25, steps=50, warm=20, legacy=False, re
          params.plant, (carry.plant, pin)),
         ("model terms M, Cv, G (controller's call)", lambda p, d: nominal.terms(p, *d), nom_p, qva),
         ("model terms, v = qd (observer's call)", lambda p, d: nominal.terms(p, d[0], d[1], d[1]), nom_p, qva[:2]),
-        ("  M alone (kinematics + CRB)", lambda p, d: nominal.mass_matrix(p, d[0]), nom_p, qva[:1]),
-        ("  G alone (one RNE, no velocity pass)", lambda p, d: nominal.gravity(p, d[0]), nom_p, qva[:1]),
-        ("  C v alone (two RNE passes)", lambda p, d: nominal.coriolis(p, *d), nom_p, qva),
         ("observer step (one terms call)", lambda p, d: loop.observer.step(p, d[0], d[1]),
          params.observer, (carry.observer, oin)),
         ("controller step + reference (one terms)", reference_stage,
          (params.controller, params.reference), (carry.controller, cin)),
         ("actuator chain", lambda p, d: loop.actuator.step(p, d[0], d[1]), params.actuator, (carry.actuator, tau)),
     ]
-    if only is not None:  # a subset of the stages, by index (the whole step always comes)
-        stages = [s_ for i, s_ in enumerate(stages) if i in only]
     if legacy:
         old = legacy_model(*mjx_arm.put(mjx_arm.load_mj_model(), dtype))
         old_plant = legacy_plant(mjx_arm.PlantConfig(dt=loop.config.dt, substeps=cfg["run"]["substeps"],
@@ -170,6 +167,13 @@ def profile(config_path, batch, *, iters=25, steps=50, warm=20, legacy=False, re
                     params.plant, (carry.plant, pin)),
                    ("model terms, controller's (old)", lambda p, d: old.terms(p, *d), nom_p, qva),
                    ("model terms, v = qd (old)", lambda p, d: old.terms(p, d[0], d[1], d[1]), nom_p, qva[:2])]
+    stages += [
+        ("  M alone (kinematics + CRB)", lambda p, d: nominal.mass_matrix(p, d[0]), nom_p, qva[:1]),
+        ("  G alone (one RNE, no velocity pass)", lambda p, d: nominal.gravity(p, d[0]), nom_p, qva[:1]),
+        ("  C v alone (two RNE passes)", lambda p, d: nominal.coriolis(p, *d), nom_p, qva),
+    ]
+    if only is not None:  # the first `only` stages (the whole step always comes)
+        stages = stages[:only]
     # the whole step first (in a real rollout), so that a deadline cuts stages, not the reference
     lcfg = loop.config.__class__(**{**loop.config.__dict__, "n_steps": steps})
     lp = loop._replace(config=lcfg)
