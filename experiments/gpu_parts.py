@@ -125,7 +125,7 @@ def part_profile(rec, smoke):
     emit = lambda rows: (rec.data.__setitem__("rows", rows), rec.write())
     only = 1 if smoke else None
     profile_jaka.profile(ROOT / "configs/jaka_1khz.toml", B, iters=5 if smoke else 25, steps=5 if smoke else 50,
-                         warm=5, legacy=not smoke, repeat=1 if smoke else 2, deadline=rec.deadline - 20,
+                         legacy=not smoke, repeat=1 if smoke else 2, deadline=rec.deadline - 20,
                          emit=emit, only=only)
 
 

@@ -2,7 +2,7 @@
 
     python experiments/profile_jaka.py [--config configs/jaka_1khz.toml] [--batch 4096] [--legacy]
 
-Stages (inputs: the loop's own state after --warm control steps, broadcast to the batch):
+Stages (inputs: the loop's own state after --steps control steps, broadcast to the batch):
 physics (``substeps`` × mjx.step, friction, τ_d), the nominal-model terms (M, C v, G together
 as the controller calls them, with v = q̇ as the observer calls them, and M, G, C v alone), the
 observer step, the controller step (reference included), the actuator chain, and the whole
@@ -118,7 +118,7 @@ def bcast(tree, B):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), tree)
 
 
-def profile(config_path, batch, *, iters=25, steps=50, warm=20, legacy=False, repeat=3, deadline=None,
+def profile(config_path, batch, *, iters=25, steps=50, legacy=False, repeat=3, deadline=None,
             emit=None, only=None):
     """Rows {stage, seconds_per_call, per_env_ns, compile_s, ...}, the whole step first; ``emit(rows)``
     after the compiles and after the timing.  Stages come in order of importance: a deadline
@@ -128,9 +128,31 @@ def profile(config_path, batch, *, iters=25, steps=50, warm=20, legacy=False, re
     sim = config.build(cfg)
     loop, params = sim.loop, sim.params
     dtype = jnp.dtype(params.constraint.dtype)
-    carry = core._init_carry(loop, params)
-    carry = jax.jit(lambda c: jax.lax.scan(lambda c_, k: core._step(loop, params, jax.random.PRNGKey(0), c_, k),
-                                           c, jnp.arange(warm, dtype=jnp.int32))[0])(carry)
+    B = batch
+    # The whole step first, in a real rollout (the scan of core.rollout's metrics mode), so that a
+    # deadline cuts stages, not the reference; its final state (after `steps` control steps) is
+    # where every stage is then timed.
+    key = jax.random.PRNGKey(0)
+    fn = jax.jit(jax.vmap(lambda p_: jax.lax.scan(lambda c_, k: (core._step(loop, p_, key, c_, k)[0], None),
+                                                  core._init_carry(loop, p_), jnp.arange(steps, dtype=jnp.int32))[0]))
+    pb = bcast(params, B)
+    t0 = time.perf_counter()
+    carry_b = jax.block_until_ready(fn(pb))
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(pb))
+        ts.append(time.perf_counter() - t0)
+    sec = min(ts) / steps
+    whole = {"stage": "whole control step (rollout / steps)", "batch": B, "seconds_per_call": sec,
+             "per_env_ns": sec / B * 1e9, "compile_s": first}
+    print(f"  {'whole control step (rollout / steps)':44s} {sec * 1e3:10.4f} ms/step  "
+          f"{sec / B * 1e9:10.1f} ns/env  (first call {first:.1f} s)", flush=True)
+    if emit:
+        emit([whole])
+    carry = jax.tree.map(lambda x: x[0], carry_b)
+    warm = steps
     t = jnp.asarray(warm * loop.config.dt, dtype)
     y = carry.plant.q
     oin = core.ObserverInput(y=y, tau=carry.tau_model, fresh=jnp.ones((), dtype))
@@ -143,7 +165,6 @@ def profile(config_path, batch, *, iters=25, steps=50, warm=20, legacy=False, re
     nominal = mjx_arm.make_model(*mjx_arm.put(mjx_arm.load_mj_model(), dtype))
     nom_p = params.observer.model
     qva = (obs.q_hat, obs.qd_hat, obs.qd_hat - 0.1)
-    B = batch
 
     def reference_stage(p, d):
         return loop.controller.step(p[0], d[0], d[1]._replace(ref=loop.reference(p[1], d[1].t)))
@@ -174,24 +195,6 @@ def profile(config_path, batch, *, iters=25, steps=50, warm=20, legacy=False, re
     ]
     if only is not None:  # the first `only` stages (the whole step always comes)
         stages = stages[:only]
-    # the whole step first (in a real rollout), so that a deadline cuts stages, not the reference
-    lcfg = loop.config.__class__(**{**loop.config.__dict__, "n_steps": steps})
-    lp = loop._replace(config=lcfg)
-    fn = jax.jit(jax.vmap(lambda p_: core.rollout(lp, p_).metrics["mse"]))
-    pb = bcast(params, B)
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(pb))
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(2):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(pb))
-        ts.append(time.perf_counter() - t0)
-    sec = min(ts) / steps
-    whole = {"stage": "whole control step (rollout / steps)", "batch": B, "seconds_per_call": sec,
-                 "per_env_ns": sec / B * 1e9, "compile_s": first}
-    print(f"  {'whole control step (rollout / steps)':44s} {sec * 1e3:10.4f} ms/step  "
-          f"{sec / B * 1e9:10.1f} ns/env  (first call {first:.1f} s)", flush=True)
     rows, timers = [whole], []
     for name, f, p, d in stages:
         if deadline is not None and time.time() > deadline:
