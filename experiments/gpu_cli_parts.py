@@ -22,6 +22,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def config_file(name: str) -> Path:
+    """A shipped config: ``configs/NAME`` in the repository or ``diffctrl/configs/NAME`` (packaged)."""
+    for p in (ROOT / "configs" / name, ROOT / "diffctrl" / "configs" / name):
+        if p.exists():
+            return p
+    raise FileNotFoundError(f"no config {name} under {ROOT}/configs or {ROOT}/diffctrl/configs")
+
+
 def _gpu_mem_poller(stop, out):
     if not shutil.which("nvidia-smi"):
         return
@@ -71,7 +79,7 @@ def part_sweep(rec, smoke):
     sets = [f"sweep.n={n}", f"sweep.batch={batch}", "sweep.trajectories=0"]
     if smoke:
         sets += ["run.horizon=0.05", "run.steady_start=0.02"]
-    argv = ["sweep", "--config", "configs/sweep_two_link.toml", "--out", str(tmp / "sweep"), "--no-progress",
+    argv = ["sweep", "--config", str(config_file("sweep_two_link.toml")), "--out", str(tmp / "sweep"), "--no-progress",
             *[a for s in sets for a in ("--set", s)]]
     r = run_cli(rec, argv, rec.left() - 3)
     man = tmp / "sweep" / "sweep.json"
@@ -94,7 +102,7 @@ def part_tune(rec, smoke):
     if smoke:
         sets = ["tune.steps=2", "tune.batch=2", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2",
                 "tune.run.horizon=0.04", "tune.run.steady_start=0.02", "run.horizon=0.05", "run.steady_start=0.02"]
-    argv = ["tune", "--config", "configs/tune_two_link.toml", "--out", str(tmp / "tune"),
+    argv = ["tune", "--config", str(config_file("tune_two_link.toml")), "--out", str(tmp / "tune"),
             *[a for s in sets for a in ("--set", s)]]
     r = run_cli(rec, argv, rec.left() - 3)
     res = tmp / "tune" / "result.json"

@@ -21,6 +21,9 @@ import numpy as np
 from diffctrl import config, core
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+from gpu_cli_parts import config_file  # noqa: E402  (configs/NAME or diffctrl/configs/NAME)
+
 OOM = ("RESOURCE_EXHAUSTED", "Out of memory", "out of memory", "OOM")
 
 
@@ -124,7 +127,7 @@ def part_profile(rec, smoke):
     rec.data["meta"] = {**device_info(), "batch": B, "config": "jaka_1khz.toml"}
     emit = lambda rows: (rec.data.__setitem__("rows", rows), rec.write())
     only = 1 if smoke else None
-    profile_jaka.profile(ROOT / "configs/jaka_1khz.toml", B, iters=5 if smoke else 25, steps=5 if smoke else 50,
+    profile_jaka.profile(config_file("jaka_1khz.toml"), B, iters=5 if smoke else 25, steps=5 if smoke else 50,
                          legacy=not smoke, repeat=1 if smoke else 2, deadline=rec.deadline - 20,
                          emit=emit, only=only)
 
@@ -140,8 +143,8 @@ def part_jaka(rec, smoke):
     t_start, total = time.time(), rec.left()
     for i, (name, file, steps, share) in enumerate(JAKA_CASES):
         case_deadline = time.time() + (rec.left() if i == len(JAKA_CASES) - 1 else share * total)
-        dt = config.load_raw(ROOT / "configs" / file, [])["run"]["dt"]
-        cfg = config.validate(config.load_raw(ROOT / "configs" / file, [f"run.horizon={steps * dt}",
+        dt = config.load_raw(config_file(file), [])["run"]["dt"]
+        cfg = config.validate(config.load_raw(config_file(file), [f"run.horizon={steps * dt}",
                                                                         "run.steady_start=0.0", "run.save_every=1"]))
         loop = config.build_loop(cfg)
         make = config.param_builder(cfg, ["plant.mass_error", "controller.k_1"])
@@ -192,7 +195,7 @@ def part_rollout(rec, smoke):
     nthread = os.cpu_count()
     rec.data["meta"] = {"nthread": nthread, "mujoco": mujoco.__version__}
     for ci, (name, file, _, _) in enumerate(JAKA_CASES):
-        raw = config.load_raw(ROOT / "configs" / file, [])
+        raw = config.load_raw(config_file(file), [])
         cfg = config.validate(raw)
         run, plant = cfg["run"], cfg["plant"]
         mj = mjx_arm.physics_mj_model(mjx_arm.PlantConfig(dt=run["dt"], substeps=run["substeps"],
@@ -323,12 +326,16 @@ def part_two_link(rec, smoke):
 
 def part_grad(rec, smoke):
     jax.config.update("jax_enable_x64", True)
-    from diffctrl import tuning
+    try:  # the tuner's package (diffctrl.tune) or, before it, its module
+        from diffctrl import tune as tuning
+        tuning.make_problem
+    except (ImportError, AttributeError):
+        from diffctrl import tuning
 
     sets = ["tune.val_batch=0", "tune.eval_batch=0"]
     if smoke:
         sets += ["tune.batch=4", "tune.run.horizon=0.04", "tune.run.steady_start=0.02"]
-    raw = config.load_raw(ROOT / "configs/tune_two_link.toml", sets)
+    raw = config.load_raw(config_file("tune_two_link.toml"), sets)
     p = tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
     th = p.theta({k: config.get_field(p.cfg, k) for k in p.shapes})
     sc = {k: jnp.ones((), p.dtype) for k in p.weights}

@@ -224,7 +224,9 @@ def print_table(rows, title):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(ROOT / "configs/jaka_1khz.toml"))
+    default = next((p for p in (ROOT / "configs/jaka_1khz.toml", ROOT / "diffctrl/configs/jaka_1khz.toml")
+                    if p.exists()), None)
+    ap.add_argument("--config", default=str(default))
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--iters", type=int, default=25)
     ap.add_argument("--steps", type=int, default=50)
