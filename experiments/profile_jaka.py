@@ -26,6 +26,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
 import diffctrl  # noqa: E402,F401  (first: default XLA flags)
 
 import jax  # noqa: E402
@@ -188,6 +189,10 @@ def profile(config_path, batch, *, iters=25, steps=50, legacy=False, repeat=3, d
                     params.plant, (carry.plant, pin)),
                    ("model terms, controller's (old)", lambda p, d: old.terms(p, *d), nom_p, qva),
                    ("model terms, v = qd (old)", lambda p, d: old.terms(p, d[0], d[1], d[1]), nom_p, qva[:2])]
+        import jaka_terms_ab  # the variant not kept: G in its own pass (float32 model)
+        stages += [("model terms, controller's (G apart)", lambda p, d: jaka_terms_ab.g_apart(p, *d), nom_p, qva),
+                   ("model terms, v = qd (G apart)", lambda p, d: jaka_terms_ab.g_apart(p, d[0], d[1], d[1]),
+                    nom_p, qva[:2])]
     stages += [
         ("  M alone (kinematics + CRB)", lambda p, d: nominal.mass_matrix(p, d[0]), nom_p, qva[:1]),
         ("  G alone (one RNE, no velocity pass)", lambda p, d: nominal.gravity(p, d[0]), nom_p, qva[:1]),
