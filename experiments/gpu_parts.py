@@ -279,9 +279,10 @@ def part_two_link(rec, smoke):
     bw = bandwidth(2 ** 22 if smoke else 2 ** 30)
     rec.data["meta"] = {**device_info(), "bandwidth_bytes_per_s": bw}
     variants = [("current", [])]
-    if has_implicit_observer():
+    if has_implicit_observer():  # the explicit observer at the reproduction's dt, then the implicit one
         extra = [s for s in os.environ.get("SUITE_IMPLICIT_SET", "").split(";") if s]
-        variants.append(("implicit", ["observer.discretization=implicit", *extra]))
+        variants = [("explicit", ["observer.discretization=explicit", "run.dt=1e-4"]),
+                    ("implicit", ["observer.discretization=implicit", *extra])]
     else:
         rec.note("observer.discretization is not a config field here: implicit variant skipped")
     batches = [4, 6] if smoke else [10, 14, 18, 20, 22]
