@@ -49,7 +49,7 @@ _ATTRS = {
 }
 _MODULES = ("actuators", "config", "controllers", "core", "disturbances", "gradcheck", "metrics",
             "observers", "plants", "references", "scenarios", "sweep", "tune", "compare", "io", "runner",
-            "errors", "spec", "xla_flags")
+            "errors", "spec", "memory", "timebase", "xla_flags")
 
 _PACKAGES = ("controllers", "observers", "plants")
 _OPTIONAL = {"diffctrl.plants.mjx_arm"}  # needs the `jaka` extra: `from diffctrl.plants import mjx_arm`

@@ -5,6 +5,7 @@ with status 2; none of them ever shows a traceback to the user.
 * :class:`UserError` -- another mistake in the user's input (a flag, a case name, a path);
 * :class:`RunFolderError` -- an output folder cannot be used (a file, read-only, held by another
   run, holding another run or someone else's files);
+* :class:`ResourceError` -- a run that cannot fit in memory (names the fields to change);
 * :class:`CheckpointError` -- a stored result (checkpoint, chunk, manifest, cached run) is damaged
   or belongs to another config; the message names the file and says what to do.
 """
@@ -25,3 +26,7 @@ class RunFolderError(UserError):
 
 class CheckpointError(RunFolderError):
     """A stored file of a run that is damaged or was written by a different config."""
+
+
+class ResourceError(UserError):
+    """A run that cannot fit in memory (one line naming the fields to change)."""

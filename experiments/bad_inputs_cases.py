@@ -69,9 +69,9 @@ def metrics_status(expected: str):
 def api(src: str) -> dict:
     """A Python-API case: `src` must raise the library's one-line error (printed as
     ``error: ...``, exit 2) -- anything else escaping is a FAIL."""
-    wrapped = ("import sys\nimport diffctrl\nfrom diffctrl import config, core\n"
+    wrapped = ("import sys\nimport diffctrl\nfrom diffctrl import config, core, memory\n"
                "try:\n" + "".join(f"    {ln}\n" for ln in src.splitlines()) +
-               "except (config.ConfigError, getattr(core, 'ResourceError', config.ConfigError)) as e:\n"
+               "except (config.ConfigError, memory.ResourceError) as e:\n"
                "    print('error:', e, file=sys.stderr); sys.exit(2)\n"
                "print('no error raised', file=sys.stderr); sys.exit(0)\n")
     return dict(argv=[wrapped], cli=False)
@@ -313,6 +313,6 @@ CASES = [
         "config.param_builder(sim.config, ['noise.position_std'])({'noise.position_std': 0.05})")),
     Case("api_memory_estimate_refuses", **api(
         "sim = config.load(None, ['run.horizon=1e5'])\n"
-        "core.check_rollout_memory(sim.loop.config, 'float32', available=10**9)")),
+        "memory.check_rollout_memory(sim.loop.config, 'float32', available=10**9)")),
     Case("api_seed_2_32", **api("config.load(None, ['run.seed=4294967296'])")),
 ]

@@ -19,9 +19,10 @@ COMPONENTS = [p for p in COMPONENTS if p.name != "__init__.py"]
 # What a component may import from the package: the loop's types and the shared helpers of its own
 # family (plants.common, controllers.common; an observer its own stages; a plant the external
 # disturbance it carries, a leaf module).
-LOOP_TYPES = {"diffctrl.core", "diffctrl.spec", "diffctrl.errors", "diffctrl.metrics", "diffctrl.plants.common"}
+LOOP_TYPES = {"diffctrl.core", "diffctrl.spec", "diffctrl.errors", "diffctrl.metrics", "diffctrl.timebase",
+              "diffctrl.plants.common"}
 FAMILY = {"plants": {"diffctrl.disturbances"}, "controllers": {"diffctrl.controllers.common"},
-          "observers": {"diffctrl.observers.levant", "diffctrl.observers.ndo"}}
+          "observers": {"diffctrl.observers.levant", "diffctrl.observers.levant_implicit", "diffctrl.observers.ndo"}}
 
 
 def module_name(path: Path) -> str:

@@ -23,7 +23,10 @@ SHORT = ["run.horizon=0.02", "run.dt=1e-3", "run.steady_start=0.01", "run.save_e
 
 def sim_for(kind: str, sets=(), controller=None) -> config.Sim:
     """The paper case with a baseline controller (its defaults unless ``controller`` is given)."""
-    raw = config.load_raw(None, ["observer.use_ndo=false", "task.constraint=100.0", *sets])
+    # the explicit observer: with the implicit one (a backward-difference velocity, docs/observer.md) the
+    # stiff PD gains without saturation at dt = 1e-3 lose the loop
+    raw = config.load_raw(None, ["observer.use_ndo=false", "task.constraint=100.0",
+                                 "observer.discretization='explicit'", *sets])
     raw["controller"] = {"kind": kind, **(controller or {})}
     return config.build(config.validate(raw))
 

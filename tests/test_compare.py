@@ -42,11 +42,16 @@ def compare_out(tmp_path_factory):
     return out
 
 
+# The comparison runs the paper case on the explicit observer's record (docs/observer.md: its
+# proposed_ndo60 method diverges with the implicit one), at the explicit form's dt.
+EXPLICIT_RECORD = ["observer.discretization='explicit'", "run.dt=1e-4", "run.save_every=100"]
+
+
 def test_base_case_is_the_paper_case():
-    """The compare config's base sections are exactly the paper config (after validation)."""
+    """The compare config's base sections are exactly the paper config on the explicit record."""
     raw = config.load_raw(compare.default_config_path())
     base = config.validate({k: v for k, v in raw.items() if k != "compare"})
-    assert base == config.validate(config.load_raw(None))
+    assert base == config.validate(config.load_raw(None, EXPLICIT_RECORD))
     for name, table in raw["compare"].items():
         # the same state observer for all; only the disturbance observer is a method's own
         assert set(table.get("observer", {})) <= {"use_ndo", "ndo_c1", "ndo_c2"}, name
@@ -54,7 +59,7 @@ def test_base_case_is_the_paper_case():
 
 def direct_rollout(name, table):
     """The method built by hand from the paper config, without the compare job's merging code."""
-    raw = config.load_raw(None, SHORT)
+    raw = config.load_raw(None, EXPLICIT_RECORD + SHORT)
     if "controller" in table:
         raw["controller"] = copy.deepcopy(table["controller"])
         raw["task"] = {"constraint": 100.0}

@@ -187,9 +187,12 @@ def test_closed_loop_gradient_matches_central_differences(x64, dtype):
 
 def test_explicit_path_is_unchanged_by_default():
     """The schema default stays the paper's explicit form (Table 3 is tests/test_loop.py's)."""
-    sim = short_sim()
-    assert sim.config["observer"]["discretization"] == "explicit"
-    assert sim.config["observer"]["ndo_discretization"] == "euler"
+    raw = config.load_raw(None, ["run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"])
+    for key in ("discretization", "ndo_discretization"):  # the packaged paper case names both
+        raw["observer"].pop(key)
+    cfg = config.validate(raw)
+    assert cfg["observer"]["discretization"] == "explicit"
+    assert cfg["observer"]["ndo_discretization"] == "euler"
     with pytest.raises(config.ConfigError, match="observer.discretization"):
         short_sim("observer.discretization='backward'")
 
@@ -197,7 +200,7 @@ def test_explicit_path_is_unchanged_by_default():
 def test_multirate_closed_loop_still_tracks():
     """The implicit loop sampled every 5th step (200 Hz at dt = 1 ms) stays within a few times
     the every-step error (the explicit form needs 10 kHz for that, tests/test_loop.py)."""
-    from diffctrl.jobs import common
+    from diffctrl import runner as common
     imp = "observer.discretization='implicit'"
     fast = common.run(short_sim(imp)).metrics
     slow = common.run(short_sim("run.sample_every=5", imp)).metrics

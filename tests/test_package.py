@@ -75,7 +75,7 @@ def test_one_version(capsys):
 def test_public_names_resolve():
     for name in diffctrl.__all__:
         assert getattr(diffctrl, name) is not None, name
-    for module in ("plants", "observers", "controllers", "actuators", "references", "metrics", "sweeps", "tuning"):
+    for module in ("plants", "observers", "controllers", "actuators", "references", "metrics", "sweep", "tune"):
         assert module in diffctrl.__all__
     assert diffctrl.load_config is diffctrl.config.load
     with pytest.raises(AttributeError):

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffctrl import config, core, metrics
+from diffctrl import config, core, memory, metrics
 from tests.conftest import SHORT, short_sim
 
 
@@ -99,21 +99,21 @@ def test_memory_estimate_matches_the_recorded_trajectory():
     sim = short_sim("run.save_every=5")
     traj = jax.eval_shape(lambda p: core.rollout(sim.loop, p, trajectory=True).trajectory, sim.params)
     actual = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(traj))
-    assert core.estimate_rollout_bytes(sim.loop.config, jnp.float32) == actual
-    assert core.estimate_rollout_bytes(sim.loop.config, jnp.float32, batch=8) == 8 * actual
-    assert core.estimate_rollout_bytes(sim.loop.config, jnp.float32, trajectory=False) == 0
+    assert memory.estimate_rollout_bytes(sim.loop.config, jnp.float32) == actual
+    assert memory.estimate_rollout_bytes(sim.loop.config, jnp.float32, batch=8) == 8 * actual
+    assert memory.estimate_rollout_bytes(sim.loop.config, jnp.float32, trajectory=False) == 0
 
 
 def test_a_huge_trajectory_is_refused_before_allocating():
     """run.horizon = 1e5 s at dt = 1e-4 with save_every = 100: 1e7 samples of 25 floats = 1 GB
     per copy; refused against 1 GB available with one line naming the fields."""
-    sim = config.load(None, ["run.horizon=1e5"])
-    with pytest.raises(core.ResourceError) as exc:
-        core.check_rollout_memory(sim.loop.config, "float32", available=10 ** 9)
+    sim = config.load(None, ["run.horizon=1e5", "run.dt=1e-4", "run.save_every=100"])
+    with pytest.raises(memory.ResourceError) as exc:
+        memory.check_rollout_memory(sim.loop.config, "float32", available=10 ** 9)
     msg = str(exc.value)
     assert "\n" not in msg and "run.horizon = 100000 s" in msg and "run.save_every = 100" in msg
     assert "2.00 GB" in msg and "1.00 GB is available" in msg
-    assert core.check_rollout_memory(sim.loop.config, "float32", trajectory=False, available=10 ** 9) == 0
+    assert memory.check_rollout_memory(sim.loop.config, "float32", trajectory=False, available=10 ** 9) == 0
     small = short_sim()
-    assert core.check_rollout_memory(small.loop.config, "float32", available=10 ** 9) < 10 ** 6
-    assert core.available_memory_bytes() is None or core.available_memory_bytes() > 0
+    assert memory.check_rollout_memory(small.loop.config, "float32", available=10 ** 9) < 10 ** 6
+    assert memory.available_memory_bytes() is None or memory.available_memory_bytes() > 0

@@ -45,7 +45,7 @@ def test_smoothed_stages_are_linear_with_gain_l_over_tau_near_zero():
 
 
 def test_smoothed_observer_tends_to_the_exact_one_as_tau_shrinks():
-    fine = ["observer.aligned=true", "run.dt=1e-4", "run.save_every=10"]  # 1e-4·15/τ <= 0.3: stable
+    fine = ["observer.aligned=true", "observer.discretization='explicit'", "run.dt=1e-4", "run.save_every=10"]  # 1e-4·15/τ <= 0.3: stable
     exact = _traj(*fine)
     errs = [float(np.abs(np.asarray(_traj(*fine, "observer.smooth=true", f"observer.eps={tau}").q - exact.q)).max())
             for tau in (0.05, 0.02, 0.005)]
