@@ -182,7 +182,7 @@ REFERENCE = {
     "omega": Field("matrix", []), "phase": Field("matrix", []),
 }
 TASK = {"constraint": Field("vec", [], doc="output bound |q_i| < constraint_i (default: k_a)"),
-        "track_fail_deg": Field("float", 180.0, positive=True,
+        "track_fail_deg": Field("float", 720.0, positive=True,
                                 doc="status 'tracking lost' when some |e_i| exceeds this in the steady window")}
 
 

@@ -20,12 +20,14 @@ All sums are per joint, shape (n,).  :func:`finalize` turns them into the report
 
 Tracking lost: an arm that spins or falls away from the reference with |q| still inside a loose
 barrier (the default k_a = 100 rad) is not a result to average.  The threshold
-(``task.track_fail_deg``, default :data:`TRACK_FAIL_DEG` = 180°) is half a turn: no joint that
-still follows the reference is that far from it after the transient (the paper case starts 115°
-away and is within 0.01° after 5 s; short test windows that open inside the start-up transient
-stay below it), while a joint that spins passes it within one turn.  A steady-MAE criterion
-was rejected: any threshold low enough to be useful (1–10°) flags short runs whose window
-still holds the start-up transient.
+(``task.track_fail_deg``, default :data:`TRACK_FAIL_DEG` = 720°, two turns) is a bound on the
+largest |e_i| in the steady window, set above every loop that recovers: the short test windows
+that open inside the start-up transient reach 393° (computed torque, joint 2, t in [0.1, 0.5] s
+of the 0.5 s compare test) and the paper case is within 0.03° after 5 s, while a joint that
+spins passes two turns within a few seconds (tau_max = 3 N·m: 1415° over [2, 4] s).  A
+steady-MAE criterion was rejected: any threshold low enough to be useful (1–10°) flags short
+runs whose window still holds the start-up transient.  For long windows a lower threshold
+(e.g. 90°) also catches an arm that slips by less than two turns.
 """
 from __future__ import annotations
 
@@ -38,7 +40,7 @@ STATUS_OK, STATUS_NONFINITE, STATUS_BREACHED, STATUS_TRACKING_LOST, STATUS_NO_WI
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_NONFINITE: "non-finite", STATUS_BREACHED: "barrier breached",
                 STATUS_TRACKING_LOST: "tracking lost", STATUS_NO_WINDOW: "empty steady window"}
 N_STATUS = len(STATUS_NAMES)  # codes are 0 .. N_STATUS - 1 (np.bincount(status, minlength=N_STATUS))
-TRACK_FAIL_DEG = 180.0  # default tracking-failure threshold on max |e_i| over the steady window (see above)
+TRACK_FAIL_DEG = 720.0  # default tracking-failure threshold on max |e_i| over the steady window (see above)
 RAD2DEG = 180.0 / 3.141592653589793
 
 

@@ -297,7 +297,7 @@ CASES = [
           "--set", "run.save_every=1", "--set", "actuator.saturation=false", "--set", "controller.K=1e5",
           "--out", "out"], expect="ok", check=metrics_status("non-finite")),
     Case("valid_spinning_arm_is_tracking_lost",
-         ["simulate", "--no-plots", "--set", "run.horizon=3", "--set", "run.dt=1e-3", "--set", "run.steady_start=1.5",
+         ["simulate", "--no-plots", "--set", "run.horizon=4", "--set", "run.dt=1e-3", "--set", "run.steady_start=2",
           "--set", "run.save_every=1", "--set", "actuator.tau_max=3", "--out", "out"],
          expect="ok", check=metrics_status("tracking lost")),
     Case("valid_compare_with_a_diverging_method",

@@ -41,12 +41,12 @@ def test_empty_steady_window_gives_nan_and_a_failure_status_not_zero():
 
 # -- tracking lost -----------------------------------------------------------------------------
 
-SPIN = ["run.horizon=3", "run.dt=1e-3", "run.steady_start=1.5", "run.save_every=1", "actuator.tau_max=3"]
+SPIN = ["run.horizon=4", "run.dt=1e-3", "run.steady_start=2", "run.save_every=1", "actuator.tau_max=3"]
 
 
 def test_a_spinning_arm_is_tracking_lost_not_ok():
-    """tau_max = 3 N·m cannot hold the arm: joint 2 spins (|q2| reaches ~9 rad, inside the loose
-    k_a = 100 rad barrier, all finite).  It used to be status ok."""
+    """tau_max = 3 N·m cannot hold the arm: joint 2 spins (|q2| reaches ~24 rad, |e2| ~1400° in
+    the window, inside the loose k_a = 100 rad barrier, all finite).  It used to be status ok."""
     m = _metrics(config.load(None, SPIN))
     assert np.all(np.asarray(m["max_abs_q"]) < 100.0)  # no breach, no non-finite
     assert np.max(np.asarray(m["max_abs_q"])) > 2 * np.pi  # really spinning
