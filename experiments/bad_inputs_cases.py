@@ -98,6 +98,7 @@ TUNE_SETS = ["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save
              "tune.run.steady_start=0.1", "tune.batch=2", "tune.val_batch=2", "tune.val_every=2",
              "tune.eval_batch=2", "tune.steps=4", "tune.checkpoint_every=1",
              'tune.gains=["controller.k_1", "controller.K"]']
+SWEEP_BIG = SWEEP.replace("n = 8\nbatch = 2", "n = 600\nbatch = 4")
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -149,15 +150,25 @@ def truncate(path_glob: str, keep: int = 40):
 
 
 def partial_sweep(tmp: Path):
-    """A sweep folder as a kill leaves it: manifest + some chunks, no results."""
-    (tmp / "s.toml").write_text(SWEEP)
-    _cli(tmp, sweep_argv(tmp))
-    for name in ("rollouts.npz", "summary.json"):
-        (tmp / "sw" / name).unlink(missing_ok=True)
+    """A sweep folder as a kill leaves it: manifest and some chunks (a 600-rollout sweep killed
+    once its first chunk is written); returns the chunk files."""
+    import os
+    import sys
+    import time
+    (tmp / "s.toml").write_text(SWEEP_BIG)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "diffctrl.cli", *sweep_argv(tmp)], cwd=tmp, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(240):  # kill once the first chunk is written (at most 120 s)
+        if any((tmp / "sw" / "chunks").glob("*.npz")) or p.poll() is not None:
+            break
+        time.sleep(0.5)
+    p.kill()
+    p.wait()
     chunks = sorted((tmp / "sw" / "chunks").glob("*.npz"))
-    for c in chunks[2:]:
-        c.unlink()
-    return chunks[:2]
+    if not chunks or (tmp / "sw" / "rollouts.npz").exists():
+        raise RuntimeError("the sweep was not cut in the middle (machine too slow or too fast)")
+    return chunks
 
 
 def no_tmp_left(folder: str):
@@ -261,7 +272,7 @@ CASES = [
          setup=lambda tmp: (write("s.toml", SWEEP)(tmp), write("f.txt", "x")(tmp))[1]),
     # ---- damaged checkpoints, chunks, manifests
     Case("sweep_truncated_chunk_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
-         setup=lambda tmp: [truncate("*.npz")(tmp / "sw" / "chunks") for _ in [partial_sweep(tmp)]][0]),
+         setup=lambda tmp: (partial_sweep(tmp), truncate("*.npz")(tmp / "sw" / "chunks"))),
     Case("sweep_truncated_manifest_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
          setup=done_sweep(truncate("sweep.json", 30))),
     Case("sweep_garbage_manifest_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
@@ -280,7 +291,7 @@ CASES = [
          setup=done_tune()),
     # ---- kills during writes (judged on the follow-up run)
     Case("kill_sweep_then_resume", lambda tmp, p: sweep_argv(tmp, p), expect="ok",
-         setup=write("s.toml", SWEEP.replace("n = 8\nbatch = 2", "n = 600\nbatch = 4")),
+         setup=write("s.toml", SWEEP_BIG),
          kill_after=25, then=lambda tmp, p: sweep_argv(tmp, p, "--resume"), check=no_tmp_left("sw")),
     Case("interrupt_tune_then_resume", lambda tmp, p: tune_argv(tmp, p), expect="ok", kill_after=40,
          signal=signal.SIGINT, then=lambda tmp, p: tune_argv(tmp, p, "--resume"), check=no_tmp_left("tu")),
