@@ -25,6 +25,6 @@ NOISE = {
 TASK = {
     "constraint": Field("vec", [], gt=0, unit="rad", doc="output bound |q_i| < constraint_i"),
     "follow_k_a": Field("bool", AUTO, doc="the bound is the controller's k_a (default: when constraint is unset)"),
-    "track_fail_deg": Field("float", 180.0, gt=0, static=True, unit="deg",
+    "track_fail_deg": Field("float", 720.0, gt=0, static=True, unit="deg",
                             doc="status 'tracking lost' when some |e_i| exceeds this in the steady window"),
 }
