@@ -125,7 +125,7 @@ def test_more_bad_config_messages(overrides, message):
 def test_explicit_facts_are_kept():
     """task.follow_k_a and noise.enabled are config fields, not re-derived downstream."""
     cfg = config.load().config
-    assert cfg["task"] == {"constraint": [100.0, 100.0], "follow_k_a": True, "track_fail_deg": 180.0} and config.constraint_follows_k_a(cfg)
+    assert cfg["task"] == {"constraint": [100.0, 100.0], "follow_k_a": True, "track_fail_deg": 720.0} and config.constraint_follows_k_a(cfg)
     assert cfg["noise"]["enabled"] is False and cfg["actuator"]["inverse_span"] == 60.0
     fixed = config.load(overrides=["task.constraint=[3.5, 3.5]"]).config
     assert fixed["task"]["follow_k_a"] is False
