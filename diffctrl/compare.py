@@ -181,6 +181,7 @@ def run_methods(out: Path, methods: list[Method], fresh: bool = False, log=print
     for group in groups.values():
         log(f"compare: running {', '.join(m.name for m in group)}")
         loop = group[0].sim.loop
+        core.check_rollout_memory(loop.config, group[0].sim.params.constraint.dtype, batch=len(group))
         keys = jnp.stack([jax.random.PRNGKey(m.sim.seed) for m in group])
         params = jax.tree.map(lambda *xs: jnp.stack(xs), *[m.sim.params for m in group])
         res = jax.block_until_ready(runner.jitted_batch(loop, True)(params, keys))

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from diffctrl import metrics as metrics_lib
+from diffctrl.errors import ConfigError
 from diffctrl import timebase
 
 
@@ -281,7 +282,7 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, 
         carry.acc, steady=k >= cfg.steady_step, e=e, q=q_true, constraint=params.constraint,
         qd_err=obs.qd_hat - qd_true, qdd_err=obs.qdd_hat - pout.qdd, d_err=obs.d_hat - d_true,
         tau_cmd=tau_cmd, tau_prev=carry.tau_prev, tau_applied=act.applied, saturated=act.saturated, excess=act.excess,
-        first=(k == 0))
+        first=(k == 0), k=k)
     new = Carry(plant=plant_state, actuator=act_state, observer=obs_state, controller=ctrl_state,
                 y_held=y, tau_model=act.model, tau_prev=tau_cmd, qdd_prev=pout.qdd, acc=acc)
     rec = StepRecord(t=t, q=q_true, qd=qd_true, qdd=pout.qdd, xd=ref.xd, xd_dot=ref.xd_dot,
@@ -320,6 +321,8 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
         ``loop.config.noise`` without a ``key``.
     """
     cfg = loop.config
+    if trajectory:  # refuse a recording that cannot fit, at trace time: before compiling or allocating
+        check_rollout_memory(cfg, jax.tree.leaves(params)[0].dtype)
     if key is None:
         if cfg.noise:
             raise ValueError("rollout: config.noise=True needs a PRNG key")
@@ -369,7 +372,7 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
 # Memory needed by a rollout, checked before anything is allocated or compiled.
 
 
-class ResourceError(ValueError):
+class ResourceError(ConfigError):
     """A run that cannot fit in memory (one line naming the fields to change)."""
 
 
@@ -434,4 +437,8 @@ def check_rollout_memory(config: LoopConfig, dtype, *, batch: int = 1, trajector
             f"run.horizon = {config.n_steps * config.dt:g} s with run.save_every = {config.save_every} records "
             f"{n_saved} samples per rollout: the trajectory of {batch} rollout(s) needs ~{_gb(need)} "
             f"(device + host copy) but {_gb(avail)} is available: raise run.save_every or shorten run.horizon")
+    if need > 1e9:
+        import logging
+
+        logging.getLogger("diffctrl").warning("the recorded trajectory needs ~%s (device + host copy)", _gb(need))
     return need

@@ -67,12 +67,35 @@ def _clean(v):
 
 
 def metrics_report(m: dict) -> dict:
-    """Metrics as plain Python, with the status as its name."""
+    """Metrics as plain Python, with the status as its name and ``nonfinite_metrics``: the names
+    of the metrics holding a non-finite value (JSON null)."""
     from diffctrl import metrics as metrics_lib
 
     out = to_jsonable(m)
     out["status"] = metrics_lib.STATUS_NAMES[int(np.asarray(m["status"]))]
+    out["nonfinite_metrics"] = sorted(k for k, v in out.items() if k != "first_nonfinite_t" and _has_none(v))
     return out
+
+
+def _has_none(v) -> bool:
+    return v is None or (isinstance(v, list) and any(_has_none(u) for u in v))
+
+
+def fmt(v, spec: str = ".4g", missing: str = "—") -> str:
+    """``format(v, spec)``, or ``missing`` for a non-finite value (None in a report)."""
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return missing
+    return format(v, spec)
+
+
+def divergence_note(rep: dict) -> str | None:
+    """One line for a diverged rollout (status non-finite): from when and which metrics; else None."""
+    if rep.get("status") != "non-finite":
+        return None
+    k, t = rep.get("first_nonfinite_step", -1), rep.get("first_nonfinite_t")
+    when = f"from step {k} (t = {t:.6g} s)" if isinstance(k, int) and k >= 0 and t is not None else "in the metric sums"
+    names = ", ".join(rep.get("nonfinite_metrics") or []) or "none"
+    return f"diverged: the state went non-finite {when}; non-finite metrics: {names}"
 
 
 def fingerprint(identity: Any) -> str:

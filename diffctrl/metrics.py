@@ -17,6 +17,9 @@ All sums are per joint, shape (n,).  :func:`finalize` turns them into the report
   NaN, never 0; config validation refuses such a window), 3 tracking lost (some joint's error
   |e_i| exceeds ``track_fail_deg`` inside the steady window), else 0 ok.  Every status but ok
   is a failure.
+* ``first_nonfinite_step`` / ``first_nonfinite_t``: the first step (and its time t = k dt from the
+  run's start) at which q or tau_cmd went non-finite: where a diverged rollout diverged (-1 / NaN
+  when it never did; one int32 in the carry).
 
 Tracking lost: an arm that spins or falls away from the reference with |q| still inside a loose
 barrier (the default k_a = 100 rad) is not a result to average.  The threshold
@@ -65,21 +68,26 @@ class Accumulator(NamedTuple):
     finite: jax.Array
     sum_sq_dtau_ss: jax.Array
     max_abs_e_ss: jax.Array  # max |e| over the steady window (tracking-lost status)
+    first_bad: jax.Array  # int32: first step k (counted from the run's start) whose q or tau_cmd is non-finite; -1 none
 
 
 def init(n: int, dtype) -> Accumulator:
     z = jnp.zeros((n,), dtype)
     return Accumulator(z, z, z, z, jnp.zeros((), dtype), z, z, z, z, z, z, z, z, z, z, z, z,
-                       jnp.ones((), bool), z, z)
+                       jnp.ones((), bool), z, z, jnp.full((), -1, jnp.int32))
 
 
 def update(acc: Accumulator, *, steady, e, q, constraint, qd_err, qdd_err, d_err,
-           tau_cmd, tau_prev, tau_applied, saturated, excess, first) -> Accumulator:
-    """Add one control step; ``steady`` (bool) says whether it lies in the steady window."""
+           tau_cmd, tau_prev, tau_applied, saturated, excess, first, k=None) -> Accumulator:
+    """Add one control step; ``steady`` (bool) says whether it lies in the steady window;
+    ``k`` (int) is the step index, recorded in ``first_bad`` at the first non-finite step."""
     ss = jnp.asarray(steady).astype(e.dtype)
     ratio = jnp.abs(q) / constraint
     dtau = jnp.where(first, 0.0, tau_cmd - tau_prev)
-    finite = acc.finite & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(tau_cmd))
+    step_finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(tau_cmd))
+    finite = acc.finite & step_finite
+    first_bad = acc.first_bad if k is None else jnp.where(
+        (acc.first_bad < 0) & ~step_finite, jnp.asarray(k, jnp.int32), acc.first_bad)
     return Accumulator(
         sum_abs_e=acc.sum_abs_e + jnp.abs(e),
         sum_sq_e=acc.sum_sq_e + e * e,
@@ -101,6 +109,7 @@ def update(acc: Accumulator, *, steady, e, q, constraint, qd_err, qdd_err, d_err
         finite=finite,
         sum_sq_dtau_ss=acc.sum_sq_dtau_ss + ss * dtau * dtau,
         max_abs_e_ss=jnp.maximum(acc.max_abs_e_ss, ss * jnp.abs(e)),
+        first_bad=first_bad,
     )
 
 
@@ -144,6 +153,10 @@ def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, 
         "qdd_err_rms": jnp.sqrt(acc.sum_sq_qdd_err / n_ss),
         "d_err_rms": jnp.sqrt(acc.sum_sq_d_err / n_ss),
         "status": status.astype(jnp.int32),
+        # divergence onset: first step whose q or tau_cmd is non-finite (-1: none) and its time
+        # from the run's start, t = k dt (NaN: none)
+        "first_nonfinite_step": acc.first_bad,
+        "first_nonfinite_t": jnp.where(acc.first_bad >= 0, acc.first_bad.astype(acc.sum_abs_e.dtype) * dt, jnp.nan),
     }
 
 

@@ -29,7 +29,8 @@ def summary(sim, m: dict) -> dict:
     rep = io.metrics_report(m)
     k_a = getattr(sim.params.controller, "k_a", None)
     head = {key: rep[key] for key in ("mae_deg", "mae_steady_deg", "rmse_deg", "rmse_steady_deg",
-                                       "max_abs_q", "constraint_violated", "tau_peak", "status")}
+                                       "max_abs_q", "constraint_violated", "tau_peak", "status",
+                                       "first_nonfinite_step", "first_nonfinite_t", "nonfinite_metrics")}
     head["k_a"] = io.to_jsonable(k_a if k_a is not None else sim.params.constraint)
     head["steady_window"] = [sim.config["run"]["steady_start"], sim.config["run"]["horizon"]]
     return {**head, "metrics": rep, **io.provenance(sim.config, sim.seed)}
@@ -68,9 +69,12 @@ def print_metrics(p: dict):
     for key, label in [("mae_deg", "MAE (deg)"), ("mae_steady_deg", "MAE steady (deg)"),
                        ("rmse_deg", "RMSE (deg)"), ("max_abs_q", "max |q| (rad)"),
                        ("k_a", "bound k_a (rad)"), ("tau_peak", "peak |tau| (N.m)")]:
-        print(f"{label:28s}" + "".join(f"{v:14.6g}" for v in p[key]))
+        print(f"{label:28s}" + "".join(f"{io.fmt(v, '14.6g', '—'):>14s}" for v in p[key]))
     print(f"status: {p['status']}   constraint violated: {p['constraint_violated']}   "
           f"wall time: {p['wall_time_s']:.1f} s")
+    note = io.divergence_note(p)
+    if note:
+        print(note)
 
 
 def main(args) -> int:
