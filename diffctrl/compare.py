@@ -231,14 +231,18 @@ def table_rows(methods: list[Method], reports: dict[str, dict]) -> list[dict]:
             if key == "paper":
                 row[key] = m.paper_mae_deg
             elif key == "ratio":
-                row[key] = (np.asarray(r["mae_steady_deg"], float) / ref).tolist()
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    ratio = np.asarray(r["mae_steady_deg"], float) / ref
+                row[key] = [float(x) if np.isfinite(x) else None for x in ratio]
             elif key == "sat":
-                row[key] = [100.0 * x for x in r[metric]]
+                row[key] = [None if x is None else 100.0 * x for x in r[metric]]
             else:
                 row[key] = r[metric]
         row["chatter_steady"] = r["chatter_steady"]
         row["violated"] = r["constraint_violated"]
         row["status"] = r["status"]
+        row["diverged"] = io.divergence_note(r)  # None unless the rollout went non-finite
+        row["first_nonfinite_t"] = r.get("first_nonfinite_t")
         rows.append(row)
     return rows
 
@@ -249,10 +253,17 @@ def markdown(rows: list[dict], steady_start: float, reference: str) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["label"]]
-        cells += ["—" if r[key] is None else " / ".join(f"{v:.{digits}f}" for v in r[key])
+        cells += ["—" if r[key] is None else " / ".join(io.fmt(v, f".{digits}f") for v in r[key])
                   for key, _, _, digits in COLUMNS]
-        cells += [f"{r['chatter_steady']:.2e}", "yes" if r["violated"] else "no", r["status"]]
+        status = r["status"]
+        if r.get("diverged"):
+            t = r.get("first_nonfinite_t")
+            status = "diverged" + ("" if t is None else f" at t = {t:.4g} s")
+        cells += [io.fmt(r["chatter_steady"], ".2e"), "yes" if r["violated"] else "no", status]
         lines.append("| " + " | ".join(cells) + " |")
+    for r in rows:
+        if r.get("diverged"):
+            lines.append(f"\n{r['label']}: {r['diverged']}")
     note = (f"\nPer-joint values are q1 / q2 / .... Steady MAE is over t >= {steady_start} s and is what the "
             f"paper's Table 3 is compared with (its columns \"Joint 3 (q3)\" / \"Joint 4 (q4)\" are joints q1 / q2). "
             f"Ratios are relative to {reference}. Peak torque is the applied torque (after saturation). Steady "
@@ -268,8 +279,9 @@ def csv_text(rows: list[dict], n: int) -> str:
     for r in rows:
         vals = []
         for key, _, _, _ in COLUMNS:
-            vals += list(r[key]) if r[key] is not None else [""] * n
-        w.writerow([r["method"], r["label"], r["kind"]] + vals + [r["chatter_steady"], r["violated"], r["status"]])
+            vals += ["" if v is None else v for v in r[key]] if r[key] is not None else [""] * n
+        chat = "" if r["chatter_steady"] is None else r["chatter_steady"]
+        w.writerow([r["method"], r["label"], r["kind"]] + vals + [chat, r["violated"], r["status"]])
     return buf.getvalue()
 
 

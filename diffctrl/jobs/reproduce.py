@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from diffctrl import io
 from diffctrl.jobs import simulate as sim_job
 
 HELP = "reproduce the paper's simulation (default: the 2-DOF case, Figures 2-6, Table 3)"
@@ -35,15 +36,16 @@ def print_table3(p: dict):
     print(f"{'':14s}{'paper (deg)':>14s}{'diffctrl (deg)':>16s}{'full-run MAE':>14s}{'met':>6s}")
     for j, target in enumerate(TABLE3_PROPOSED):
         got = p["mae_steady_deg"][j]
-        print(f"{'joint ' + str(j + 1):14s}{target:14.4f}{got:16.4f}{p['mae_deg'][j]:14.4f}"
-              f"{'yes' if got <= target else 'no':>6s}")
+        met = "—" if got is None else "yes" if got <= target else "no"
+        print(f"{'joint ' + str(j + 1):14s}{target:14.4f}{io.fmt(got, '.4f'):>16s}{io.fmt(p['mae_deg'][j], '.4f'):>14s}"
+              f"{met:>6s}")
 
 
 def print_jaka_claim(p: dict):
     print(f"\nAgainst section 4.2's claim (mean absolute error within {JAKA_CLAIM_DEG} deg on every joint):")
     for j, (full, steady) in enumerate(zip(p["mae_deg"], p["mae_steady_deg"])):
-        print(f"  q{j + 1}: MAE {full:.5f} deg, steady {steady:.5f} deg  "
-              f"{'within' if full <= JAKA_CLAIM_DEG else 'above'}")
+        verdict = "diverged" if full is None else "within" if full <= JAKA_CLAIM_DEG else "above"
+        print(f"  q{j + 1}: MAE {io.fmt(full, '.5f')} deg, steady {io.fmt(steady, '.5f')} deg  {verdict}")
 
 
 def main(args) -> int:

@@ -63,6 +63,10 @@ def print_report(report: dict) -> None:
     if "held_out" in report["after"]:
         rows += [("held-out mean mae_steady", lambda r: r["held_out"]["mae_steady_deg_mean"]),
                  ("held-out ok / n", lambda r: f"{r['held_out']['n_ok']} / {r['held_out']['n']}")]
-    fmt = lambda v: " ".join(f"{x:.3g}" for x in v) if isinstance(v, list) else str(v)
+    fmt = lambda v: " ".join(io.fmt(x, ".3g") for x in v) if isinstance(v, list) else io.fmt(v, "") if v is None else str(v)
     for name, get in rows:
         print(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")
+    for which in ("before", "after"):
+        note = io.divergence_note(report[which]["nominal"])
+        if note:
+            print(f"{'initial' if which == 'before' else 'tuned'} gains, nominal case: {note}")
