@@ -95,3 +95,17 @@ def test_a_huge_recording_is_a_one_line_error_before_compiling(tmp_path, monkeyp
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: run.horizon = 1e+06 s") and "raise run.save_every" in err[0]
     assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_sweep_counts_diverged_rollouts_and_says_from_when(tmp_path, monkeypatch, capsys):
+    from diffctrl import config
+
+    sets = ["sweep.n=4", "sweep.batch=4", "run.save_every=1", *FAST, *DIVERGE]
+    argv = ["sweep", "--no-progress", "--config", str(config.packaged_config("sweep_two_link.toml")),
+            "--out", str(tmp_path)] + [a for s in sets for a in ("--set", s)]
+    assert _cli(argv, monkeypatch, "sweep") == 0
+    out = capsys.readouterr().out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["status"]["non-finite"] == 4 and s["diverged"]["n"] == 4 and 0 < s["diverged"]["earliest_t"] < 0.2
+    assert "diverged (state non-finite): 4 rollouts, the earliest from t = " in out
+    assert (tmp_path / "metrics_cdf.png").stat().st_size > 0

@@ -62,6 +62,10 @@ def main(args) -> int:
         print(f"{t['rollouts']} rollouts on {t['devices']} {t['platform']} device(s): compile {t['compile_s']:.1f} s, "
               f"run {t['run_s']:.1f} s, {t['rollouts_per_s']:.1f} rollouts/s")
     print("status: " + ", ".join(f"{k} {v}" for k, v in s["status"].items()))
+    d = s.get("diverged") or {}
+    if d.get("n"):
+        print(f"diverged (state non-finite): {d['n']} rollouts, the earliest from t = {d['earliest_t']:.6g} s "
+              f"(rollout {d['rollout']}; --rerun {d['rollout']} shows it)")
     for lvl, count in s["exceedance"]["rollouts_over"].items():
         print(f"max over joints of {rank} > {lvl}: {count} rollouts ({100 * count / s['n']:.2f} %)")
     for key in (k for k in s["metrics"] if k == rank or k.startswith(rank + "[")):

@@ -63,7 +63,7 @@ def histograms(panels: dict, path: Path, bins: int = 60):
             ax.set_xscale("log")
         ax.set_title(name, fontsize=9)
         ax.set_ylabel("rollouts")
-        if len(series) > 1:
+        if len(series) > 1 and ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     _save(fig, path)
 
@@ -85,7 +85,7 @@ def cdfs(panels: dict, path: Path):
         ax.grid(alpha=0.3)
         ax.set_title(name, fontsize=9)
         ax.set_ylabel("fraction of rollouts <= x")
-        if len(series) > 1:
+        if len(series) > 1 and ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     _save(fig, path)
 

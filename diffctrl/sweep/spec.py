@@ -21,7 +21,7 @@ SWEEP = {
 }
 DEFAULT_METRICS = ("mae_deg", "mae_steady_deg", "rmse_steady_deg", "constraint_ratio", "tau_peak",
                    "effort", "chatter")
-ALWAYS_KEPT = ("status", "sat_frac")
+ALWAYS_KEPT = ("status", "sat_frac", "first_nonfinite_t")  # the last: when a diverged rollout diverged
 # [sweep] keys that only shape how the job runs or is summarised, not the per-rollout numbers:
 # left out of the fingerprint, so a resumed sweep may change them.
 RUNTIME_KEYS = ("rank_by", "levels", "worst", "trajectories")

@@ -107,9 +107,15 @@ def summarize(sw: Sweep, data: dict) -> dict:
                       "metrics": {k[7:]: data[k][i] for k in data if k.startswith("metric/") and k != "metric/status"}})
     examples = {name: data["index"][status == s][:opts["worst"]] for s, name in metrics_lib.STATUS_NAMES.items()
                 if s != metrics_lib.STATUS_OK}
+    onset = np.asarray(data.get("metric/first_nonfinite_t", np.full(n, np.nan)), float).reshape(n)
+    diverged = {"n": int(np.sum(np.isfinite(onset))), "earliest_t": None, "rollout": None}
+    if diverged["n"]:
+        i = int(np.nanargmin(onset))
+        diverged.update(earliest_t=float(onset[i]), rollout=int(data["index"][i]))
     return {
         "n": n,
         "seed": sw.sim.seed,
+        "diverged": diverged,  # rollouts whose state went non-finite, and the earliest onset
         "fingerprint": sw.fingerprint,
         "status": counts,
         "failures": {"non-finite": counts["non-finite"], "barrier breached": counts["barrier breached"],
