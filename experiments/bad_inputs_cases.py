@@ -199,6 +199,13 @@ def full_disk(tmp: Path):
 CUSTOM_REF = ["reference.preset='custom'", "reference.offset=[0.0, 0.0]", "reference.amplitude=[[1.0], [1.0]]",
               "reference.omega=[[1.0], [1.0]]", "reference.phase=[[0.0], [0.0]]"]
 
+def _read(path) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError:
+        return ""
+
+
 CASES = [
     # ---- malformed TOML / config files
     Case("toml_unclosed_table", **cfg_file("[run\nhorizon = 1.0\n")),
@@ -258,7 +265,8 @@ CASES = [
     Case("bound_zero_tau_max", sim("actuator.tau_max=0.0")),
     Case("bound_zero_substeps", sim("run.substeps=0")),
     Case("bound_zero_sample_every", sim("run.sample_every=0")),
-    Case("bound_huge_trajectory_memory", sim("run.horizon=1e5", "run.dt=1e-4", "run.save_every=100"), timeout=20),
+    # 1e9 samples of 25 floats (~200 GB with the host copy): refused on any machine, at trace time
+    Case("bound_huge_trajectory_memory", sim("run.horizon=1e5", "run.dt=1e-4", "run.save_every=1"), timeout=60),
     # ---- bad output paths
     Case("out_is_an_existing_file", lambda tmp, p: SIM + ["--out", str(p)], setup=write("f.txt", "x")),
     Case("out_under_a_file", lambda tmp, p: SIM + ["--out", str(p / "sub")], setup=write("f.txt", "x")),
@@ -316,6 +324,11 @@ CASES = [
           "--set", "actuator.saturation=false", "--set", "compare.pd_gravity.controller.Kp=1e12",
           "--set", "compare.pd_gravity.controller.Kd=1e8", "--out", "out"], expect="ok",
          check=lambda tmp, o, e: (any((tmp / "out").glob("*.csv")), "no table written")),
+    Case("valid_compare_implicit_ndo60_diverges",  # the brief's case: proposed_ndo60 diverges at t = 0.35 s
+         ["compare", "--set", "observer.discretization='implicit'", "--set", "run.dt=2e-3", "--set", "run.horizon=1",
+          "--set", "run.steady_start=0.5", "--set", "run.save_every=50", "--out", "out"], expect="ok", timeout=400,
+         check=lambda tmp, o, e: ("diverged at t = " in _read(tmp / "out" / "table.md")
+                                  and (tmp / "out" / "fig8_errors.png").exists(), "no diverged row / figure")),
     # ---- Python API
     Case("api_wrong_type", **api("config.load(None, ['run.horizon=\"x\"'])")),
     Case("api_non_utf8_config", **api("open('c.toml', 'wb').write(b'\\xff\\xfe')\nconfig.load('c.toml')")),

@@ -74,7 +74,14 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | None = None)
     if path is None:
         text, where = default_config_text(), f"<default {DEFAULT_CONFIG}>"
     else:
-        text, where = resolve_config(path).read_text(), str(path)
+        where = str(path)
+        try:
+            text = resolve_config(path).read_bytes().decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{where}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}): "
+                              "a TOML config must be UTF-8") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{where}: is a folder, not a config file") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
