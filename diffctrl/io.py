@@ -242,6 +242,8 @@ def save_figure(fig, path, **savefig_kw) -> Path:
 def prepare_folder(path) -> Path:
     """Create ``path`` and check that files can be written there; one-line RunFolderError
     (an existing file, a path under a file, read-only, /proc, ...) before any compute."""
+    if isinstance(path, str) and not path.strip():
+        raise RunFolderError(f"output folder {path!r} is empty: name a folder (--out DIR)")
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise RunFolderError(f"output folder {path} is an existing file, not a folder")

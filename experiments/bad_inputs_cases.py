@@ -171,6 +171,21 @@ def partial_sweep(tmp: Path):
     return chunks
 
 
+def sweep_complete(tmp: Path, err: str, says: str):
+    """The resumed sweep's rollouts.npz holds every rollout of its summary; stderr says ``says``."""
+    import numpy as np
+
+    try:
+        n = json.loads((tmp / "sw" / "summary.json").read_text())["n"]
+        with np.load(tmp / "sw" / "rollouts.npz") as z:
+            rows = len(z["index"])
+    except Exception as exc:  # noqa: BLE001 (the check reports it)
+        return False, f"results unreadable: {type(exc).__name__}"
+    if rows != n:
+        return False, f"{rows} rows, summary says {n}"
+    return (says in err), ("" if says in err else f"stderr lacks {says!r}")
+
+
 def no_tmp_left(folder: str):
     def check(tmp: Path, out, err):
         left = [p.name for p in (tmp / folder).rglob("*.tmp")]
@@ -279,14 +294,17 @@ CASES = [
                                                 "--no-progress", "--no-plots"],
          setup=lambda tmp: (write("s.toml", SWEEP)(tmp), write("f.txt", "x")(tmp))[1]),
     # ---- damaged checkpoints, chunks, manifests
-    Case("sweep_truncated_chunk_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
-         setup=lambda tmp: (partial_sweep(tmp), truncate("*.npz")(tmp / "sw" / "chunks"))),
+    # a damaged chunk is named in a warning, removed and recomputed: exit 0 with complete results
+    Case("sweep_truncated_chunk_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"), expect="ok",
+         setup=lambda tmp: (partial_sweep(tmp), truncate("*.npz")(tmp / "sw" / "chunks")),
+         check=lambda tmp, o, e: sweep_complete(tmp, e, "recomputed")),
     Case("sweep_truncated_manifest_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
          setup=done_sweep(truncate("sweep.json", 30))),
     Case("sweep_garbage_manifest_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
          setup=done_sweep(lambda f: (f / "sweep.json").write_bytes(b"\x00\xff garbage"))),
-    Case("sweep_truncated_results_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
-         setup=done_sweep(truncate("rollouts.npz", 100))),
+    # a damaged rollouts.npz of a finished sweep is rebuilt from its chunks on --resume
+    Case("sweep_truncated_results_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"), expect="ok",
+         setup=done_sweep(truncate("rollouts.npz", 100)), check=lambda tmp, o, e: sweep_complete(tmp, e, "")),
     Case("sweep_resume_in_a_foreign_folder", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
          setup=lambda tmp: (write("s.toml", SWEEP)(tmp), write("sw/notes.txt", "mine")(tmp))),
     Case("sweep_rerun_out_of_range", lambda tmp, p: sweep_argv(tmp, p, "--rerun", "99"), setup=done_sweep()),
@@ -294,7 +312,9 @@ CASES = [
          setup=write("s.toml", SWEEP)),
     Case("tune_truncated_checkpoint_resume", lambda tmp, p: tune_argv(tmp, p, "--resume"),
          setup=done_tune(truncate("checkpoint.npz", 64))),
-    Case("tune_resume_without_checkpoint", lambda tmp, p: tune_argv(tmp, p, "--resume")),
+    # --resume with nothing to resume: says so on stderr and starts from step 0
+    Case("tune_resume_without_checkpoint", lambda tmp, p: tune_argv(tmp, p, "--resume"), expect="ok",
+         check=lambda tmp, o, e: ("nothing to resume" in e, "no 'nothing to resume' warning")),
     Case("tune_second_run_other_settings", lambda tmp, p: tune_argv(tmp, p, "--set", "tune.lr=0.5"),
          setup=done_tune()),
     # ---- kills during writes (judged on the follow-up run)

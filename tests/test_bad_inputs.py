@@ -1,6 +1,6 @@
 """A representative subset of the bad-input corpus (experiments/bad_inputs_cases.py), run in
 process through diffctrl.cli.main: exit 2, one line ``error: ...``, no traceback.  The whole
-corpus (88 cases, subprocesses, kills, damaged checkpoints) is experiments/bad_inputs.py."""
+corpus (90 cases, subprocesses, kills, damaged checkpoints) is experiments/bad_inputs.py."""
 import sys
 from pathlib import Path
 
@@ -12,16 +12,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import bad_inputs_cases  # noqa: E402
 
 BY_NAME = {c.name: c for c in bad_inputs_cases.CASES}
-PENDING = {  # defects owned by other parts of the redesign; strict=False: they pass once merged
-    "toml_non_utf8": "config loading (part A): UnicodeDecodeError",
-    "type_custom_reference_without_offset": "config validation (part A): custom reference keys",
-    "nan_in_reference_matrix": "config validation (part A): NaN in reference matrices",
-    "out_is_an_existing_file": "output folders (part B): --out checked before compiling",
-}
-SUBSET = ["toml_unclosed_table", "toml_duplicate_key", "toml_non_utf8", "config_unknown_key",
+PENDING: dict[str, str] = {}  # case -> reason, for a defect not fixed yet (xfail, strict=False)
+SUBSET = ["toml_unclosed_table", "toml_duplicate_key", "toml_non_utf8", "toml_binary_garbage", "config_unknown_key",
           "type_horizon_string", "type_custom_reference_without_offset", "set_without_equals",
           "nan_gain", "nan_in_reference_matrix", "bound_steady_start_in_last_step", "bound_seed_2_32",
-          "bound_seed_2_63", "bound_k_a_below_reference", "out_is_an_existing_file"]
+          "bound_seed_2_63", "bound_k_a_below_reference", "bound_delta_minus_one", "bound_huge_trajectory_memory",
+          "out_is_an_existing_file", "out_under_a_file", "out_empty_string", "out_in_proc"]
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=PENDING[n], strict=False))

@@ -11,6 +11,7 @@ from __future__ import annotations
 from diffctrl import config, io
 from diffctrl import tune as tuning
 from diffctrl.plots import tune as plots
+from diffctrl.tune.checkpoint import CHECKPOINT
 
 HELP = "tune observer and controller gains by gradient over randomized scenarios"
 
@@ -30,6 +31,11 @@ def main(args) -> int:
     problem = tuning.make_problem(cfg)
     with tuning.open_folder(problem, args.out, resume=args.resume, fresh=args.fresh) as folder:
         out = folder.path
+        if args.resume and not (folder.resumed and (out / CHECKPOINT).exists()):
+            import logging
+
+            logging.getLogger("diffctrl").warning("nothing to resume in %s (no %s of this run): starting from step 0",
+                                                  out, CHECKPOINT)
         print(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by {problem.grad_mode} mode "
               f"on {problem.settings.batch} scenarios; output in {out}")
         result = tuning.tune(problem, out=folder, progress=not args.no_progress)
