@@ -105,13 +105,14 @@ def test_memory_estimate_matches_the_recorded_trajectory():
 
 
 def test_a_huge_trajectory_is_refused_before_allocating():
-    """run.horizon = 1e5 s at dt = 1e-4 with save_every = 100: 1e7 samples of 25 floats = 1 GB
-    per copy; refused against 1 GB available with one line naming the fields."""
+    """run.horizon = 1e5 s of the paper case (n_steps / save_every = 1e7 samples of 25 floats = 1 GB
+    per copy); refused against 1 GB available with one line naming the fields."""
     sim = config.load(None, ["run.horizon=1e5"])
     with pytest.raises(core.ResourceError) as exc:
         core.check_rollout_memory(sim.loop.config, "float32", available=10 ** 9)
     msg = str(exc.value)
-    assert "\n" not in msg and "run.horizon = 100000 s" in msg and "run.save_every = 100" in msg
+    every = sim.config["run"]["save_every"]
+    assert "\n" not in msg and "run.horizon = 100000 s" in msg and f"run.save_every = {every} " in msg
     assert "2.00 GB" in msg and "1.00 GB is available" in msg
     assert core.check_rollout_memory(sim.loop.config, "float32", trajectory=False, available=10 ** 9) == 0
     small = short_sim()
