@@ -1,6 +1,6 @@
 """A representative subset of the bad-input corpus (experiments/bad_inputs_cases.py), run in
 process through diffctrl.cli.main: exit 2, one line ``error: ...``, no traceback.  The whole
-corpus (90 cases, subprocesses, kills, damaged checkpoints) is experiments/bad_inputs.py."""
+corpus (89 cases, subprocesses, kills, damaged checkpoints) is experiments/bad_inputs.py."""
 import sys
 from pathlib import Path
 
