@@ -67,12 +67,35 @@ def _clean(v):
 
 
 def metrics_report(m: dict) -> dict:
-    """Metrics as plain Python, with the status as its name."""
+    """Metrics as plain Python, with the status as its name and ``nonfinite_metrics``: the names
+    of the metrics holding a non-finite value (JSON null)."""
     from diffctrl import metrics as metrics_lib
 
     out = to_jsonable(m)
     out["status"] = metrics_lib.STATUS_NAMES[int(np.asarray(m["status"]))]
+    out["nonfinite_metrics"] = sorted(k for k, v in out.items() if k != "first_nonfinite_t" and _has_none(v))
     return out
+
+
+def _has_none(v) -> bool:
+    return v is None or (isinstance(v, list) and any(_has_none(u) for u in v))
+
+
+def fmt(v, spec: str = ".4g", missing: str = "—") -> str:
+    """``format(v, spec)``, or ``missing`` for a non-finite value (None in a report)."""
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return missing
+    return format(v, spec)
+
+
+def divergence_note(rep: dict) -> str | None:
+    """One line for a diverged rollout (status non-finite): from when and which metrics; else None."""
+    if rep.get("status") != "non-finite":
+        return None
+    k, t = rep.get("first_nonfinite_step", -1), rep.get("first_nonfinite_t")
+    when = f"from step {k} (t = {t:.6g} s)" if isinstance(k, int) and k >= 0 and t is not None else "in the metric sums"
+    names = ", ".join(rep.get("nonfinite_metrics") or []) or "none"
+    return f"diverged: the state went non-finite {when}; non-finite metrics: {names}"
 
 
 def fingerprint(identity: Any) -> str:
@@ -219,6 +242,8 @@ def save_figure(fig, path, **savefig_kw) -> Path:
 def prepare_folder(path) -> Path:
     """Create ``path`` and check that files can be written there; one-line RunFolderError
     (an existing file, a path under a file, read-only, /proc, ...) before any compute."""
+    if isinstance(path, str) and not path.strip():
+        raise RunFolderError(f"output folder {path!r} is empty: name a folder (--out DIR)")
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise RunFolderError(f"output folder {path} is an existing file, not a folder")

@@ -171,6 +171,21 @@ def partial_sweep(tmp: Path):
     return chunks
 
 
+def sweep_complete(tmp: Path, err: str, says: str):
+    """The resumed sweep's rollouts.npz holds every rollout of its summary; stderr says ``says``."""
+    import numpy as np
+
+    try:
+        n = json.loads((tmp / "sw" / "summary.json").read_text())["n"]
+        with np.load(tmp / "sw" / "rollouts.npz") as z:
+            rows = len(z["index"])
+    except Exception as exc:  # noqa: BLE001 (the check reports it)
+        return False, f"results unreadable: {type(exc).__name__}"
+    if rows != n:
+        return False, f"{rows} rows, summary says {n}"
+    return (says in err), ("" if says in err else f"stderr lacks {says!r}")
+
+
 def no_tmp_left(folder: str):
     def check(tmp: Path, out, err):
         left = [p.name for p in (tmp / folder).rglob("*.tmp")]
@@ -198,6 +213,13 @@ def full_disk(tmp: Path):
 
 CUSTOM_REF = ["reference.preset='custom'", "reference.offset=[0.0, 0.0]", "reference.amplitude=[[1.0], [1.0]]",
               "reference.omega=[[1.0], [1.0]]", "reference.phase=[[0.0], [0.0]]"]
+
+def _read(path) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError:
+        return ""
+
 
 CASES = [
     # ---- malformed TOML / config files
@@ -258,7 +280,8 @@ CASES = [
     Case("bound_zero_tau_max", sim("actuator.tau_max=0.0")),
     Case("bound_zero_substeps", sim("run.substeps=0")),
     Case("bound_zero_sample_every", sim("run.sample_every=0")),
-    Case("bound_huge_trajectory_memory", sim("run.horizon=1e5", "run.dt=1e-4", "run.save_every=100"), timeout=20),
+    # 1e9 samples of 25 floats (~200 GB with the host copy): refused on any machine, at trace time
+    Case("bound_huge_trajectory_memory", sim("run.horizon=1e5", "run.dt=1e-4", "run.save_every=1"), timeout=60),
     # ---- bad output paths
     Case("out_is_an_existing_file", lambda tmp, p: SIM + ["--out", str(p)], setup=write("f.txt", "x")),
     Case("out_under_a_file", lambda tmp, p: SIM + ["--out", str(p / "sub")], setup=write("f.txt", "x")),
@@ -271,14 +294,17 @@ CASES = [
                                                 "--no-progress", "--no-plots"],
          setup=lambda tmp: (write("s.toml", SWEEP)(tmp), write("f.txt", "x")(tmp))[1]),
     # ---- damaged checkpoints, chunks, manifests
-    Case("sweep_truncated_chunk_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
-         setup=lambda tmp: (partial_sweep(tmp), truncate("*.npz")(tmp / "sw" / "chunks"))),
+    # a damaged chunk is named in a warning, removed and recomputed: exit 0 with complete results
+    Case("sweep_truncated_chunk_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"), expect="ok",
+         setup=lambda tmp: (partial_sweep(tmp), truncate("*.npz")(tmp / "sw" / "chunks")),
+         check=lambda tmp, o, e: sweep_complete(tmp, e, "recomputed")),
     Case("sweep_truncated_manifest_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
          setup=done_sweep(truncate("sweep.json", 30))),
     Case("sweep_garbage_manifest_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
          setup=done_sweep(lambda f: (f / "sweep.json").write_bytes(b"\x00\xff garbage"))),
-    Case("sweep_truncated_results_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
-         setup=done_sweep(truncate("rollouts.npz", 100))),
+    # a damaged rollouts.npz of a finished sweep is rebuilt from its chunks on --resume
+    Case("sweep_truncated_results_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"), expect="ok",
+         setup=done_sweep(truncate("rollouts.npz", 100)), check=lambda tmp, o, e: sweep_complete(tmp, e, "")),
     Case("sweep_resume_in_a_foreign_folder", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
          setup=lambda tmp: (write("s.toml", SWEEP)(tmp), write("sw/notes.txt", "mine")(tmp))),
     Case("sweep_rerun_out_of_range", lambda tmp, p: sweep_argv(tmp, p, "--rerun", "99"), setup=done_sweep()),
@@ -286,7 +312,9 @@ CASES = [
          setup=write("s.toml", SWEEP)),
     Case("tune_truncated_checkpoint_resume", lambda tmp, p: tune_argv(tmp, p, "--resume"),
          setup=done_tune(truncate("checkpoint.npz", 64))),
-    Case("tune_resume_without_checkpoint", lambda tmp, p: tune_argv(tmp, p, "--resume")),
+    # --resume with nothing to resume: says so on stderr and starts from step 0
+    Case("tune_resume_without_checkpoint", lambda tmp, p: tune_argv(tmp, p, "--resume"), expect="ok",
+         check=lambda tmp, o, e: ("nothing to resume" in e, "no 'nothing to resume' warning")),
     Case("tune_second_run_other_settings", lambda tmp, p: tune_argv(tmp, p, "--set", "tune.lr=0.5"),
          setup=done_tune()),
     # ---- kills during writes (judged on the follow-up run)
@@ -316,6 +344,11 @@ CASES = [
           "--set", "actuator.saturation=false", "--set", "compare.pd_gravity.controller.Kp=1e12",
           "--set", "compare.pd_gravity.controller.Kd=1e8", "--out", "out"], expect="ok",
          check=lambda tmp, o, e: (any((tmp / "out").glob("*.csv")), "no table written")),
+    Case("valid_compare_implicit_ndo60_diverges",  # the brief's case: proposed_ndo60 diverges at t = 0.35 s
+         ["compare", "--set", "observer.discretization='implicit'", "--set", "run.dt=2e-3", "--set", "run.horizon=1",
+          "--set", "run.steady_start=0.5", "--set", "run.save_every=50", "--out", "out"], expect="ok", timeout=400,
+         check=lambda tmp, o, e: ("diverged at t = " in _read(tmp / "out" / "table.md")
+                                  and (tmp / "out" / "fig8_errors.png").exists(), "no diverged row / figure")),
     # ---- Python API
     Case("api_wrong_type", **api("config.load(None, ['run.horizon=\"x\"'])")),
     Case("api_non_utf8_config", **api("open('c.toml', 'wb').write(b'\\xff\\xfe')\nconfig.load('c.toml')")),

@@ -111,7 +111,8 @@ def test_a_huge_trajectory_is_refused_before_allocating():
     with pytest.raises(memory.ResourceError) as exc:
         memory.check_rollout_memory(sim.loop.config, "float32", available=10 ** 9)
     msg = str(exc.value)
-    assert "\n" not in msg and "run.horizon = 100000 s" in msg and "run.save_every = 100" in msg
+    every = sim.config["run"]["save_every"]
+    assert "\n" not in msg and "run.horizon = 100000 s" in msg and f"run.save_every = {every} " in msg
     assert "2.00 GB" in msg and "1.00 GB is available" in msg
     assert memory.check_rollout_memory(sim.loop.config, "float32", trajectory=False, available=10 ** 9) == 0
     small = short_sim()

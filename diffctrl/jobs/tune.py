@@ -11,6 +11,7 @@ from __future__ import annotations
 from diffctrl import config, io
 from diffctrl import tune as tuning
 from diffctrl.plots import tune as plots
+from diffctrl.tune.checkpoint import CHECKPOINT
 
 HELP = "tune observer and controller gains by gradient over randomized scenarios"
 
@@ -30,6 +31,11 @@ def main(args) -> int:
     problem = tuning.make_problem(cfg)
     with tuning.open_folder(problem, args.out, resume=args.resume, fresh=args.fresh) as folder:
         out = folder.path
+        if args.resume and not (folder.resumed and (out / CHECKPOINT).exists()):
+            import logging
+
+            logging.getLogger("diffctrl").warning("nothing to resume in %s (no %s of this run): starting from step 0",
+                                                  out, CHECKPOINT)
         print(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by {problem.grad_mode} mode "
               f"on {problem.settings.batch} scenarios; output in {out}")
         result = tuning.tune(problem, out=folder, progress=not args.no_progress)
@@ -63,6 +69,10 @@ def print_report(report: dict) -> None:
     if "held_out" in report["after"]:
         rows += [("held-out mean mae_steady", lambda r: r["held_out"]["mae_steady_deg_mean"]),
                  ("held-out ok / n", lambda r: f"{r['held_out']['n_ok']} / {r['held_out']['n']}")]
-    fmt = lambda v: " ".join(f"{x:.3g}" for x in v) if isinstance(v, list) else str(v)
+    fmt = lambda v: " ".join(io.fmt(x, ".3g") for x in v) if isinstance(v, list) else io.fmt(v, "") if v is None else str(v)
     for name, get in rows:
         print(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")
+    for which in ("before", "after"):
+        note = io.divergence_note(report[which]["nominal"])
+        if note:
+            print(f"{'initial' if which == 'before' else 'tuned'} gains, nominal case: {note}")
