@@ -7,10 +7,12 @@ both with their relative error.  It is the closed-loop counterpart of
 ``{"controller.k_1": ..., "observer.l1": ...}`` for :func:`diffctrl.param_builder`), evaluates
 the 2·n perturbed functions as one vmapped batch, and returns a report you can print.
 
-A closed-loop rollout is only as differentiable as its discretisation: in float32 the exact
-(sign-driven) observer gives NaN or round-off gradients of a ~1e-9 rad² tracking error.  Run
-the check in float64 (``jax.config.update("jax_enable_x64", True)`` and ``run.dtype =
-"float64"``) before trusting a gradient, as the README's example does.
+A closed-loop rollout is only as differentiable as its discretisation: the default config's
+implicit observer (``observer.discretization = "implicit"``) gives float32 gradients that match
+central differences (the README's example); the explicit (sign-driven) form gives NaN or
+round-off float32 gradients.  When a check fails, rerun it in float64
+(``jax.config.update("jax_enable_x64", True)`` and ``run.dtype = "float64"``) to tell round-off
+from a kink of the loss (saturation at the start-up).
 """
 from __future__ import annotations
 
