@@ -2,6 +2,7 @@
 write ``metrics.json`` (with config, seed and versions) and the paper's Figures 2–6."""
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -9,6 +10,7 @@ import numpy as np
 
 from diffctrl import io, runner
 
+log = logging.getLogger(__name__)
 HELP = "run one closed-loop rollout of a config; write metrics.json and figures"
 
 
@@ -56,7 +58,8 @@ def _simulate(sim, out: Path, plots: bool, figures) -> dict:
         traj = type(result.trajectory)(*(np.asarray(x) for x in result.trajectory))
         if figures is None:
             payload["figures"] = paper.paper_figures(traj, out, tau_max=sim.config["actuator"]["tau_max"],
-                                                     steady_start=sim.config["run"]["steady_start"])
+                                                     steady_start=sim.config["run"]["steady_start"],
+                                                     mass_matrix=paper.nominal_mass_matrix(sim))
         else:
             payload["figures"] = figures(traj, out)
     return payload
@@ -64,12 +67,12 @@ def _simulate(sim, out: Path, plots: bool, figures) -> dict:
 
 def print_metrics(p: dict):
     n = len(p["mae_deg"])
-    print(f"{'':28s}" + "".join(f"{'joint ' + str(j + 1):>14s}" for j in range(n)))
+    log.info(f"{'':28s}" + "".join(f"{'joint ' + str(j + 1):>14s}" for j in range(n)))
     for key, label in [("mae_deg", "MAE (deg)"), ("mae_steady_deg", "MAE steady (deg)"),
                        ("rmse_deg", "RMSE (deg)"), ("max_abs_q", "max |q| (rad)"),
                        ("k_a", "bound k_a (rad)"), ("tau_peak", "peak |tau| (N.m)")]:
-        print(f"{label:28s}" + "".join(f"{v:14.6g}" for v in p[key]))
-    print(f"status: {p['status']}   constraint violated: {p['constraint_violated']}   "
+        log.info(f"{label:28s}" + "".join(f"{v:14.6g}" for v in p[key]))
+    log.info(f"status: {p['status']}   constraint violated: {p['constraint_violated']}   "
           f"wall time: {p['wall_time_s']:.1f} s")
 
 
@@ -79,5 +82,5 @@ def main(args) -> int:
     sim = config.load_for_cli(args.config, args.overrides)
     p = simulate(sim, args.out, plots=not args.no_plots)
     print_metrics(p)
-    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    log.info(f"wrote {Path(args.out) / 'metrics.json'}")
     return 0
