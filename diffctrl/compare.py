@@ -32,6 +32,7 @@ import csv
 import importlib.resources
 import io as _io
 import json
+import logging
 from pathlib import Path
 from typing import NamedTuple
 
@@ -43,7 +44,10 @@ from diffctrl import config, core, io, runner
 from diffctrl.config import ConfigError
 from diffctrl.errors import CheckpointError
 
+_log = logging.getLogger(__name__)
+
 DEFAULT_CONFIG = "compare_two_link.toml"
+PAPER_HORIZON, PAPER_STEADY_START = 20.0, 5.0  # s: the run behind the paper's Table 3
 SECTION = "compare"
 METHOD_KEYS = ("label", "paper_mae_deg", "controller", "observer")
 METHOD_SECTIONS = ("controller", "observer")  # what a method may change; the rest is shared
@@ -159,7 +163,7 @@ def _check_existing(out: Path, methods: list[Method], fresh: bool, log) -> list[
         try:
             stored = str(io.read_npz(path).get("fingerprint"))
         except CheckpointError as exc:
-            log(f"compare: {exc}; recomputing {m.name}")
+            (log or _log.warning)(f"compare: {exc}; recomputing {m.name}")
             todo.append(m)
             continue
         if stored != fingerprint(m.sim.config):
@@ -168,9 +172,11 @@ def _check_existing(out: Path, methods: list[Method], fresh: bool, log) -> list[
     return todo
 
 
-def run_methods(out: Path, methods: list[Method], fresh: bool = False, log=print) -> None:
-    """Roll out every method not yet stored in ``out/runs`` (grouped into vmapped batches)."""
+def run_methods(out: Path, methods: list[Method], fresh: bool = False, log=None) -> None:
+    """Roll out every method not yet stored in ``out/runs`` (grouped into vmapped batches);
+    ``log(message)`` reports what is reused and run (default: this module's logger, INFO)."""
     todo = _check_existing(out, methods, fresh, log)
+    log = log or _log.info
     todo_names = {m.name for m in todo}
     done = [m.name for m in methods if m.name not in todo_names]
     if done:
@@ -242,8 +248,20 @@ def table_rows(methods: list[Method], reports: dict[str, dict]) -> list[dict]:
     return rows
 
 
-def markdown(rows: list[dict], steady_start: float, reference: str) -> str:
-    """The table, one cell per column holding the joints' values as "q1 / q2 / ..."."""
+def short_run_warning(horizon: float, steady_start: float) -> str | None:
+    """The warning a table carries when its run is not the paper's 20 s (steady window 5–20 s)
+    its Table 3 column was measured over; None for a run of the paper's length."""
+    if horizon >= PAPER_HORIZON and steady_start == PAPER_STEADY_START:
+        return None
+    return (f"this run is {horizon:g} s long with the steady window t >= {steady_start:g} s; the "
+            f"paper's Table 3 (the \"paper Table 3\" column) is over {PAPER_HORIZON:g} s with t >= {PAPER_STEADY_START:g} s: "
+            f"the two are not comparable.")
+
+
+def markdown(rows: list[dict], steady_start: float, reference: str, horizon: float | None = None) -> str:
+    """The table, one cell per column holding the joints' values as "q1 / q2 / ..."; headed by
+    :func:`short_run_warning` when ``horizon`` is given and shorter than the paper's."""
+    warn = None if horizon is None else short_run_warning(horizon, steady_start)
     head = ["Method"] + [h for _, h, _, _ in COLUMNS] + ["steady chatter", "violated", "status"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -256,7 +274,8 @@ def markdown(rows: list[dict], steady_start: float, reference: str) -> str:
             f"paper's Table 3 is compared with (its columns \"Joint 3 (q3)\" / \"Joint 4 (q4)\" are joints q1 / q2). "
             f"Ratios are relative to {reference}. Peak torque is the applied torque (after saturation). Steady "
             f"chatter: mean squared per-step change of the commanded torque over the steady window, (N.m)^2.\n")
-    return "\n".join(lines) + "\n" + note
+    top = "" if warn is None else f"**Warning: {warn}**\n\n"
+    return top + "\n".join(lines) + "\n" + note
 
 
 def csv_text(rows: list[dict], n: int) -> str:
@@ -281,7 +300,7 @@ class Report(NamedTuple):
     files: list  # names written in the folder
 
 
-def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=print) -> Report:
+def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None) -> Report:
     """Validate a raw compare config, run (or reuse) every method in ``out``, and write
     table.md, table.csv, table.json (with provenance) and Figures 7-8 there."""
     from diffctrl.plots import compare as plots
@@ -297,11 +316,15 @@ def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=print)
         rows = table_rows(methods, reports)
         n = len(base.config["task"]["constraint"])
         steady = base.config["run"]["steady_start"]
-        md = markdown(rows, steady, methods[0].label)
+        horizon = base.config["run"]["horizon"]
+        md = markdown(rows, steady, methods[0].label, horizon)
+        if (warn := short_run_warning(horizon, steady)) is not None:
+            _log.warning("%s", warn)
         io.write_text(out / "table.md", md)
         io.write_text(out / "table.csv", csv_text(rows, n))
         io.write_json(out / "table.json", {
-            "rows": rows, "steady_start": steady, "reference_method": methods[0].name, "metrics": reports,
+            "rows": rows, "steady_start": steady, "horizon": horizon,
+            "warning": short_run_warning(horizon, steady), "reference_method": methods[0].name, "metrics": reports,
             "provenance": io.provenance(base.config, base.seed, config_file=None if config_file is None else str(config_file),
                                         methods={m.name: m.sim.config for m in methods}),
         })

@@ -40,6 +40,22 @@ STATUS_NAMES = {STATUS_OK: "ok", STATUS_NONFINITE: "non-finite", STATUS_BREACHED
 N_STATUS = len(STATUS_NAMES)  # codes are 0 .. N_STATUS - 1 (np.bincount(status, minlength=N_STATUS))
 TRACK_FAIL_DEG = 180.0  # default tracking-failure threshold on max |e_i| over the steady window (see above)
 RAD2DEG = 180.0 / 3.141592653589793
+# The unit of every metric key (docs/metrics.md, the table a test holds these to): for titles.
+UNITS = {"mae_deg": "deg", "rmse_deg": "deg", "mae_steady_deg": "deg", "rmse_steady_deg": "deg",
+         "mse": "rad²", "mse_steady": "rad²", "max_abs_q": "rad", "constraint": "rad", "constraint_ratio": "1",
+         "constraint_violated": "bool", "breach": "rad²", "tau_peak": "N·m", "tau_rms": "N·m",
+         "effort": "(N·m)²", "chatter": "(N·m)²", "chatter_steady": "(N·m)²", "sat_frac": "1",
+         "overload": "(N·m)²", "qd_err_rms": "rad/s", "qdd_err_rms": "rad/s²", "d_err_rms": "rad/s²",
+         "status": "code"}
+
+
+def label(key: str) -> str:
+    """``key`` with its unit for a title or axis, e.g. ``"mse_steady (rad²)"``; a per-joint
+    ``key[j]`` (0-based, as stored) becomes ``"key, joint j+1 (unit)"``."""
+    base, _, idx = key.partition("[")
+    unit = UNITS.get(base)
+    name = f"{base}, joint {int(idx.rstrip(']')) + 1}" if idx.rstrip("]").isdigit() else key
+    return name if unit in (None, "1", "bool", "code") else f"{name} ({unit})"
 
 
 class Accumulator(NamedTuple):

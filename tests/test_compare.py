@@ -92,6 +92,7 @@ def test_outputs_and_provenance(compare_out):
     assert prov["methods"]["nn_adaptive"]["observer"]["use_ndo"] is False
     md = (compare_out / "table.md").read_text()
     assert "0.0114 / 0.0087" in md and "2.1308" in md  # the paper's Table 3 next to ours
+    assert md.startswith("**Warning: this run is 0.5 s long") and data["warning"]  # not the paper's 20 s
     lines = (compare_out / "table.csv").read_text().splitlines()
     assert lines[0].startswith("method,label,kind,mae_q1,mae_q2") and len(lines) == 1 + len(data["rows"])
     for fig in ("fig7_trajectories.png", "fig8_errors.png"):

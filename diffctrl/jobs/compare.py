@@ -2,8 +2,11 @@
 Table 3 and Figures 7–8 by default; library: :mod:`diffctrl.compare`)."""
 from __future__ import annotations
 
+import logging
+
 from diffctrl import compare, config
 
+log = logging.getLogger(__name__)
 HELP = "Compare the proposed controller with the baselines (paper Table 3, Figures 7-8)."
 
 
@@ -19,6 +22,6 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     path = args.config if args.config is not None else compare.default_config_path()
     report = compare.compare(config.load_raw(path, args.set), args.out, fresh=args.fresh, config_file=path)
-    print(report.markdown)
-    print(f"compare: wrote {args.out}/" + ", ".join(report.files))
+    log.info(report.markdown)
+    log.info(f"compare: wrote {args.out}/" + ", ".join(report.files))
     return 0

@@ -8,10 +8,13 @@
 """
 from __future__ import annotations
 
+import logging
+
 from pathlib import Path
 
 from diffctrl.jobs import simulate as sim_job
 
+log = logging.getLogger(__name__)
 HELP = "reproduce the paper's simulation (default: the 2-DOF case, Figures 2-6, Table 3)"
 
 # Table 3 of the paper, "Proposed Control" row: MAE in degrees (its "q3, q4" are joints 1, 2).
@@ -30,19 +33,19 @@ def add_arguments(p):
 
 
 def print_table3(p: dict):
-    print("\nAgainst the paper's Table 3 (Proposed Control), steady-state MAE over t >= "
+    log.info("\nAgainst the paper's Table 3 (Proposed Control), steady-state MAE over t >= "
           f"{p['steady_window'][0]:g} s:")
-    print(f"{'':14s}{'paper (deg)':>14s}{'diffctrl (deg)':>16s}{'full-run MAE':>14s}{'met':>6s}")
+    log.info(f"{'':14s}{'paper (deg)':>14s}{'diffctrl (deg)':>16s}{'full-run MAE':>14s}{'met':>6s}")
     for j, target in enumerate(TABLE3_PROPOSED):
         got = p["mae_steady_deg"][j]
-        print(f"{'joint ' + str(j + 1):14s}{target:14.4f}{got:16.4f}{p['mae_deg'][j]:14.4f}"
+        log.info(f"{'joint ' + str(j + 1):14s}{target:14.4f}{got:16.4f}{p['mae_deg'][j]:14.4f}"
               f"{'yes' if got <= target else 'no':>6s}")
 
 
 def print_jaka_claim(p: dict):
-    print(f"\nAgainst section 4.2's claim (mean absolute error within {JAKA_CLAIM_DEG} deg on every joint):")
+    log.info(f"\nAgainst section 4.2's claim (mean absolute error within {JAKA_CLAIM_DEG} deg on every joint):")
     for j, (full, steady) in enumerate(zip(p["mae_deg"], p["mae_steady_deg"])):
-        print(f"  q{j + 1}: MAE {full:.5f} deg, steady {steady:.5f} deg  "
+        log.info(f"  q{j + 1}: MAE {full:.5f} deg, steady {steady:.5f} deg  "
               f"{'within' if full <= JAKA_CLAIM_DEG else 'above'}")
 
 
@@ -66,5 +69,5 @@ def main(args) -> int:
         print_table3(p)
     else:
         print_jaka_claim(p)
-    print(f"\nwrote {out}/metrics.json and {len(p.get('figures', []))} figures")
+    log.info(f"\nwrote {out}/metrics.json and {len(p.get('figures', []))} figures")
     return 0

@@ -10,8 +10,10 @@ Several hosts (one process per host, shared output folder): run the same command
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
+log = logging.getLogger(__name__)
 HELP = "Monte-Carlo sweep of the closed loop: chunked, resumable, sharded over devices"
 
 
@@ -59,16 +61,16 @@ def main(args) -> int:
     s, rank = res.summary, sw.options["rank_by"]
     t = res.timing
     if "run_s" in t:
-        print(f"{t['rollouts']} rollouts on {t['devices']} {t['platform']} device(s): compile {t['compile_s']:.1f} s, "
+        log.info(f"{t['rollouts']} rollouts on {t['devices']} {t['platform']} device(s): compile {t['compile_s']:.1f} s, "
               f"run {t['run_s']:.1f} s, {t['rollouts_per_s']:.1f} rollouts/s")
-    print("status: " + ", ".join(f"{k} {v}" for k, v in s["status"].items()))
+    log.info("status: " + ", ".join(f"{k} {v}" for k, v in s["status"].items()))
     for lvl, count in s["exceedance"]["rollouts_over"].items():
-        print(f"max over joints of {rank} > {lvl}: {count} rollouts ({100 * count / s['n']:.2f} %)")
+        log.info(f"max over joints of {rank} > {lvl}: {count} rollouts ({100 * count / s['n']:.2f} %)")
     for key in (k for k in s["metrics"] if k == rank or k.startswith(rank + "[")):
         m = s["metrics"][key]
         if m["n_finite"]:
-            print(f"{key}: median {m['q50']:.4g}, p99 {m['q99']:.4g}, max {m['max']:.4g} (rollout {m['argmax']})")
-    print(f"results in {out}")
+            log.info(f"{key}: median {m['q50']:.4g}, p99 {m['q99']:.4g}, max {m['max']:.4g} (rollout {m['argmax']})")
+    log.info(f"results in {out}")
     return 0
 
 

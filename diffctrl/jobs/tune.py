@@ -8,10 +8,13 @@ the held-out scenarios, with provenance), ``loss.png`` and ``tracking.png``.
 """
 from __future__ import annotations
 
+import logging
+
 from diffctrl import config, io
 from diffctrl import tune as tuning
 from diffctrl.plots import tune as plots
 
+log = logging.getLogger(__name__)
 HELP = "tune observer and controller gains by gradient over randomized scenarios"
 
 
@@ -30,11 +33,11 @@ def main(args) -> int:
     problem = tuning.make_problem(cfg)
     with tuning.open_folder(problem, args.out, resume=args.resume, fresh=args.fresh) as folder:
         out = folder.path
-        print(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by {problem.grad_mode} mode "
+        log.info(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by {problem.grad_mode} mode "
               f"on {problem.settings.batch} scenarios; output in {out}")
         result = tuning.tune(problem, out=folder, progress=not args.no_progress)
 
-        print("evaluating initial and tuned gains on the evaluation config (exact observer) ...")
+        log.info("evaluating initial and tuned gains on the evaluation config (exact observer) ...")
         before, after = tuning.evaluate(problem, [result.initial_gains, result.gains], trajectory=True)
         prov = io.provenance(cfg, cfg["run"]["seed"])
         report = {**prov, "grad_mode": problem.grad_mode, "n_params": problem.n_params, "scales": result.scales,
@@ -56,7 +59,7 @@ def main(args) -> int:
 
 
 def print_report(report: dict) -> None:
-    print(f"{'':28s}{'initial':>22s}{'tuned':>22s}")
+    log.info(f"{'':28s}{'initial':>22s}{'tuned':>22s}")
     rows = [("nominal mae_steady (deg)", lambda r: r["nominal"]["mae_steady_deg"]),
             ("nominal tau_peak (N·m)", lambda r: r["nominal"]["tau_peak"]),
             ("nominal status", lambda r: r["nominal"]["status"])]
@@ -65,4 +68,4 @@ def print_report(report: dict) -> None:
                  ("held-out ok / n", lambda r: f"{r['held_out']['n_ok']} / {r['held_out']['n']}")]
     fmt = lambda v: " ".join(f"{x:.3g}" for x in v) if isinstance(v, list) else str(v)
     for name, get in rows:
-        print(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")
+        log.info(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")

@@ -21,6 +21,14 @@ def _save(fig: Figure, path: Path):
     save_figure(fig, path, dpi=110)
 
 
+def _outside_legend(fig: Figure, ax, **kw):
+    """One legend for the figure, below the panels (never over a curve)."""
+    handles, names = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, names, loc="outside lower center", ncol=min(len(names), 5), frameon=False,
+                   fontsize=8, **kw)
+
+
 def _grid(k: int, width: float = 3.6, height: float = 2.8):
     cols = min(k, 4)
     rows = -(-k // cols)
@@ -47,13 +55,21 @@ def _series(data: dict, prefix: str) -> dict[str, list[tuple[str, np.ndarray]]]:
     return out
 
 
+def _joint_legend(fig: Figure, axes, panels: dict):
+    """The per-joint legend of the first multi-joint panel, once, below the grid."""
+    for ax, series in zip(axes, panels.values()):
+        if len(series) > 1:
+            _outside_legend(fig, ax)
+            return
+
+
 def histograms(panels: dict, path: Path, bins: int = 60):
     fig, axes = _grid(len(panels))
     for ax, (name, series) in zip(axes, panels.items()):
         finite = [v[np.isfinite(v)] for _, v in series]
         allv = np.concatenate(finite)
         if allv.size == 0:
-            ax.set_title(f"{name}: no finite value", fontsize=9)
+            ax.set_title(f"{metrics_lib.label(name)}: no finite value", fontsize=9)
             continue
         log = _log_scale(allv)
         edges = np.geomspace(allv.min(), allv.max(), bins) if log else np.linspace(allv.min(), allv.max(), bins)
@@ -61,10 +77,9 @@ def histograms(panels: dict, path: Path, bins: int = 60):
             ax.hist(v, bins=edges, histtype="step", label=label or None)
         if log:
             ax.set_xscale("log")
-        ax.set_title(name, fontsize=9)
+        ax.set_title(metrics_lib.label(name), fontsize=9)
         ax.set_ylabel("rollouts")
-        if len(series) > 1:
-            ax.legend(fontsize=7)
+    _joint_legend(fig, axes, panels)
     _save(fig, path)
 
 
@@ -83,10 +98,9 @@ def cdfs(panels: dict, path: Path):
             ax.set_xscale("log")
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-        ax.set_title(name, fontsize=9)
+        ax.set_title(metrics_lib.label(name), fontsize=9)
         ax.set_ylabel("fraction of rollouts <= x")
-        if len(series) > 1:
-            ax.legend(fontsize=7)
+    _joint_legend(fig, axes, panels)
     _save(fig, path)
 
 
@@ -118,23 +132,27 @@ def influence(params: dict[str, np.ndarray], y: np.ndarray, by_param: dict, ylab
         ax.set_ylabel(ylabel)
         ax.set_title(f"eta2 = {by_param[name]['eta2']:.2f}, Spearman rho = {by_param[name]['spearman']:+.2f}",
                      fontsize=9)
-    axes[0].legend(fontsize=7, markerscale=3)
+    _outside_legend(fig, axes[0], markerscale=3)
     _save(fig, path)
 
 
-def worst_cases(traj: dict, path: Path):
-    """Tracking error q - x_d (degrees) of the worst rollouts, one panel per joint."""
+def worst_cases(traj: dict, path: Path, rank_by: str | None = None):
+    """|q − x_d| (degrees, log axis) of the worst rollouts, one panel per joint."""
     t, q, xd = traj["traj/t"], traj["traj/q"], traj["traj/xd"]
     n = q.shape[-1]
-    fig, axes = _grid(n, 5.0, 3.0)
+    fig, axes = _grid(n, 5.0, 3.2)
+    by = f" by {metrics_lib.label(rank_by)}" if rank_by else ""
+    fig.suptitle(f"The {len(traj['index'])} worst rollouts{by}: tracking error", fontsize=10)
     for j, ax in enumerate(axes):
         for c, i in enumerate(traj["index"]):
-            ax.plot(t[c], (q[c, :, j] - xd[c, :, j]) * metrics_lib.RAD2DEG, lw=0.8, label=f"rollout {i}")
+            err = np.abs(q[c, :, j] - xd[c, :, j]) * metrics_lib.RAD2DEG
+            ax.semilogy(t[c], np.where(np.isfinite(err), np.maximum(err, 1e-8), np.nan), lw=0.8,
+                        label=f"rollout {i}")
         ax.set_xlabel("t (s)")
-        ax.set_ylabel(f"e_{j + 1} (deg)")
-        ax.set_yscale("symlog", linthresh=1e-2)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+        ax.set_ylabel(f"|e_{j + 1}| = |q_{j + 1} − x_d,{j + 1}| (deg)")
+        ax.set_title(f"joint {j + 1}", fontsize=9)
+        ax.grid(alpha=0.3, which="major")
+    _outside_legend(fig, axes[0])
     _save(fig, path)
 
 
@@ -147,7 +165,8 @@ def all_figures(out: Path, rollouts: dict, params: dict[str, np.ndarray], rank: 
     panels = _series(rollouts, "metric/")
     histograms(panels, out / "metrics_hist.png")
     cdfs(panels, out / "metrics_cdf.png")
-    influence(params, np.where(np.isinf(rank), np.nan, rank), by_param, f"max_j {rank_by}",
+    influence(params, np.where(np.isinf(rank), np.nan, rank), by_param,
+              f"max over joints of {metrics_lib.label(rank_by)}",
               rollouts["metric/status"], out / "influence.png")
     if traj:
-        worst_cases(traj, out / "worst_cases.png")
+        worst_cases(traj, out / "worst_cases.png", rank_by)

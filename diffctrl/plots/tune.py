@@ -23,36 +23,64 @@ def loss_curves(path, rows: dict) -> None:
     if has.any():
         ax.semilogy(step[has], val[has], "o-", label="validation (held out)")
     ax.set(xlabel="step", ylabel="loss", title="loss (1.0 per weight at the initial gains)")
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
     ax2.semilogy(step, rows["eps"], label="observer eps (s)")
     ax2.semilogy(step, rows["lr"], label="learning rate")
     ax2.set(xlabel="step", title="schedules")
-    ax2.legend()
+    ax2.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
     _save(fig, path)
 
 
-def tracking(path, before, after, steady_start: float, labels=("paper gains", "tuned gains")) -> None:
-    """Tracking error (deg) and commanded torque of two trajectories (core.StepRecord); the error
-    axis is scaled to the steady-state window so the start-up transient does not hide it."""
-    fig = Figure(figsize=(10, 6), layout="constrained")
+def _steady_ylim(ax, t, series, steady_start: float, unit: str, floor: float = 0.0) -> None:
+    """y-range from the steady window (t ≥ steady_start) of ``series``; when the whole run
+    reaches beyond it, say so in the panel (no silent clipping)."""
+    allv = np.concatenate([np.abs(v) for v in series])
+    late = np.concatenate([np.abs(v[t >= steady_start]) for v in series])
+    if not late.size or not np.isfinite(late).any():
+        return
+    lim = max(1.5 * np.nanmax(late), floor)
+    if lim <= 0:
+        return
+    ax.set_ylim(-lim, lim)
+    peak = np.nanmax(allv)
+    if peak > lim:
+        ax.text(0.99, 0.97, f"axis set by t ≥ {steady_start:g} s; start-up peak |·| = {peak:.3g} {unit} clipped",
+                transform=ax.transAxes, ha="right", va="top", fontsize=7, color="0.3",
+                bbox=dict(facecolor="white", edgecolor="none", alpha=0.8))
+
+
+def tracking(path, before, after, steady_start: float, labels=("paper gains", "tuned gains"),
+             tau_max=None) -> None:
+    """Tracking error (deg) and commanded torque (N·m) of two trajectories (core.StepRecord).
+    Both axes are scaled to the steady-state window so the start-up transient does not hide it;
+    a note in the panel gives the clipped start-up peak.  ``tau_max``: dotted ±limit lines."""
+    fig = Figure(figsize=(10, 6.4), layout="constrained")
     axes = fig.subplots(2, 2, sharex=True)
-    for traj, label in zip((before, after), labels):
-        t = np.asarray(traj.t)
+    t = np.asarray(before.t)
+    errs, taus = [], []
+    for traj, label, ls in zip((before, after), labels, ("-", "--")):
         e = (np.asarray(traj.q) - np.asarray(traj.xd)) * RAD2DEG
         tau = np.asarray(traj.tau_cmd)
+        errs.append(e)
+        taus.append(tau)
         for j in range(e.shape[1]):
-            axes[0, j].plot(t, e[:, j], lw=0.8, label=label)
-            axes[1, j].plot(t, tau[:, j], lw=0.8, label=label)
+            axes[0, j].plot(t, e[:, j], lw=0.8, ls=ls, label=label)
+            axes[1, j].plot(t, tau[:, j], lw=0.8, ls=ls, label=label)
     for j in range(axes.shape[1]):
-        err = np.concatenate([(np.asarray(tr.q) - np.asarray(tr.xd))[:, j] for tr in (before, after)]) * RAD2DEG
-        t = np.asarray(before.t)
-        late = np.abs(err[np.concatenate([t, t]) >= steady_start])
-        if late.size and late.max() > 0:
-            axes[0, j].set_ylim(-1.5 * late.max(), 1.5 * late.max())
-        axes[0, j].set(title=f"joint {j + 1}: tracking error", ylabel="q - x_d (deg)")
-        axes[1, j].set(title=f"joint {j + 1}: commanded torque", xlabel="t (s)", ylabel="N·m")
-        axes[1, j].set_ylim(-60, 60)
-        axes[0, j].legend(loc="upper right")
+        _steady_ylim(axes[0, j], t, [e[:, j] for e in errs], steady_start, "deg")
+        limit = None if tau_max is None else float(np.broadcast_to(np.asarray(tau_max, float), (axes.shape[1],))[j])
+        _steady_ylim(axes[1, j], t, [x[:, j] for x in taus], steady_start, "N·m",
+                     floor=0.0 if limit is None else 1.15 * limit)
+        if limit is not None:
+            for sgn in (-1, 1):
+                axes[1, j].axhline(sgn * limit, color="k", lw=0.7, ls=":",
+                                   label=f"±τ_max = {limit:g} N·m" if sgn == 1 else None)
+        axes[0, j].set(title=f"joint {j + 1}: tracking error", ylabel=f"e{j + 1} = q{j + 1} − x_d (deg)")
+        axes[1, j].set(title=f"joint {j + 1}: commanded torque", xlabel="t (s)", ylabel=f"τ{j + 1} (N·m)")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+    handles, names = axes[1, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside lower center", ncol=len(names), frameon=False, fontsize=8)
     _save(fig, path)
 
 

@@ -1,6 +1,7 @@
 """The sweep driver: chunks over the device mesh, the store, the summary and the figures."""
 from __future__ import annotations
 
+import logging
 import math
 import time
 from typing import Callable, NamedTuple
@@ -82,7 +83,8 @@ def _sweep(sw, store, resume, fresh, devices, progress, plots, on_chunk):
         timing["compile_s"] = time.perf_counter() - t0
         status = np.zeros(metrics_lib.N_STATUS, np.int64)
         bar = tqdm(total=n, initial=n - n_todo, unit="rollout", dynamic_ncols=True,
-                   desc="sweep", disable=not (progress and lead), smoothing=0.1)
+                   desc="sweep", smoothing=0.1,  # off under `diffctrl -q` (the diffctrl logger above INFO)
+                   disable=not (progress and lead) or logging.getLogger("diffctrl").level > logging.INFO)
         t0 = time.perf_counter()
         count = n - n_todo
         chunks = [(lo, min(lo + width, b)) for a, b in todo for lo in range(a, b, width)]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import datetime
 import re
+import logging
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +18,11 @@ CHUNK = re.compile(r"^(\d+)-(\d+)\.npz$")
 MANIFEST = "sweep.json"
 
 
+log = logging.getLogger(__name__)
+
+
 def _warn(msg: str) -> None:
-    print(f"warning: {msg}", file=sys.stderr)
+    log.warning("%s", msg)
 
 
 class Store:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import time
 from pathlib import Path
@@ -82,7 +83,8 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
     val_fn = jax.jit(lambda th, eps: batch_loss(problem, th, eps, scales_j, "val")[0])
     gains_fn = jax.jit(problem.gains)
     bar = None
-    if progress:
+    # the bar is a message at INFO: off under `diffctrl -q` (the diffctrl logger above INFO)
+    if progress and not logging.getLogger("diffctrl").level > logging.INFO:
         from tqdm.auto import tqdm
         bar = tqdm(total=s.steps, initial=int(state.step), desc=f"tune ({problem.grad_mode})", unit="step")
     last_val = history.rows["val_loss"][-1] if history.rows["val_loss"] else math.nan

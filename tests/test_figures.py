@@ -1,0 +1,115 @@
+"""Every figure renders from a small synthetic trajectory into a PNG that decodes and is not
+blank (no rollout: the figures take arrays; fast).  Set DIFFCTRL_FIGURES=DIR to keep them."""
+import os
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from diffctrl import core, metrics
+from diffctrl.plots import compare as compare_plots
+from diffctrl.plots import paper
+from diffctrl.plots import sweep as sweep_plots
+from diffctrl.plots import tune as tune_plots
+
+T, N = 400, 2
+
+
+def trajectory(scale: float = 1.0) -> core.StepRecord:
+    """A plausible closed loop: a decaying start-up error on a sinusoid, a 1000 N·m start spike."""
+    t = np.linspace(0.0, 4.0, T)
+    xd = np.stack([np.sin(t), 2 * np.cos(0.5 * t)], 1)
+    decay = np.exp(-5 * t)[:, None]
+    q = xd - 2.0 * decay + 1e-4 * scale * np.sin(40 * t)[:, None]
+    tau = np.stack([20 * np.sin(t), 10 * np.cos(t)], 1) + 1000.0 * np.exp(-50 * t)[:, None]
+    f = dict(t=t, q=q, qd=np.gradient(q, t, axis=0), qdd=np.gradient(np.gradient(q, t, axis=0), t, axis=0),
+             xd=xd, xd_dot=np.gradient(xd, t, axis=0), q_hat=q + 1e-5, d_true=10 * np.sin(t)[:, None] * np.ones(N),
+             tau_cmd=tau, tau_applied=np.clip(tau, -50, 50))
+    f["qd_hat"] = f["qd"] + 1e-3 * decay + 1e-6
+    f["qdd_hat"] = f["qdd"] + 1e-1 * decay + 1e-4
+    f["d_hat"] = f["d_true"] + decay + 1e-3
+    return core.StepRecord(**f)
+
+
+def assert_png(path: Path):
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 300, (path, img.shape)
+    rgb = img[..., :3]
+    # not blank: many distinct colours, and a fair share of non-white pixels (curves, text, axes)
+    assert rgb.std() > 0.05, path
+    assert np.mean(rgb.min(axis=-1) < 0.9) > 0.01, path
+    assert len(np.unique((rgb.reshape(-1, 3) * 255).astype(np.uint8), axis=0)) > 20, path
+
+
+@pytest.fixture
+def out(tmp_path):
+    keep = os.environ.get("DIFFCTRL_FIGURES")
+    d = Path(keep) if keep else tmp_path
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def test_paper_figures(out):
+    mass = lambda q: np.broadcast_to(np.array([[0.66, 0.2], [0.2, 0.08]]), (len(q), N, N))
+    names = paper.paper_figures(trajectory(), out, tau_max=[50.0, 50.0], steady_start=1.0, mass_matrix=mass)
+    assert len(names) == 5
+    for name in names:
+        assert_png(out / name)
+
+
+def test_nominal_mass_matrix_of_the_paper_case_is_m0():
+    import diffctrl
+    from diffctrl.plants import two_link
+
+    sim = diffctrl.load_config()
+    q = np.array([[0.3, -1.2], [2.0, 0.5]], np.float32)
+    got = np.asarray(paper.nominal_mass_matrix(sim)(q))
+    want = np.stack([np.asarray(two_link.mass_matrix(two_link.default_params(), qq)) for qq in q])
+    np.testing.assert_allclose(got, want, rtol=1e-5)  # δ = 0.2 is the true plant's, not M0's
+
+
+def test_compare_figures(out):
+    trajs = {name: {k: np.asarray(v) for k, v in trajectory(s)._asdict().items()}
+             for name, s in (("proposed", 1.0), ("proposed_ndo60", 1.1), ("pd", 30.0))}
+    labels = {"proposed": "Proposed", "proposed_ndo60": "NDO pole -60", "pd": "PD"}
+    compare_plots.figure7(trajs, labels, 1.0, out / "fig7.png")
+    compare_plots.figure8(trajs, labels, 1.0, out / "fig8.png")
+    assert_png(out / "fig7.png")
+    assert_png(out / "fig8.png")
+
+
+def test_tune_figures(out):
+    rows = {"step": list(range(20)), "loss": list(np.geomspace(1, 0.1, 20)),
+            "val_loss": [np.nan if k % 5 else 1 - k / 30 for k in range(20)],
+            "eps": list(np.geomspace(1e-2, 1e-3, 20)), "lr": [0.05] * 20}
+    tune_plots.loss_curves(out / "loss.png", rows)
+    tune_plots.tracking(out / "tracking.png", trajectory(), trajectory(0.3), 1.0, tau_max=50.0)
+    assert_png(out / "loss.png")
+    assert_png(out / "tracking.png")
+
+
+def test_sweep_figures(out):
+    rng = np.random.default_rng(0)
+    n = 200
+    m1 = rng.uniform(1.5, 2.5, n)
+    mae = np.abs(rng.normal(0.005, 0.001, (n, N))) * m1[:, None]
+    rollouts = {"metric/mae_steady_deg": mae, "metric/mse_steady": (mae ** 2).mean(1) * 1e-4,
+                "metric/status": np.zeros(n, np.int32)}
+    by_param = {"plant.m1": {"eta2": 0.8, "spearman": 0.9}}
+    tr = trajectory()
+    traj = {"index": [3, 7], "traj/t": np.stack([tr.t] * 2), "traj/q": np.stack([tr.q, tr.q * 1.01]),
+            "traj/xd": np.stack([tr.xd] * 2)}
+    sweep_plots.all_figures(out, rollouts, {"plant.m1": m1}, mae.max(1), by_param, traj, "mae_steady_deg")
+    for name in ("metrics_hist.png", "metrics_cdf.png", "influence.png", "worst_cases.png"):
+        assert_png(out / name)
+
+
+def test_every_metric_key_has_a_unit():
+    table = (Path(__file__).resolve().parents[1] / "docs" / "metrics.md").read_text()
+    keys = {line.split("|")[1].strip().strip("`"): line.split("|")[2].strip()
+            for line in table.splitlines() if line.startswith("| `")}
+    assert keys and set(keys) == set(metrics.UNITS)
+    for key, unit in keys.items():
+        assert unit and unit == metrics.UNITS[key], (key, unit)
