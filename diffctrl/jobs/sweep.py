@@ -45,7 +45,7 @@ def main(args) -> int:
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
-    from diffctrl import config
+    from diffctrl import config, metrics
     from diffctrl import sweep as sweeps
 
     sw = sweeps.from_raw(config.load_raw_for_cli(args.config, args.set))
@@ -65,11 +65,11 @@ def main(args) -> int:
               f"run {t['run_s']:.1f} s, {t['rollouts_per_s']:.1f} rollouts/s")
     log.info("status: " + ", ".join(f"{k} {v}" for k, v in s["status"].items()))
     for lvl, count in s["exceedance"]["rollouts_over"].items():
-        log.info(f"max over joints of {rank} > {lvl}: {count} rollouts ({100 * count / s['n']:.2f} %)")
+        log.info(f"max over joints of {metrics.label(rank)} > {lvl}: {count} rollouts ({100 * count / s['n']:.2f} %)")
     for key in (k for k in s["metrics"] if k == rank or k.startswith(rank + "[")):
         m = s["metrics"][key]
         if m["n_finite"]:
-            log.info(f"{key}: median {m['q50']:.4g}, p99 {m['q99']:.4g}, max {m['max']:.4g} (rollout {m['argmax']})")
+            log.info(f"{metrics.label(key)}: median {m['q50']:.4g}, p99 {m['q99']:.4g}, max {m['max']:.4g} (rollout {m['argmax']})")
     log.info(f"results in {out}")
     return 0
 
