@@ -8,11 +8,14 @@ the held-out scenarios, with provenance), ``loss.png`` and ``tracking.png``.
 """
 from __future__ import annotations
 
+import logging
+
 from diffctrl import config, io
 from diffctrl import tune as tuning
 from diffctrl.plots import tune as plots
 from diffctrl.tune.checkpoint import CHECKPOINT
 
+log = logging.getLogger(__name__)
 HELP = "tune observer and controller gains by gradient over randomized scenarios"
 
 
@@ -32,15 +35,13 @@ def main(args) -> int:
     with tuning.open_folder(problem, args.out, resume=args.resume, fresh=args.fresh) as folder:
         out = folder.path
         if args.resume and not (folder.resumed and (out / CHECKPOINT).exists()):
-            import logging
-
-            logging.getLogger("diffctrl").warning("nothing to resume in %s (no %s of this run): starting from step 0",
+            log.warning("nothing to resume in %s (no %s of this run): starting from step 0",
                                                   out, CHECKPOINT)
-        print(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by {problem.grad_mode} mode "
+        log.info(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by {problem.grad_mode} mode "
               f"on {problem.settings.batch} scenarios; output in {out}")
         result = tuning.tune(problem, out=folder, progress=not args.no_progress)
 
-        print("evaluating initial and tuned gains on the evaluation config (exact observer) ...")
+        log.info("evaluating initial and tuned gains on the evaluation config (exact observer) ...")
         before, after = tuning.evaluate(problem, [result.initial_gains, result.gains], trajectory=True)
         prov = io.provenance(cfg, cfg["run"]["seed"])
         report = {**prov, "grad_mode": problem.grad_mode, "n_params": problem.n_params, "scales": result.scales,
@@ -62,7 +63,7 @@ def main(args) -> int:
 
 
 def print_report(report: dict) -> None:
-    print(f"{'':28s}{'initial':>22s}{'tuned':>22s}")
+    log.info(f"{'':28s}{'initial':>22s}{'tuned':>22s}")
     rows = [("nominal mae_steady (deg)", lambda r: r["nominal"]["mae_steady_deg"]),
             ("nominal tau_peak (N·m)", lambda r: r["nominal"]["tau_peak"]),
             ("nominal status", lambda r: r["nominal"]["status"])]
@@ -71,8 +72,8 @@ def print_report(report: dict) -> None:
                  ("held-out ok / n", lambda r: f"{r['held_out']['n_ok']} / {r['held_out']['n']}")]
     fmt = lambda v: " ".join(io.fmt(x, ".3g") for x in v) if isinstance(v, list) else io.fmt(v, "") if v is None else str(v)
     for name, get in rows:
-        print(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")
+        log.info(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")
     for which in ("before", "after"):
         note = io.divergence_note(report[which]["nominal"])
         if note:
-            print(f"{'initial' if which == 'before' else 'tuned'} gains, nominal case: {note}")
+            log.info(f"{'initial' if which == 'before' else 'tuned'} gains, nominal case: {note}")
