@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffctrl import config, core, io, runner
+from diffctrl import config, core, io, memory, runner
 from diffctrl.config import ConfigError
 from diffctrl.errors import CheckpointError
 

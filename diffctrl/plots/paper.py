@@ -118,16 +118,19 @@ def figure_4(traj, path, tau_max=None, steady_start=None):
     def draw(ax, j):
         ax[0].plot(t, cmd[:, j], lw=0.8, label="demanded τ (controller)")
         ax[0].plot(t, app[:, j], "--", lw=0.8, label="applied τ (after deadzone, saturation)")
-        lim = 1.25 * max(np.abs(cmd[late, j]).max(), np.abs(app[late, j]).max(), 1e-9)
+        steady = np.abs(np.concatenate([cmd[late, j], app[late, j]]))
+        steady = steady[np.isfinite(steady)]  # a diverged run: the finite part sets the range
+        lim = 1.25 * max(steady.max() if steady.size else 0.0, 1e-9)
         if tau_max is not None:
             for s in (-1, 1):
                 ax[0].axhline(s * tau_max[j], color="k", lw=0.8, ls=":",
                               label=f"±τ_max = {tau_max[j]:g} N·m (saturation)" if s == 1 else None)
             lim = max(lim, 1.15 * tau_max[j])
         ax[0].set_ylim(-lim, lim)
-        peak = np.abs(cmd[:, j]).max()
+        finite = np.where(np.isfinite(cmd[:, j]), np.abs(cmd[:, j]), 0.0)
+        peak = finite.max()
         if peak > lim:
-            k = int(np.abs(cmd[:, j]).argmax())
+            k = int(finite.argmax())
             ax[0].set_title(f"axis clipped: demanded peak {cmd[k, j]:.3g} N·m at t = {t[k]:.2g} s",
                             fontsize=8, color="0.3")
         ax[0].set_ylabel(f"τ{j + 1} (N·m)")

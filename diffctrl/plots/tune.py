@@ -34,15 +34,16 @@ def loss_curves(path, rows: dict) -> None:
 def _steady_ylim(ax, t, series, steady_start: float, unit: str, floor: float = 0.0) -> None:
     """y-range from the steady window (t ≥ steady_start) of ``series``; when the whole run
     reaches beyond it, say so in the panel (no silent clipping)."""
-    allv = np.concatenate([np.abs(v) for v in series])
-    late = np.concatenate([np.abs(v[t >= steady_start]) for v in series])
-    if not late.size or not np.isfinite(late).any():
+    finite = lambda v: v[np.isfinite(v)]  # a diverged rollout: its finite part sets the range
+    allv = finite(np.concatenate([np.abs(v) for v in series]))
+    late = finite(np.concatenate([np.abs(v[t >= steady_start]) for v in series]))
+    if not late.size:
         return
-    lim = max(1.5 * np.nanmax(late), floor)
+    lim = max(1.5 * np.max(late), floor)
     if lim <= 0:
         return
     ax.set_ylim(-lim, lim)
-    peak = np.nanmax(allv)
+    peak = np.max(allv)
     if peak > lim:
         ax.text(0.99, 0.97, f"axis set by t ≥ {steady_start:g} s; start-up peak |·| = {peak:.3g} {unit} clipped",
                 transform=ax.transAxes, ha="right", va="top", fontsize=7, color="0.3",
