@@ -10,7 +10,6 @@ resumable and with figures: ``diffctrl sweep --config configs/sweep_two_link.tom
     python examples/sweep_study.py --tiny     # 8 rollouts of 0.3 s (the test)
 """
 import argparse
-from pathlib import Path
 
 from diffctrl import xla_flags
 

@@ -10,7 +10,6 @@ scenarios and few steps.  The same at full size, checkpointed and resumable:
     python examples/tune_gains.py --tiny     # 2 steps x 2 scenarios of 0.3 s (the test)
 """
 import argparse
-from pathlib import Path
 
 from diffctrl import xla_flags
 

@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from diffctrl import config, core  # noqa: E402
-from diffctrl import io, runner  # noqa: E402
+from diffctrl import io  # noqa: E402
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
          "observer.ndo_c2", "controller.k_a", "controller.k_1", "controller.K"]

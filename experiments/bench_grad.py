@@ -28,7 +28,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from diffctrl import config
 from diffctrl import tune as tuning  # noqa: E402
-from diffctrl import io, runner  # noqa: E402
+from diffctrl import io  # noqa: E402
 
 
 def problem_for(args, horizon=None, gains=None, per_joint=True, segment=1):

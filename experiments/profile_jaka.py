@@ -32,7 +32,6 @@ import diffctrl  # noqa: E402,F401  (first: default XLA flags)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 from diffctrl import config, core  # noqa: E402

@@ -40,7 +40,7 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 
 from diffctrl import config
 from diffctrl import tune as tuning  # noqa: E402
-from diffctrl import io, runner  # noqa: E402
+from diffctrl import io  # noqa: E402
 from diffctrl.plots import tune as plots  # noqa: E402
 
 
