@@ -193,22 +193,22 @@ def no_tmp_left(folder: str):
     return check
 
 
-def read_only_dir(tmp: Path):
-    d = tmp / "ro"
+def _tmpfs(tmp: Path, name: str, options: str, why: str) -> Path:
+    """A small tmpfs mounted at tmp/name (the case's folder; unmounted after the case)."""
+    d = tmp / name
     d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(d)], capture_output=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(d)], capture_output=True)
     if r.returncode != 0:
-        raise SkipCase("cannot mount a read-only tmpfs here (root ignores chmod)")
+        raise SkipCase(why)
     return d
+
+
+def read_only_dir(tmp: Path):
+    return _tmpfs(tmp, "ro", "ro,size=1m", "cannot mount a read-only tmpfs here (root ignores chmod)")
 
 
 def full_disk(tmp: Path):
-    d = tmp / "full"
-    d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(d)], capture_output=True)
-    if r.returncode != 0:
-        raise SkipCase("cannot mount a small tmpfs here")
-    return d
+    return _tmpfs(tmp, "full", "size=64k", "cannot mount a small tmpfs here")
 
 
 CUSTOM_REF = ["reference.preset='custom'", "reference.offset=[0.0, 0.0]", "reference.amplitude=[[1.0], [1.0]]",
