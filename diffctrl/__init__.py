@@ -9,7 +9,7 @@ Quick start::
 
 Components are factories returning pure ``(init, step)`` pairs (see :mod:`diffctrl.core`);
 ``rollout`` composes them with ``lax.scan``; batch with ``jax.vmap``, differentiate with
-``jax.grad`` — ``param_builder`` maps config fields (e.g. ``"controller.k_1"``) to params, and
+``jax.grad`` — ``param_builder`` maps config fields (e.g. ``"controller.k1"``) to params, and
 ``check_grad`` compares a gradient with central differences.
 
 ``import diffctrl`` has no side effects: it imports neither jax nor any submodule until a name

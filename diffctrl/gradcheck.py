@@ -4,7 +4,7 @@
 forward mode) and the central difference of the same function, entry by entry, and reports
 both with their relative error.  It is the closed-loop counterpart of
 ``jax.test_util.check_grads``: it works on any pytree of float arrays (a gain vector, a dict
-``{"controller.k_1": ..., "observer.l1": ...}`` for :func:`diffctrl.param_builder`), evaluates
+``{"controller.k1": ..., "observer.l1": ...}`` for :func:`diffctrl.param_builder`), evaluates
 the 2·n perturbed functions as one vmapped batch, and returns a report you can print.
 
 A closed-loop rollout is only as differentiable as its discretisation: the default config's

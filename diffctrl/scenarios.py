@@ -7,7 +7,7 @@ A spec maps field paths to distributions, e.g. in TOML::
     "disturbance.amplitude" = { dist = "normal", mean = 10.0, std = 2.0 }
     "observer.lipschitz"    = { dist = "log_uniform", low = 30.0, high = 300.0 }
     "plant.q0"              = { dist = "fixed", value = [0.1, 0.0] }
-    "controller.k_1"        = { dist = "grid", values = [50.0, 100.0, 200.0] }
+    "controller.k1"        = { dist = "grid", values = [50.0, 100.0, 200.0] }
 
 Per-joint fields draw each joint independently (``per_joint = false`` draws one value for all
 joints).  Grid fields enumerate their values by rollout index (several grids form their

@@ -97,7 +97,7 @@ TUNE_SETS = ["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save
              "plant.q0=[1.95, 2.05]", "tune.run.horizon=0.3", "tune.run.dt=1e-3",
              "tune.run.steady_start=0.1", "tune.batch=2", "tune.val_batch=2", "tune.val_every=2",
              "tune.eval_batch=2", "tune.steps=4", "tune.checkpoint_every=1",
-             'tune.gains=["controller.k_1", "controller.K"]']
+             'tune.gains=["controller.k1", "controller.K"]']
 SWEEP_BIG = SWEEP.replace("n = 8\nbatch = 2", "n = 600\nbatch = 4")
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -242,7 +242,7 @@ CASES = [
     Case("type_dt_list", sim("run.dt=[1e-3, 1e-3]")),
     Case("type_seed_float", sim("run.seed=1.5")),
     Case("type_save_every_float", sim("run.save_every=0.5")),
-    Case("type_gain_string", sim("controller.k_1='x'")),
+    Case("type_gain_string", sim("controller.k1='x'")),
     Case("type_q0_wrong_length", sim("plant.q0=[0.0, 0.0, 0.0]")),
     Case("type_deadzone_choice", sim("actuator.deadzone='cubic'")),
     Case("type_matrix_entry", sim(*CUSTOM_REF[:2], "reference.amplitude=[[1.0], ['a']]", *CUSTOM_REF[3:])),

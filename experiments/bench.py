@@ -37,7 +37,7 @@ from diffctrl import config, core  # noqa: E402
 from diffctrl import io  # noqa: E402
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
-         "observer.ndo_c2", "controller.k_a", "controller.k_1", "controller.K"]
+         "observer.ndo_c2", "controller.k_a", "controller.k1", "controller.K"]
 
 
 def timed(fn, repeat):

@@ -76,8 +76,8 @@ def main():
     cases = [("forward batch (loss only)", full.n_params, fns["forward batch"], th),
              ("reverse, remat every step", full.n_params, fns["reverse"], th),
              (f"reverse, remat segments of {seg}", full.n_params, fns_s["reverse"], th_s)]
-    for gains, per_joint in ((["controller.K"], False), (["controller.k_1", "controller.K"], False),
-                             (["observer.ndo_c1", "observer.ndo_c2", "controller.k_1", "controller.K"], False),
+    for gains, per_joint in ((["controller.K"], False), (["controller.k1", "controller.K"], False),
+                             (["observer.ndo_c1", "observer.ndo_c2", "controller.k1", "controller.K"], False),
                              (None, False), (None, True)):
         p = problem_for(args, gains=gains, per_joint=per_joint)
         th_p, fns_p = functions(p)

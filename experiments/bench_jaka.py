@@ -44,8 +44,8 @@ def main():
                                                          "run.save_every=1"]))
     loop = config.build_loop(cfg)
     n_steps = loop.config.n_steps
-    make = config.param_builder(cfg, ["plant.mass_error", "controller.k_1"])
-    k_1 = float(cfg["controller"]["k_1"][0])
+    make = config.param_builder(cfg, ["plant.mass_error", "controller.k1"])
+    k1 = float(cfg["controller"]["k1"][0])
 
     def rollout(v):
         return core.rollout(loop, make(v)).metrics["mae_deg"]
@@ -53,7 +53,7 @@ def main():
     def scenarios(b):
         rng = np.random.default_rng(0)
         return {"plant.mass_error": jnp.asarray(rng.uniform(-0.2, 0.2, b), jnp.float32),
-                "controller.k_1": jnp.asarray(k_1 * rng.uniform(0.8, 1.2, b), jnp.float32)}
+                "controller.k1": jnp.asarray(k1 * rng.uniform(0.8, 1.2, b), jnp.float32)}
 
     single = {k: v[0] for k, v in scenarios(1).items()}
     t0 = time.perf_counter()

@@ -34,7 +34,7 @@ from diffctrl import config, scenarios  # noqa: E402
 from diffctrl import compare, io, runner  # noqa: E402
 
 # controller field -> values; the Cartesian product is searched.  Error dynamics are kept no
-# faster than the proposed method's outer loop (k_1 = 100 1/s): Λ <= 100 1/s, computed torque
+# faster than the proposed method's outer loop (k1 = 100 1/s): Λ <= 100 1/s, computed torque
 # ω = sqrt(Kp) <= 100 rad/s, PD Kp <= 6400 N·m/rad (ω = sqrt(Kp / M11) ≈ 100 rad/s for joint 1 at
 # q2 = 0).  Without such a cap PD and computed torque keep improving with stiffness in this
 # noise-free simulation (PD Kp = 12800: 0.028° / 0.028° steady, at the limit 22 % of the time).

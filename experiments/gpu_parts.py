@@ -147,8 +147,8 @@ def part_jaka(rec, smoke):
         cfg = config.validate(config.load_raw(config_file(file), [f"run.horizon={steps * dt}",
                                                                         "run.steady_start=0.0", "run.save_every=1"]))
         loop = config.build_loop(cfg)
-        make = config.param_builder(cfg, ["plant.mass_error", "controller.k_1"])
-        k_1 = float(np.asarray(cfg["controller"]["k_1"]).reshape(-1)[0])
+        make = config.param_builder(cfg, ["plant.mass_error", "controller.k1"])
+        k1 = float(np.asarray(cfg["controller"]["k1"]).reshape(-1)[0])
         run = jax.vmap(lambda v: core.rollout(loop, make(v)).metrics)
         logs = [4] if smoke else ([8, 12, 16, 17, 18, 19, 20] if i == 0 else [12, 16, 17, 18])
         last = None
@@ -161,7 +161,7 @@ def part_jaka(rec, smoke):
                     break
             rng = np.random.default_rng(lg)
             vals = {"plant.mass_error": jnp.asarray(rng.uniform(0.0, 0.2, B), jnp.float32),
-                    "controller.k_1": jnp.asarray(k_1 * rng.uniform(0.8, 1.2, B), jnp.float32)}
+                    "controller.k1": jnp.asarray(k1 * rng.uniform(0.8, 1.2, B), jnp.float32)}
             try:
                 m, r, _ = measure(run, (vals,))
             except Exception as exc:  # noqa: BLE001

@@ -7,7 +7,7 @@
          dt = 1e-4 (today's default) against the implicit form at 1e-3, 2e-3, 5e-3 with each
          NDO step, and the explicit form at the coarse steps;
   grad   exact loop (no smoothing), implicit at --dt, 5 s paper case: d J / d gain for l1, l2,
-         l3, ndo_c1, ndo_c2, k_1, K (shared by both joints) at --amplitudes disturbance
+         l3, ndo_c1, ndo_c2, k1, K (shared by both joints) at --amplitudes disturbance
          amplitudes in [9.9, 10.1]: reverse mode in float32 and float64 against float64 central
          differences (relative step 1e-4), for J = mse_steady (t >= 2 s) and J = mse (whole run);
   speed  the 20 s metrics-only rollout: today's default (explicit, 1e-4) against the implicit
@@ -35,7 +35,7 @@ from diffctrl import config, core  # noqa: E402
 from diffctrl.jobs import common  # noqa: E402
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.ndo_c1", "observer.ndo_c2",
-         "controller.k_1", "controller.K"]
+         "controller.k1", "controller.K"]
 PAPER = (0.0053, 0.0044)  # issue 13: explicit, dt = 1e-4, float64
 
 

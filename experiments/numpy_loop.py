@@ -29,7 +29,7 @@ class Paper:
         self.true_b_r, self.true_b_l = np.array(a["b_r"]), np.array(a["b_l"])
         self.l1g, self.l2g, self.l3g = (np.array(o[k]) for k in ("l1", "l2", "l3"))
         self.L, self.c1, self.c2 = np.array(o["lipschitz"]), np.array(o["ndo_c1"]), np.array(o["ndo_c2"])
-        self.k_a, self.k_1, self.K = (np.array(c[k]) for k in ("k_a", "k_1", "K"))
+        self.k_a, self.k1, self.K = (np.array(c[k]) for k in ("k_a", "k1", "K"))
         self.off, self.amp = np.array(r["offset"]), np.array(r["amplitude"])
         self.w, self.phase = np.array(r["omega"]), np.array(r["phase"])
         self.dt, self.n_steps = cfg["run"]["dt"], int(round(cfg["run"]["horizon"] / cfg["run"]["dt"]))
@@ -149,8 +149,8 @@ def alpha_and_dot(P, x1, x2, xd, xdd, xddd):
     dw_dxd = -k / den2 + k * e * x1 / den2 ** 2
     phi_x1 = phi * (-2 * x1 / den1 + xd / den2) + den1 / den2 * gp * dw_dx1
     phi_xd = phi * (x1 / den2) + den1 / den2 * gp * dw_dxd
-    a = -P.k_1 * e + phi * xdd
-    a_dot = -P.k_1 * (x2 - xdd) + (phi_x1 * x2 + phi_xd * xdd) * xdd + phi * xddd
+    a = -P.k1 * e + phi * xdd
+    a_dot = -P.k1 * (x2 - xdd) + (phi_x1 * x2 + phi_xd * xdd) * xdd + phi * xddd
     return a, a_dot
 
 

@@ -142,7 +142,7 @@ def traceable_fields(cfg):
 
 def test_tunable_fields_are_the_declared_ones():
     assert config.tunable_fields() == ("observer.l1", "observer.l2", "observer.l3", "observer.ndo_c1",
-                                       "observer.ndo_c2", "controller.k_a", "controller.k_1", "controller.K")
+                                       "observer.ndo_c2", "controller.k_a", "controller.k1", "controller.K")
     for path in config.tunable_fields():
         f = config.field_schema(None, path)
         assert f.positive and not f.static  # tuned in log space
@@ -181,5 +181,5 @@ def test_schema_and_component_defaults_agree():
     # the true model is the nominal one (no err_*): its masses and lengths are Table 1's
     for name in table1._fields:
         assert float(getattr(p.plant.model, name)) == pytest.approx(float(getattr(table1, name)))
-    assert np.asarray(p.controller.k_1).tolist() == [100.0, 100.0]
+    assert np.asarray(p.controller.k1).tolist() == [100.0, 100.0]
     assert np.asarray(p.observer.ndo.c2).tolist() == [400.0, 400.0]

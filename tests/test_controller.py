@@ -88,7 +88,7 @@ def test_lyapunov_derivative_is_negative_for_nominal_plant(x64):
         e = q - r.xd
         z = qd - blf.alpha(p, q, r.xd, r.xd_dot)
         k2 = p.k_a**2
-        predicted = -jnp.sum(p.k_1 * k2 * e**2 / (k2 - q**2)) - jnp.sum(p.K * z**2)
+        predicted = -jnp.sum(p.k1 * k2 * e**2 / (k2 - q**2)) - jnp.sum(p.K * z**2)
         np.testing.assert_allclose(dV, predicted, rtol=1e-7, atol=1e-9)
         assert dV < 0
 
@@ -105,7 +105,7 @@ def _pd_controller(kp, kd):
 
 def test_blf_keeps_output_inside_tight_bound_where_pd_breaches():
     """Tight barrier k_a just above max |x_d| over the start-up transient (2 rad initial error)."""
-    sim = short_sim("controller.k_a=[2.75, 2.2]", "controller.k_1=20.0", base=[
+    sim = short_sim("controller.k_a=[2.75, 2.2]", "controller.k1=20.0", base=[
         "run.horizon=4.0", "run.dt=1e-4", "run.steady_start=1.0", "run.save_every=1"])
     blf_m = jax.jit(lambda p: core.rollout(sim.loop, p).metrics)(sim.params)
     assert int(blf_m["status"]) == 0

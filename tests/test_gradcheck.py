@@ -81,9 +81,9 @@ def test_rejects_bad_arguments():
 def test_closed_loop_gradient_matches_central_differences(x64):
     """The use it is for: d(steady MSE)/d(gains) of a rollout, float64, smoothed observer."""
     sim = short_sim("run.dtype='float64'", "observer.smooth=true", "observer.eps=0.02")
-    build = diffctrl.param_builder(sim.config, ["controller.k_1", "observer.l1"])
+    build = diffctrl.param_builder(sim.config, ["controller.k1", "observer.l1"])
     loss = lambda g: diffctrl.rollout(sim.loop, build(g)).metrics["mse_steady"]
-    r = diffctrl.check_grad(loss, {"controller.k_1": jnp.array(100.0), "observer.l1": jnp.array(10.0)},
+    r = diffctrl.check_grad(loss, {"controller.k1": jnp.array(100.0), "observer.l1": jnp.array(10.0)},
                             eps=1e-4, rtol=1e-3)
     assert r.passed and np.all(r.ad != 0)
-    assert r.names == ["controller.k_1", "observer.l1"]
+    assert r.names == ["controller.k1", "observer.l1"]

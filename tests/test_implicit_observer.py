@@ -154,7 +154,7 @@ def test_ndo_exact_and_implicit_are_stable_at_any_step(x64):
 
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.ndo_c1", "observer.ndo_c2",
-         "controller.k_1", "controller.K"]
+         "controller.k1", "controller.K"]
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])

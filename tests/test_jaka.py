@@ -239,8 +239,8 @@ SHORT = ["run.horizon=0.2", "run.steady_start=0.05", "run.save_every=1"]
 def test_vmap_over_scenarios_matches_single_runs():
     cfg = config.validate(config.load_raw(CONFIG_1KHZ, SHORT))
     loop = config.build_loop(cfg)
-    make = config.param_builder(cfg, ["plant.mass_error", "controller.k_1"])
-    values = {"plant.mass_error": jnp.asarray([0.0, 0.1, 0.2]), "controller.k_1": jnp.asarray([30.0, 50.0, 80.0])}
+    make = config.param_builder(cfg, ["plant.mass_error", "controller.k1"])
+    values = {"plant.mass_error": jnp.asarray([0.0, 0.1, 0.2]), "controller.k1": jnp.asarray([30.0, 50.0, 80.0])}
     run = lambda v: core.rollout(loop, make(v)).metrics["mae_steady_deg"]
     batch = np.asarray(jax.jit(jax.vmap(run))(values))
     assert batch.shape == (3, 6) and np.all(np.isfinite(batch))
@@ -254,8 +254,8 @@ def test_vmap_over_scenarios_matches_single_runs():
 def test_grad_of_tracking_loss_wrt_controller_gain_is_finite():
     cfg = config.validate(config.load_raw(CONFIG_1KHZ, SHORT))
     loop = config.build_loop(cfg)
-    make = config.param_builder(cfg, ["controller.k_1"])
-    loss = lambda k1: core.rollout(loop, make({"controller.k_1": k1})).metrics["mse_steady"]
+    make = config.param_builder(cfg, ["controller.k1"])
+    loss = lambda k1: core.rollout(loop, make({"controller.k1": k1})).metrics["mse_steady"]
     g = jax.jit(jax.grad(loss))(jnp.float32(50.0))
     assert np.isfinite(float(g)) and float(g) != 0.0
 

@@ -9,7 +9,7 @@ from diffctrl import runner
 from tests.conftest import short_sim
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
-         "observer.ndo_c2", "controller.k_a", "controller.k_1", "controller.K"]
+         "observer.ndo_c2", "controller.k_a", "controller.k1", "controller.K"]
 
 
 def test_paper_case_meets_table3():
@@ -39,8 +39,8 @@ def test_float32_matches_float64(x64):
 
 def test_vmap_equals_python_loop():
     sim = short_sim()
-    build = config.param_builder(sim.config, ["controller.k_1", "disturbance.amplitude", "plant.err_m2"])
-    values = {"controller.k_1": jnp.array([30.0, 100.0, 300.0]),
+    build = config.param_builder(sim.config, ["controller.k1", "disturbance.amplitude", "plant.err_m2"])
+    values = {"controller.k1": jnp.array([30.0, 100.0, 300.0]),
               "disturbance.amplitude": jnp.array([[10.0, 10.0], [5.0, 12.0], [0.0, 3.0]]),
               "plant.err_m2": jnp.array([0.0, 0.1, -0.2])}
     batched = jax.vmap(build)(values)

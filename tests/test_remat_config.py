@@ -33,10 +33,10 @@ def test_remat_leaves_the_gradient_unchanged(x64):
     grads = []
     for extra in ([], ["run.checkpoint=true"], ["run.checkpoint=true", "run.checkpoint_segment=23"]):  # 23 ∤ 500
         sim = short_sim("run.dtype='float64'", *extra)
-        build = diffctrl.param_builder(sim.config, ["controller.k_1", "observer.ndo_c1"])
+        build = diffctrl.param_builder(sim.config, ["controller.k1", "observer.ndo_c1"])
         loss = lambda g: diffctrl.rollout(sim.loop, build(g)).metrics["mse_steady"]
-        g = jax.jit(jax.grad(loss))({"controller.k_1": 100.0, "observer.ndo_c1": 40.0})
-        grads.append(np.array([g["controller.k_1"], g["observer.ndo_c1"]]))
+        g = jax.jit(jax.grad(loss))({"controller.k1": 100.0, "observer.ndo_c1": 40.0})
+        grads.append(np.array([g["controller.k1"], g["observer.ndo_c1"]]))
     assert np.all(np.isfinite(grads[0])) and np.all(grads[0] != 0)
     np.testing.assert_allclose(grads[1], grads[0], rtol=1e-6)  # round-off of another op order only
     np.testing.assert_allclose(grads[2], grads[0], rtol=1e-6)  # round-off of another op order only

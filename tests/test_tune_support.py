@@ -54,12 +54,12 @@ def test_smoothed_observer_tends_to_the_exact_one_as_tau_shrinks():
 
 def test_segment_checkpointing_gives_the_same_rollout_and_gradient(x64):
     sim = config.load(None, SHORT + ['run.dtype="float64"', "observer.smooth=true", "observer.eps=0.05"])
-    build = config.param_builder(sim.config, ["controller.k_1", "observer.ndo_c1"])
+    build = config.param_builder(sim.config, ["controller.k1", "observer.ndo_c1"])
 
     def loss(loop, v):
         return core.rollout(loop, build(v), jax.random.PRNGKey(0)).metrics["mse_steady"]
 
-    v = {"controller.k_1": jnp.asarray([100.0, 100.0]), "observer.ndo_c1": jnp.asarray([40.0, 40.0])}
+    v = {"controller.k1": jnp.asarray([100.0, 100.0]), "observer.ndo_c1": jnp.asarray([40.0, 40.0])}
     out = []
     for ckpt, seg in ((False, 0), (True, 0), (True, 23), (True, 500)):  # 23 does not divide 500
         loop = sim.loop._replace(config=dataclasses.replace(sim.loop.config, checkpoint=ckpt,
@@ -72,7 +72,7 @@ def test_segment_checkpointing_gives_the_same_rollout_and_gradient(x64):
 
 
 def test_to_toml_round_trips_a_validated_config(tmp_path):
-    cfg = config.load(None, ["controller.k_1=[123.456789012345, 7.5e-05]", "observer.aligned=true"]).config
+    cfg = config.load(None, ["controller.k1=[123.456789012345, 7.5e-05]", "observer.aligned=true"]).config
     path = tmp_path / "c.toml"
     path.write_text(config.to_toml(cfg, header="a header\nover two lines"))
     again = config.load(path).config

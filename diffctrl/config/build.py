@@ -115,7 +115,7 @@ def build(cfg: dict) -> Sim:
 
 
 def get_field(cfg: dict, path: str):
-    """The value at ``section.key`` (e.g. ``"controller.k_1"``) of a validated config."""
+    """The value at ``section.key`` (e.g. ``"controller.k1"``) of a validated config."""
     sec, _, key = path.partition(".")
     if sec not in cfg or not isinstance(cfg[sec], dict) or key not in cfg[sec]:
         raise ConfigError(f"unknown field {path!r}")
@@ -168,7 +168,7 @@ def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[d
     cfg : dict
         A validated config (``sim.config``).
     fields : list of str
-        The traceable fields to expose, e.g. ``["controller.k_1", "plant.err_m2"]``.
+        The traceable fields to expose, e.g. ``["controller.k1", "plant.err_m2"]``.
 
     Returns
     -------

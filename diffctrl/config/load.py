@@ -98,7 +98,7 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None,
     path : str or Path, optional
         A TOML config; None: the packaged paper case (``two_link_paper.toml``).
     overrides : list of str, optional
-        ``"section.key=value"`` items, values parsed as TOML (``"controller.k_1=50"``,
+        ``"section.key=value"`` items, values parsed as TOML (``"controller.k1=50"``,
         ``"run.dtype='float64'"``), applied before validation — the CLI's ``--set``.
     extra_sections : tuple of str
         Top-level sections a caller handles itself (``"tune"``, ``"sweep"``), passed through.

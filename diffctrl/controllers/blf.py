@@ -34,7 +34,7 @@ _TINY = 1e-6  # barrier guards: keep 1 − x1²/k² and 1 − |w| at least this 
 
 class BLFParams(NamedTuple):
     k_a: jax.Array  # (n,) barrier bound k_a of Eq. (27)
-    k_1: jax.Array  # (n,) virtual-control gain of Eq. (32) (not given in the paper)
+    k1: jax.Array  # (n,) virtual-control gain of Eq. (32) (not given in the paper)
     K: jax.Array  # (n,) diagonal of K in Eq. (38)
     model: Any  # nominal model params
 
@@ -65,7 +65,7 @@ def alpha(params: BLFParams, x1, xd, xd_dot):
     k2 = params.k_a * params.k_a
     e = x1 - xd
     den1 = jnp.maximum(k2 - x1 * x1, _TINY * k2)
-    return -params.k_1 * e + den1 / k2 * rho(params.k_a, x1, xd) * xd_dot
+    return -params.k1 * e + den1 / k2 * rho(params.k_a, x1, xd) * xd_dot
 
 
 def make_blf_controller(cfg: BLFConfig, model: RigidBodyModel) -> Component:
@@ -95,7 +95,7 @@ def make_blf_controller(cfg: BLFConfig, model: RigidBodyModel) -> Component:
 FIELDS = {
     "kind": Field("str", "blf"),
     "k_a": Field("vec", 100.0, gt=0, tunable=True, unit="rad", doc="barrier bound, Eq. (27)"),
-    "k_1": Field("vec", 100.0, gt=0, tunable=True, unit="1/s", doc="virtual-control gain, Eq. (32)"),
+    "k1": Field("vec", 100.0, gt=0, tunable=True, unit="1/s", doc="virtual-control gain, Eq. (32)"),
     "K": Field("vec", 5.0, gt=0, tunable=True, unit="N·m·s/rad", doc="diag K, Eq. (38)"),
     "compensate_disturbance": Field("bool", True, doc="subtract M0 d̂ in Eq. (38)"),
 }

@@ -17,7 +17,7 @@ HELP = "run one closed-loop rollout of a config; write metrics.json and figures"
 def add_config_arguments(p, default_out: str):
     p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's 2-DOF case)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override a config field, e.g. --set controller.k_1=50 (repeatable)")
+                   help="override a config field, e.g. --set controller.k1=50 (repeatable)")
     p.add_argument("--out", metavar="DIR", default=default_out, help=f"output folder (default {default_out})")
 
 

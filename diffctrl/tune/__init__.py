@@ -2,7 +2,7 @@
 
 What is tuned: positive gains of the observer and the controller, per joint or shared: the state
 observer gains l1, l2, l3 (Eq. (11)/(52)), the NDO gains c1, c2 (Eq. (53)), the barrier bound
-k_a (Eq. (27)), k_1 (Eq. (32)) and K (Eq. (38)).  The optimiser works on unconstrained θ:
+k_a (Eq. (27)), k1 (Eq. (32)) and K (Eq. (38)).  The optimiser works on unconstrained θ:
 
 * a positive gain is g = exp(θ) (``transform = "log"``) or softplus(θ);
 * the barrier bound is k_a = k_lo + exp(θ) (or softplus), k_lo = max_t |x_d(t)| + ``k_a_margin``
