@@ -100,9 +100,10 @@ def test_outputs_count_every_rollout(swept):
     assert np.all(np.isfinite(rank))
     assert [w["index"] for w in s["worst"]] == list(np.argsort(-rank, kind="stable")[:3])
     assert s["exceedance"]["rollouts_over"] == {"0.05": int(np.sum(rank > 0.05)), "1": int(np.sum(rank > 1.0))}
-    q = s["metrics"]["mae_deg[1]"]
+    q = s["metrics"]["mae_deg[2]"]  # joint 2 (1-based names), the array's column 1
     assert q["min"] <= q["q05"] <= q["q50"] <= q["q95"] <= q["max"]
     assert q["max"] == pytest.approx(float(data["metric/mae_deg"][q["argmax"], 1]))
+    assert "mae_deg[0]" not in s["metrics"] and "mae_deg[1]" in s["metrics"]
     # the grid field cycles with the index, the fixed one is fixed
     assert np.all(data["param/controller.K"][:, 0] == np.where(np.arange(250) % 2, 5.0, 3.0))
     assert np.all(data["param/plant.q0"] == np.float32([0.1, 0.0]))

@@ -9,7 +9,9 @@ from diffctrl.sweep.spec import QUANTILES, SATURATION_LEVELS, Sweep
 
 
 def columns(data: dict, prefix: str) -> dict[str, np.ndarray]:
-    """Split the (n, ...) arrays under ``prefix`` into named 1-D columns: ``name`` or ``name[j]``."""
+    """Split the (n, ...) arrays under ``prefix`` into named 1-D columns: ``name``, or ``name[j]``
+    for joint j counted from 1, as in every table and figure of diffctrl (``mae_deg[1]`` is
+    joint 1, the array's column 0)."""
     out = {}
     for key, v in data.items():
         if not key.startswith(prefix):
@@ -20,7 +22,7 @@ def columns(data: dict, prefix: str) -> dict[str, np.ndarray]:
             out[name] = v
         else:
             for j in range(v.shape[1]):
-                out[f"{name}[{j}]"] = v[:, j]
+                out[f"{name}[{j + 1}]"] = v[:, j]
     return out
 
 
