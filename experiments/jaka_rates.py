@@ -1,0 +1,140 @@
+"""JAKA Zu 7 tracking error against the position sampling rate: what sets the floor at 20 Hz.
+
+Runs diffctrl/configs/jaka_paper.toml (Eq. (54), 20 s, steady window t >= 5 s) at
+* 100 Hz control with sampling 20, 25, 50, 100 Hz (run.sample_every = 5, 4, 2, 1), and
+* control = sampling at 20, 50, 100, 200, 500, 1000 Hz (run.dt = 1/f, physics step 1 ms),
+for each gain set (the paper config's, the tuned jaka_paper_tuned.toml's, the 1 kHz config's)
+and each observer discretization (explicit, implicit), all gain sets of one rate and observer in
+one vmapped batch.  Prints per-joint steady mean |e| (deg) with the reference scales of the
+sampling period h = 1/f_s:
+
+* ZOH bound  h/2 mean_t |dx_d/dt|: the mean error of a zero-order-held measurement at the
+  reference's speed (what a loop that only held its samples could not see);
+* 2nd order  h^2/6 mean_t |d2x_d/dt2|: the same for a predictor that knew position and
+  velocity at every sample but not the acceleration (the observer predicts with its model
+  between samples, so its floor sits between the two).
+
+    PYTHONPATH=. python experiments/jaka_rates.py [--quick] [--out experiments/results/jaka_rates.json]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+from diffctrl import xla_flags
+
+xla_flags.apply_defaults()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from diffctrl import config, core, io  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+GAIN_FIELDS = ("observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
+               "observer.ndo_c2", "controller.k1", "controller.K")
+GAIN_SETS = {"paper": "jaka_paper.toml", "tuned": "jaka_paper_tuned.toml", "1kHz": "jaka_1khz.toml"}
+PHYSICS_DT = 1e-3
+# (label, control Hz, sampling Hz)
+RATES = [("100/20", 100, 20), ("100/25", 100, 25), ("100/50", 100, 50), ("100/100", 100, 100),
+         ("20/20", 20, 20), ("50/50", 50, 50), ("200/200", 200, 200), ("500/500", 500, 500),
+         ("1000/1000", 1000, 1000)]
+QUICK = [("100/20", 100, 20), ("100/100", 100, 100), ("1000/1000", 1000, 1000)]
+
+
+def rate_overrides(f_ctrl: int, f_samp: int) -> list[str]:
+    every, sub = f_ctrl // f_samp, int(round(1.0 / (f_ctrl * PHYSICS_DT)))
+    assert every * f_samp == f_ctrl and sub >= 1
+    save = max(f_ctrl // 100, 1)
+    return [f"run.dt={1.0 / f_ctrl!r}", f"run.sample_every={every}", f"run.substeps={sub}", f"run.save_every={save}"]
+
+
+def reference_scales(cfg: dict, f_samp: float) -> dict:
+    """ZOH bound h/2 mean|x_d'| and the 2nd-order one h^2/6 mean|x_d''| over the steady window (deg)."""
+    p = config._reference_params(cfg["reference"], np.float64)
+    a, w, ph = (np.asarray(x) for x in (p.amplitude, p.omega, p.phase))
+    t = np.arange(cfg["run"]["steady_start"], cfg["run"]["horizon"], 1e-4)[:, None, None]
+    v = (a * w * np.cos(w * t + ph)).sum(-1)
+    acc = -(a * w ** 2 * np.sin(w * t + ph)).sum(-1)
+    h, deg = 1.0 / f_samp, 180.0 / math.pi
+    return {"zoh_deg": (h / 2 * np.abs(v).mean(0) * deg).tolist(),
+            "second_order_deg": (h * h / 6 * np.abs(acc).mean(0) * deg).tolist()}
+
+
+def gain_sets(names) -> dict:
+    out = {}
+    for name in names:
+        path = config.packaged_config(GAIN_SETS[name])
+        if not path.exists():
+            print(f"({GAIN_SETS[name]} not packaged: skipping the {name!r} gains)")
+            continue
+        cfg = config.load(path).config
+        n = len(cfg["plant"]["q0"])
+        out[name] = {f: np.broadcast_to(np.asarray(config.get_field(cfg, f), np.float64), (n,)) for f in GAIN_FIELDS}
+    return out
+
+
+def run_rate(overrides: list[str], sets: dict):
+    """Metrics of every gain set (one vmapped batch) for one rate / observer setting."""
+    sim = config.load(config.packaged_config("jaka_paper.toml"), overrides)
+    build = config.param_builder(sim.config, list(GAIN_FIELDS))
+    names = list(sets)
+    stacked = {f: jnp.asarray(np.stack([sets[s][f] for s in names]), jnp.float32) for f in GAIN_FIELDS}
+    f = jax.jit(jax.vmap(lambda g: core.rollout(sim.loop, build(g)).metrics))
+    t0 = time.perf_counter()
+    m = jax.tree.map(np.asarray, jax.block_until_ready(f(stacked)))
+    wall = time.perf_counter() - t0
+    return sim.config, {s: {"mae_steady_deg": m["mae_steady_deg"][i].tolist(), "mae_deg": m["mae_deg"][i].tolist(),
+                            "status": int(m["status"][i]), "tau_peak": m["tau_peak"][i].tolist(),
+                            "chatter": float(m["chatter"][i])} for i, s in enumerate(names)}, wall
+
+
+def fmt(v):
+    return " ".join(f"{x:7.4f}" if (x is not None and math.isfinite(x) and abs(x) < 1e3) else "  (div)"
+                    for x in v)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="three rates only (100/20, 100/100, 1000/1000)")
+    ap.add_argument("--rates", default="", help="comma-separated labels of RATES, e.g. 100/20,1000/1000")
+    ap.add_argument("--gains", default="paper,tuned,1kHz", help="comma-separated gain sets")
+    ap.add_argument("--observers", default="explicit,implicit")
+    ap.add_argument("--aligned", default="false", help="observer.aligned values, comma-separated (false: the "
+                    "config's one-step prediction; true: the estimate for t_k)")
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_rates.json"))
+    args = ap.parse_args()
+    sets = gain_sets(args.gains.split(","))
+    rows = []
+    print(f"{'ctrl/samp Hz':>12s} {'observer':9s} {'gains':6s} {'status':>6s}  steady mean |e| q1..q6 (deg)"
+          f"{'':22s} max   compile+run s")
+    rates = QUICK if args.quick else RATES
+    if args.rates:
+        rates = [r for r in RATES if r[0] in args.rates.split(",")]
+    for label, fc, fs in rates:
+        scales = None
+        for obs, aligned in [(o, a) for o in args.observers.split(",") for a in args.aligned.split(",")]:
+            ov = rate_overrides(fc, fs) + [f"observer.discretization={obs!r}", f"observer.aligned={aligned}"]
+            cfg, res, wall = run_rate(ov, sets)
+            scales = scales or reference_scales(cfg, fs)
+            for name, r in res.items():
+                mx = max(r["mae_steady_deg"]) if all(math.isfinite(x) for x in r["mae_steady_deg"]) else math.inf
+                rows.append({"rate": label, "control_hz": fc, "sampling_hz": fs, "observer": obs, "aligned": aligned == "true",
+                             "gains": name,
+                             "overrides": ov, "wall_s": wall, "max_mae_steady_deg": mx, **r, **scales})
+                st = "ok" if r["status"] == 0 else "FAIL"
+                print(f"{label:>12s} {obs[:4] + ('/al' if aligned == 'true' else ''):9s} {name:6s} {st:>6s}  {fmt(r['mae_steady_deg'])}  {mx:7.4f}  {wall:6.1f}",
+                      flush=True)
+        print(f"{label:>12s} {'ZOH h/2|xd_dot|':23s}  {fmt(scales['zoh_deg'])}")
+        print(f"{label:>12s} {'h^2/6|xd_ddot|':23s}  {fmt(scales['second_order_deg'])}")
+    io.write_json(args.out, {"gain_fields": list(GAIN_FIELDS), "gains": {k: {f: v.tolist() for f, v in g.items()}
+                                                                        for k, g in sets.items()},
+                             "rows": rows, "provenance": io.provenance(None, 0)})
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
