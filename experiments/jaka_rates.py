@@ -12,7 +12,9 @@ sampling period h = 1/f_s:
   reference's speed (what a loop that only held its samples could not see);
 * 2nd order  h^2/6 mean_t |d2x_d/dt2|: the same for a predictor that knew position and
   velocity at every sample but not the acceleration (the observer predicts with its model
-  between samples, so its floor sits between the two).
+  between samples, so its floor sits between the two);
+* lag        h_c mean_t |dx_d/dt| (h_c = 1/f_ctrl): the error of a loop that regulates its
+  one-step prediction for t_k + h_c against x_d(t_k) (observer.aligned = false), e = -h_c x_d'.
 
     PYTHONPATH=. python experiments/jaka_rates.py [--quick] [--out experiments/results/jaka_rates.json]
 """
@@ -52,16 +54,21 @@ def rate_overrides(f_ctrl: int, f_samp: int) -> list[str]:
     return [f"run.dt={1.0 / f_ctrl!r}", f"run.sample_every={every}", f"run.substeps={sub}", f"run.save_every={save}"]
 
 
-def reference_scales(cfg: dict, f_samp: float) -> dict:
-    """ZOH bound h/2 mean|x_d'| and the 2nd-order one h^2/6 mean|x_d''| over the steady window (deg)."""
+def reference_scales(cfg: dict, f_samp: float, f_ctrl: float | None = None) -> dict:
+    """ZOH bound h/2 mean|x_d'| and the 2nd-order one h^2/6 mean|x_d''| over the steady window
+    (deg), h = 1/f_samp; with f_ctrl also the one-step lag h_c mean|x_d'| (h_c = 1/f_ctrl) that
+    the prediction for t_k + h_c (observer.aligned = false) regulated against x_d(t_k) implies."""
     p = config._reference_params(cfg["reference"], np.float64)
     a, w, ph = (np.asarray(x) for x in (p.amplitude, p.omega, p.phase))
     t = np.arange(cfg["run"]["steady_start"], cfg["run"]["horizon"], 1e-4)[:, None, None]
     v = (a * w * np.cos(w * t + ph)).sum(-1)
     acc = -(a * w ** 2 * np.sin(w * t + ph)).sum(-1)
     h, deg = 1.0 / f_samp, 180.0 / math.pi
-    return {"zoh_deg": (h / 2 * np.abs(v).mean(0) * deg).tolist(),
-            "second_order_deg": (h * h / 6 * np.abs(acc).mean(0) * deg).tolist()}
+    out = {"zoh_deg": (h / 2 * np.abs(v).mean(0) * deg).tolist(),
+           "second_order_deg": (h * h / 6 * np.abs(acc).mean(0) * deg).tolist()}
+    if f_ctrl:
+        out["lag_deg"] = (np.abs(v).mean(0) * deg / f_ctrl).tolist()
+    return out
 
 
 def gain_sets(names) -> dict:
@@ -74,6 +81,30 @@ def gain_sets(names) -> dict:
         cfg = config.load(path).config
         n = len(cfg["plant"]["q0"])
         out[name] = {f: np.broadcast_to(np.asarray(config.get_field(cfg, f), np.float64), (n,)) for f in GAIN_FIELDS}
+    return out
+
+
+def grid_sets(paper: dict) -> dict:
+    """A grid around the paper config's gains (one vmapped batch with the named sets): Levant's
+    (2, 1.5, 1.1) or the paper's (10, 15, 15) with L in {2, 4, 8, 16}, NDO (c1, c2) in
+    {(20, 4), (40, 400)}, k1 in {10, 30} with K_i = k1 M_ii + 2 sqrt(M_ii) (M_ii recovered
+    from the paper config's K at its k1, the rule of jaka_paper.toml)."""
+    k1p = float(paper["controller.k1"][0])
+    s = (-2.0 + np.sqrt(4.0 + 4.0 * k1p * paper["controller.K"])) / (2.0 * k1p)  # sqrt(M_ii)
+    out = {}
+    for ln, ls in (("lev", (2.0, 1.5, 1.1)), ("pap", (10.0, 15.0, 15.0))):
+        for L in (2.0, 4.0, 8.0, 16.0):
+            for c1, c2 in ((20.0, 4.0), (40.0, 400.0)):
+                for k1 in (10.0, 30.0):
+                    g = dict(paper)
+                    for f, v in zip(("observer.l1", "observer.l2", "observer.l3"), ls):
+                        g[f] = np.full_like(paper[f], v)
+                    g["observer.lipschitz"] = np.full_like(paper["observer.lipschitz"], L)
+                    g["observer.ndo_c1"] = np.full_like(paper["observer.ndo_c1"], c1)
+                    g["observer.ndo_c2"] = np.full_like(paper["observer.ndo_c2"], c2)
+                    g["controller.k1"] = np.full_like(paper["controller.k1"], k1)
+                    g["controller.K"] = k1 * s * s + 2.0 * s
+                    out[f"grid:{ln},L={L:g},c={c1:g}/{c2:g},k1={k1:g}"] = g
     return out
 
 
@@ -105,9 +136,12 @@ def main():
     ap.add_argument("--observers", default="explicit,implicit")
     ap.add_argument("--aligned", default="false", help="observer.aligned values, comma-separated (false: the "
                     "config's one-step prediction; true: the estimate for t_k)")
+    ap.add_argument("--grid", action="store_true", help="also a 32-point gain grid (grid_sets), best ok one printed")
     ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_rates.json"))
     args = ap.parse_args()
     sets = gain_sets(args.gains.split(","))
+    if args.grid:
+        sets.update(grid_sets(gain_sets(["paper"])["paper"]))
     rows = []
     print(f"{'ctrl/samp Hz':>12s} {'observer':9s} {'gains':6s} {'status':>6s}  steady mean |e| q1..q6 (deg)"
           f"{'':22s} max   compile+run s")
@@ -119,17 +153,28 @@ def main():
         for obs, aligned in [(o, a) for o in args.observers.split(",") for a in args.aligned.split(",")]:
             ov = rate_overrides(fc, fs) + [f"observer.discretization={obs!r}", f"observer.aligned={aligned}"]
             cfg, res, wall = run_rate(ov, sets)
-            scales = scales or reference_scales(cfg, fs)
+            scales = scales or reference_scales(cfg, fs, fc)
+            best = None
             for name, r in res.items():
                 mx = max(r["mae_steady_deg"]) if all(math.isfinite(x) for x in r["mae_steady_deg"]) else math.inf
+                mx = mx if r["status"] == 0 else math.inf
                 rows.append({"rate": label, "control_hz": fc, "sampling_hz": fs, "observer": obs, "aligned": aligned == "true",
                              "gains": name,
                              "overrides": ov, "wall_s": wall, "max_mae_steady_deg": mx, **r, **scales})
+                if name.startswith("grid:"):
+                    best = best if (best is not None and best[1] <= mx) else (name, mx, r)
+                    continue
                 st = "ok" if r["status"] == 0 else "FAIL"
                 print(f"{label:>12s} {obs[:4] + ('/al' if aligned == 'true' else ''):9s} {name:6s} {st:>6s}  {fmt(r['mae_steady_deg'])}  {mx:7.4f}  {wall:6.1f}",
                       flush=True)
+            if best is not None:
+                n_ok = sum(1 for n, r in res.items() if n.startswith("grid:") and r["status"] == 0)
+                st = "ok" if math.isfinite(best[1]) else "FAIL"
+                print(f"{label:>12s} {obs[:4] + ('/al' if aligned == 'true' else ''):9s} {'grid':6s} {st:>6s}  "
+                      f"{fmt(best[2]['mae_steady_deg'])}  {best[1]:7.4f}  best of the grid ({n_ok}/32 ok): {best[0]}")
         print(f"{label:>12s} {'ZOH h/2|xd_dot|':23s}  {fmt(scales['zoh_deg'])}")
         print(f"{label:>12s} {'h^2/6|xd_ddot|':23s}  {fmt(scales['second_order_deg'])}")
+        print(f"{label:>12s} {'lag h_c|xd_dot|':23s}  {fmt(scales['lag_deg'])}")
     io.write_json(args.out, {"gain_fields": list(GAIN_FIELDS), "gains": {k: {f: v.tolist() for f, v in g.items()}
                                                                         for k, g in sets.items()},
                              "rows": rows, "provenance": io.provenance(None, 0)})

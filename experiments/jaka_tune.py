@@ -156,7 +156,7 @@ def main():
     ev, ek = problem.sets["eval"]
     xs = np.stack([x0, best[1]])
     me, oke = summarise(f_eval(space.arrays(xs), ev, ek))
-    sim = config.load(config.packaged_config("jaka_paper.toml"), args.set)
+    sim = config.load(config.packaged_config("jaka_paper.toml"), [o for o in args.set if not o.startswith("tune.")])
     build = config.param_builder(sim.config, list(FIELDS))
     nominal = [jax.tree.map(np.asarray, jax.jit(lambda g: core.rollout(sim.loop, build(g)).metrics)(
         {p: jnp.asarray(a[j], problem.dtype) for p, a in space.arrays(xs).items()})) for j in range(2)]
