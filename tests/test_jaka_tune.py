@@ -78,7 +78,8 @@ def test_tuner_smoke_on_the_jaka(x64):
     assert row["grad_norm"] == pytest.approx(abs(fd), rel=1e-4)
     tuned = result.state.theta[p]
     assert float(tuned - theta0[p]) * fd < 0  # the step went downhill
-    assert math.isfinite(result.gains[p]) and result.gains[p] > 0
+    g = np.asarray(result.gains[p])
+    assert np.all(np.isfinite(g)) and np.all(g > 0)
 
 
 def test_rate_sweep_reference_scales():
