@@ -7,6 +7,9 @@ All sums are per joint, shape (n,).  :func:`finalize` turns them into the report
   ``max_err_steady_deg``: the largest |e_i| over that window;
 * ``max_abs_q`` and ``constraint_ratio`` (max |q_i| / bound_i), ``constraint_violated``;
 * ``tau_peak``, ``tau_rms`` (applied torque), ``sat_frac`` (fraction of steps at the limit);
+  ``tau_cmd_peak_steady``: the largest commanded |tau_cmd_i| over the steady window (the
+  controller's demand once the start-up transient is over: a gain set that wins by a stiffer,
+  noisier command shows here, where the saturated start hides it from ``tau_peak``);
 * ``qd_err_rms``, ``qdd_err_rms``, ``d_err_rms`` (observer errors, steady window);
 * loss ingredients for tuning: ``mse_steady`` (rad^2), ``effort`` (mean tau_cmd^2),
   ``chatter`` (mean (Delta tau_cmd)^2), ``chatter_steady`` (the same over the steady window),
@@ -49,7 +52,7 @@ RAD2DEG = 180.0 / 3.141592653589793
 UNITS = {"mae_deg": "deg", "rmse_deg": "deg", "mae_steady_deg": "deg", "rmse_steady_deg": "deg",
          "mse": "rad²", "mse_steady": "rad²", "max_abs_q": "rad", "constraint": "rad", "constraint_ratio": "1",
          "constraint_violated": "bool", "breach": "rad²", "tau_peak": "N·m", "tau_rms": "N·m",
-         "effort": "(N·m)²", "chatter": "(N·m)²", "chatter_steady": "(N·m)²", "sat_frac": "1",
+         "tau_cmd_peak_steady": "N·m", "effort": "(N·m)²", "chatter": "(N·m)²", "chatter_steady": "(N·m)²", "sat_frac": "1",
          "overload": "(N·m)²", "qd_err_rms": "rad/s", "qdd_err_rms": "rad/s²", "d_err_rms": "rad/s²",
          "status": "code"}
 
@@ -85,12 +88,13 @@ class Accumulator(NamedTuple):
     sum_sq_dtau_ss: jax.Array
     max_abs_e_ss: jax.Array  # max |e| over the steady window (tracking-lost status)
     first_bad: jax.Array  # int32: first step k (counted from the run's start) whose q or tau_cmd is non-finite; -1 none
+    max_abs_cmd_ss: jax.Array  # max |tau_cmd| over the steady window
 
 
 def init(n: int, dtype) -> Accumulator:
     z = jnp.zeros((n,), dtype)
     return Accumulator(z, z, z, z, jnp.zeros((), dtype), z, z, z, z, z, z, z, z, z, z, z, z,
-                       jnp.ones((), bool), z, z, jnp.full((), -1, jnp.int32))
+                       jnp.ones((), bool), z, z, jnp.full((), -1, jnp.int32), z)
 
 
 def update(acc: Accumulator, *, steady, e, q, constraint, qd_err, qdd_err, d_err,
@@ -126,6 +130,7 @@ def update(acc: Accumulator, *, steady, e, q, constraint, qd_err, qdd_err, d_err
         sum_sq_dtau_ss=acc.sum_sq_dtau_ss + ss * dtau * dtau,
         max_abs_e_ss=jnp.maximum(acc.max_abs_e_ss, ss * jnp.abs(e)),
         first_bad=first_bad,
+        max_abs_cmd_ss=jnp.maximum(acc.max_abs_cmd_ss, ss * jnp.abs(tau_cmd)),
     )
 
 
@@ -160,6 +165,7 @@ def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, 
         "breach": jnp.mean(acc.sum_breach / n),
         "tau_peak": acc.tau_peak,
         "tau_rms": jnp.sqrt(acc.sum_sq_tau / n),
+        "tau_cmd_peak_steady": jnp.where(empty, jnp.nan, acc.max_abs_cmd_ss),
         "effort": jnp.mean(acc.sum_sq_cmd / n),
         "chatter": jnp.mean(acc.sum_sq_dtau / n),
         "chatter_steady": jnp.mean(acc.sum_sq_dtau_ss / n_ss),

@@ -69,7 +69,8 @@ def print_report(report: dict) -> None:
             ("nominal status", lambda r: r["nominal"]["status"])]
     if "held_out" in report["after"]:
         rows += [("held-out mean mae_steady", lambda r: r["held_out"]["mae_steady_deg_mean"]),
-                 ("held-out ok / n", lambda r: f"{r['held_out']['n_ok']} / {r['held_out']['n']}")]
+                 ("held-out ok / n", lambda r: f"{r['held_out']['n_ok']} / {r['held_out']['n']}"),
+                 ("held-out max steady tau_cmd", lambda r: r["held_out"]["tau_cmd_peak_steady_max"])]
     fmt = lambda v: " ".join(io.fmt(x, ".3g") for x in v) if isinstance(v, list) else io.fmt(v, "") if v is None else str(v)
     for name, get in rows:
         log.info(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")

@@ -57,7 +57,7 @@ def report(problem: Problem, res: dict) -> dict:
     traj = res["trajectory"]
     late = np.asarray(traj.t) >= steady
     # peak commanded torque in the steady window, from the saved samples (every run.save_every steps)
-    out = {"nominal": io.metrics_report(res["nominal"]),
+    out = {"nominal": io.metrics_report(res["nominal"]),  # tau_cmd_peak_steady: every step
            "nominal_tau_cmd_peak_steady_sampled": np.abs(np.asarray(traj.tau_cmd)[late]).max(axis=0)}
     if "held_out" in res:
         h = {k: np.asarray(v) for k, v in res["held_out"].items()}
@@ -69,6 +69,8 @@ def report(problem: Problem, res: dict) -> dict:
             "mae_steady_deg_max": h["mae_steady_deg"][ok].max(axis=0) if ok.any() else None,
             "mae_steady_deg": h["mae_steady_deg"],
             "tau_peak_max": h["tau_peak"].max(axis=0),
+            # peak commanded torque in the steady window, every step (metrics.tau_cmd_peak_steady)
+            "tau_cmd_peak_steady_max": h["tau_cmd_peak_steady"][ok].max(axis=0) if ok.any() else None,
             "constraint_ratio_max": h["constraint_ratio"].max(axis=0),
             "breached": int(np.sum(h["status"] == metrics_lib.STATUS_BREACHED)),
         }

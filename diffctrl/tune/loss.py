@@ -1,8 +1,18 @@
 """The loss of the tuner (forward only, or with its gradient by forward or reverse mode).
 
 ℓ of one rollout = Σ_m w_m · metric_m / scale_m over the metrics of :mod:`diffctrl.metrics`
-(and rmse_steady = sqrt(mse_steady)); the batch loss is the mean over ok rollouts plus
-``fail_penalty`` times the failed fraction; failed rollouts carry no gradient.
+(and rmse_steady = sqrt(mse_steady)).  The batch loss (:func:`aggregate`, ``tune.aggregate``):
+
+* ``mean``: the mean of ℓ over ok rollouts plus ``fail_penalty`` times the failed fraction;
+* ``cvar``: the conditional value at risk of the batch, the mean of its worst ``cvar_alpha``
+  fraction, a failed rollout counted at ``fail_penalty`` (Rockafellar-Uryasev: with v_(1) >= v_(2)
+  >= ... the values sorted and m = alpha B, CVaR = Σ_j min(1, max(0, m - j + 1)) v_(j) / m, the
+  boundary rollout weighed by the fractional part).  A tuner on it improves the bad scenarios,
+  not the mean of the good ones.
+
+Failed rollouts carry no gradient either way: the gradient is Σ_i (∂loss/∂ℓ_i) ∇ℓ_i over the ok
+rollouts, with the weights ∂loss/∂ℓ_i of :func:`aggregate` (1/n_ok for the mean; 1/m, the
+fractional weight or 0 by rank for the CVaR).
 """
 from __future__ import annotations
 
@@ -42,16 +52,36 @@ def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: 
     build = config_lib.param_builder(problem.cfg_train, _fields(problem))
     m = core.rollout(loop, build({**scenario, **_values(problem, theta, eps)}), key).metrics
     m = dict(m, rmse_steady=jnp.sqrt(m["mse_steady"]))
-    loss = sum(w * m[name] / scales[name] for name, w in problem.weights.items())
+    # per-joint ingredients (tau_cmd_peak_steady) enter as their mean over joints
+    loss = sum(w * jnp.mean(m[name]) / scales[name] for name, w in problem.weights.items())
     ok = (m["status"] == 0) & jnp.isfinite(loss)
     return loss, (loss, ok, {k: m[k] for k in LOSS_METRICS + REPORTED})
 
 
 def _combine(problem: Problem, losses, ok):
-    """Mean over ok rollouts + fail_penalty x failed fraction (failed ones carry no value)."""
+    """The batch loss of per-rollout losses (failed ones carry no value): ``tune.aggregate``."""
+    s = problem.settings
+    if s.aggregate == "cvar":
+        return cvar(losses, ok, s.cvar_alpha, s.fail_penalty)
     n_ok = jnp.sum(ok)
     mean_ok = jnp.sum(jnp.where(ok, losses, 0.0)) / jnp.maximum(n_ok, 1)
-    return mean_ok + problem.settings.fail_penalty * (1.0 - n_ok / ok.shape[0])
+    return mean_ok + s.fail_penalty * (1.0 - n_ok / ok.shape[0])
+
+
+def cvar(losses, ok, alpha: float, fail_penalty: float):
+    """Mean of the worst ``alpha`` fraction of the batch, a failed rollout (``~ok``) counted at
+    ``fail_penalty`` (its own loss, maybe NaN, is never read): the boundary rollout of the tail
+    is weighed by the fractional part of alpha·B, so the value is continuous in alpha."""
+    v = jnp.where(ok, losses, jnp.asarray(fail_penalty, losses.dtype))
+    m = alpha * v.shape[0]
+    w = jnp.clip(m - jnp.arange(v.shape[0], dtype=v.dtype), 0.0, 1.0)  # weight of rank j (0: worst)
+    return jnp.sum(w * jnp.sort(v)[::-1]) / m
+
+
+def aggregate(problem: Problem, losses, ok):
+    """(batch loss, weights ∂loss/∂ℓ_i): 0 for failed rollouts, so their gradients are never read."""
+    value, w = jax.value_and_grad(lambda l: _combine(problem, l, ok))(losses)
+    return value, jnp.where(ok, w, 0.0)
 
 
 def batch_loss(problem: Problem, theta: dict, eps, scales: dict, which: str = "train"):
@@ -86,10 +116,11 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     grads, (losses, ok, m) = jax.vmap(one)(vals, keys)
     finite_g = [jnp.all(jnp.isfinite(g.reshape(g.shape[0], -1)), axis=1) for g in jax.tree.leaves(grads)]
     ok = ok & jnp.all(jnp.stack(finite_g), axis=0)  # a rollout with a non-finite gradient failed too
-    n_ok = jnp.maximum(jnp.sum(ok), 1)
-    mask = lambda g: jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0)
-    grad = jax.tree.map(lambda g: jnp.sum(mask(g), axis=0) / n_ok, grads)
-    return _combine(problem, losses, ok), grad, (ok, m)
+    value, w = aggregate(problem, losses, ok)
+    col = lambda x, g: x.reshape((-1,) + (1,) * (g.ndim - 1))
+    # mask first (a failed rollout's gradient may be NaN and 0 * NaN is NaN), then weigh
+    grad = jax.tree.map(lambda g: jnp.sum(col(w, g) * jnp.where(col(ok, g), g, 0.0), axis=0), grads)
+    return value, grad, (ok, m)
 
 
 def initial_scales(problem: Problem) -> dict:

@@ -13,8 +13,12 @@ from diffctrl.config import ConfigError, Field
 
 DEFAULT_GAINS = config_lib.tunable_fields()  # declared by the components (tunable=True)
 # Loss ingredients: metrics of diffctrl.metrics, and rmse_steady = sqrt(mse_steady) (rad), which
-# weighs the tracking error linearly, like the MAE it stands for.
-LOSS_METRICS = ("rmse_steady", "mse_steady", "mse", "effort", "overload", "chatter", "breach")
+# weighs the tracking error linearly, like the MAE it stands for; chatter_steady is the torque
+# change per step over the steady window only (there the noise the loop amplifies, where chatter
+# is dominated by the saturated start); tau_cmd_peak_steady (N·m, per joint, its mean over
+# joints in the loss) is the peak commanded torque of the steady window.
+LOSS_METRICS = ("rmse_steady", "mse_steady", "mse", "effort", "overload", "chatter", "chatter_steady",
+                "breach", "tau_cmd_peak_steady")
 OPTIMIZERS = {
     "adam": optax.adam,
     "adamw": optax.adamw,
@@ -23,6 +27,7 @@ OPTIMIZERS = {
 }
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
 GRAD_MODES = ("auto", "forward", "reverse")
+AGGREGATES = ("mean", "cvar")  # the batch loss over rollouts (diffctrl.tune.loss.aggregate)
 TRANSFORMS = ("log", "softplus")
 # Forward mode's cost grows with the number of parameters (2.3x a forward batch for 1, 3.9x for
 # 8, 5.5x for 16), reverse mode's does not (7.0x with sqrt(n) segments, 5.6x with per-step
@@ -58,6 +63,10 @@ SCHEMA = {
     "eps_start": Field("float", 0.02, positive=True, doc="observer.eps at the first step (s)"),
     "eps_end": Field("float", 0.005, positive=True, doc="observer.eps at the last step (s)"),
     "fail_penalty": Field("float", 10.0, nonneg=True, doc="loss added per failed rollout fraction"),
+    "aggregate": Field("str", "mean", choices=AGGREGATES,
+                       doc="batch loss: mean over ok rollouts + fail_penalty x failed fraction, or the CVaR "
+                           "(mean of the worst cvar_alpha fraction, a failed rollout counted at fail_penalty)"),
+    "cvar_alpha": Field("float", 0.25, gt=0.0, le=1.0, doc="aggregate = cvar: the tail fraction averaged"),
     "select": Field("str", "best_val", choices=("best_val", "last"),
                     doc="result: the step with the lowest validation loss, or the last step"),
 }
@@ -95,6 +104,8 @@ class Settings:
     eps_end: float
     fail_penalty: float
     select: str
+    aggregate: str = "mean"
+    cvar_alpha: float = 0.25
 
 
 def parse_settings(raw: dict | None) -> Settings:

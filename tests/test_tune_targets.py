@@ -1,0 +1,122 @@
+"""Issue 15's tuning targets: the tail-aware batch loss (CVaR), the steady peak commanded torque
+metric, and the packaged robust tune config.
+
+Float64 (module fixture); rollouts are tiny (0.3 s at dt = 1e-3, near the reference), as in
+tests/test_tune.py.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffctrl import config, core, runner
+from diffctrl import tune as tuning
+from diffctrl.tune import loss as loss_lib
+
+TUNE_TOML = config.packaged_config("tune_two_link.toml")
+ROBUST_TOML = config.packaged_config("tune_two_link_robust.toml")
+TINY = [
+    "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
+    "plant.q0=[1.95, 2.05]",
+    "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1",
+    "tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2",
+    'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.3, high = 0.3}, '
+    '"disturbance.amplitude" = {dist = "uniform", low = 0.0, high = 20.0}, '
+    '"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}',
+]
+
+pytestmark = pytest.mark.usefixtures("x64_module")
+
+
+def make(*overrides, path=TUNE_TOML) -> tuning.Problem:
+    raw = config.load_raw(path, TINY + list(overrides))
+    return tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
+
+
+def theta0(p):
+    return p.theta({k: config.get_field(p.cfg, k) for k in p.shapes})
+
+
+def ones(p):
+    return {k: jnp.ones((), p.dtype) for k in p.weights}
+
+
+@pytest.mark.parametrize("alpha, expected", [
+    (0.2, 10.0),                       # m = 1: the failure alone
+    (0.4, (10.0 + 5.0) / 2),           # m = 2: the two worst
+    (0.5, (10.0 + 5.0 + 0.5 * 3.0) / 2.5),  # m = 2.5: the third at half weight
+    (1.0, (1.0 + 5.0 + 3.0 + 2.0 + 10.0) / 5),  # the plain mean, the failure at fail_penalty
+])
+def test_cvar_is_the_hand_computed_tail_mean(alpha, expected):
+    losses = jnp.asarray([1.0, 5.0, 3.0, 2.0, jnp.nan])  # the failed rollout's own loss is never read
+    ok = jnp.asarray([True, True, True, True, False])
+    assert float(loss_lib.cvar(losses, ok, alpha, 10.0)) == pytest.approx(expected, rel=1e-12)
+
+
+def test_aggregate_weights_are_the_derivatives_and_zero_for_failures():
+    p = make('tune.aggregate="cvar"', "tune.cvar_alpha=0.5")
+    losses = jnp.asarray([1.0, 5.0, 3.0, jnp.nan])
+    ok = jnp.asarray([True, True, True, False])
+    value, w = loss_lib.aggregate(p, losses, ok)
+    # m = 2: the failure (fail_penalty, no weight) and the worst ok rollout (loss 5) at 1/m each
+    assert float(value) == pytest.approx((p.settings.fail_penalty + 5.0) / 2, rel=1e-12)
+    np.testing.assert_allclose(np.asarray(w), [0.0, 0.5, 0.0, 0.0], atol=1e-15)
+    pm = make()  # the mean: 1 / n_ok for each ok rollout
+    _, wm = loss_lib.aggregate(pm, losses, ok)
+    np.testing.assert_allclose(np.asarray(wm), [1 / 3, 1 / 3, 1 / 3, 0.0], rtol=1e-12)
+
+
+def test_cvar_gradient_matches_central_differences():
+    """The tuner's CVaR loss and gradient (forward mode through the rollouts, weights from the
+    ranking) against central differences of the forward batch loss, every tuned gain."""
+    p = make('tune.aggregate="cvar"', "tune.cvar_alpha=0.6",  # m = 2.4: a fractional boundary weight
+             'tune.gains=["observer.ndo_c2", "controller.k1", "controller.K"]')
+    th, sc = theta0(p), ones(p)
+    loss, grad, (ok, _) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc, "forward"))(th)
+    assert bool(np.all(ok))
+    per = np.asarray(jax.vmap(lambda v, k: loss_lib.rollout_loss(p, p.loop_forward, th, 0.05, v, k, sc)[0])(
+        *p.sets["train"]))
+    assert np.min(np.diff(np.sort(per))) > 1e-6 * np.max(per)  # distinct: the ranking is locally constant
+    f = jax.jit(lambda t: tuning.batch_loss(p, t, 0.05, sc)[0])
+    assert float(f(th)) == pytest.approx(float(loss), rel=1e-12)
+    h = 1e-5
+    for k in p.shapes:
+        fd = (float(f({**th, k: th[k] + h})) - float(f({**th, k: th[k] - h}))) / (2 * h)
+        assert float(grad[k]) == pytest.approx(fd, rel=1e-4, abs=1e-8 * abs(float(loss))), k
+    # the mean-aggregate gradient differs: the tail weights are in use
+    _, g_mean, _ = jax.jit(lambda t: tuning.value_and_grad(make('tune.gains=["observer.ndo_c2", '
+                                                                '"controller.k1", "controller.K"]'),
+                                                           t, 0.05, sc, "forward"))(th)
+    assert any(abs(float(g_mean[k]) - float(grad[k])) > 1e-6 * abs(float(grad[k])) for k in p.shapes)
+
+
+def test_tau_cmd_peak_steady_is_the_max_commanded_torque_of_the_window():
+    sim = config.load(None, ["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
+                             "plant.q0=[1.95, 2.05]"])
+    res = runner.run(sim, trajectory=True)
+    t, tau = np.asarray(res.trajectory.t), np.asarray(res.trajectory.tau_cmd)
+    late = t >= 0.1 - 1e-9
+    expect = np.abs(tau[late]).max(axis=0)
+    np.testing.assert_allclose(np.asarray(res.metrics["tau_cmd_peak_steady"]), expect, rtol=1e-6)
+    # it ignores the start (the whole-run peak of the command is larger here) and is <= it
+    assert np.all(expect <= np.abs(tau).max(axis=0))
+
+
+def test_packaged_robust_config_validates_and_runs_one_tiny_step(tmp_path):
+    raw = config.load_raw(ROBUST_TOML, [])
+    cfg = config.validate(raw, extra_sections=("tune",))
+    s = tuning.parse_settings(cfg["tune"])
+    assert s.aggregate == "cvar" and 0 < s.cvar_alpha < 1
+    # the training envelope is the default sweep's
+    sweep = config.load_raw(config.packaged_config("sweep_two_link.toml"), [])
+    assert set(sweep["sweep"]["vary"]) <= set(cfg["tune"]["vary"])
+    p = tuning.make_problem(config.validate(config.load_raw(ROBUST_TOML, [
+        "run.horizon=0.3", "run.steady_start=0.1", "tune.run.horizon=0.3", "tune.run.steady_start=0.1",
+        "tune.steps=1", "tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2"]),
+        extra_sections=("tune",)))
+    res = tuning.tune(p, out=tmp_path / "t", progress=False)
+    assert res.history.rows["step"] == [1] and np.isfinite(res.history.rows["loss"][0])
+    rep = tuning.report(p, tuning.evaluate(p, [res.gains], trajectory=True)[0])
+    assert rep["held_out"]["n"] == 2 and len(rep["held_out"]["tau_cmd_peak_steady_max"] or [0, 0]) == 2
