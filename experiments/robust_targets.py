@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     vals, _ = problem.sets["eval"]
     out = {"rows": rows, "n": args.n, "config": args.config, "set": args.set, "tuned": tuned}
     tau_max = np.max(np.asarray(problem.cfg["actuator"]["tau_max"], np.float64))
-    print(f"\nrollouts failing at 1 deg, and all draws (per-scenario value: max over joints; tau_max = {tau_max:g})")
+    print(f"\nrollouts failing at 1 deg against all draws (per-scenario value: max over joints; tau_max = {tau_max:g})")
     for name, h in (("paper", before["held_out"]), ("tuned", after["held_out"])):
         status = np.asarray(h["status"])
         mae = np.asarray(h["mae_steady_deg"], np.float64).max(axis=1)
@@ -91,8 +91,8 @@ def main(argv=None) -> int:
                 "steady command at the limit": int(np.sum(fail & (cmd >= 0.999 * tau_max)))}
         for k, v in vals.items():
             v = np.asarray(v, np.float64).reshape(args.n, -1).max(axis=1)
-            desc[k] = (f"{v[fail].min():.3g}..{v[fail].max():.3g} (all {v.min():.3g}..{v.max():.3g})"
-                       if fail.any() else "-")
+            # where the failures sit in the envelope: their median against the median of all draws
+            desc[k] = f"median {np.median(v[fail]):.3g} (all {np.median(v):.3g})" if fail.any() else "-"
         out[f"failing_{name}"] = desc
         print(f"{name}: " + "; ".join(f"{k}: {v}" for k, v in desc.items()))
     if args.json:

@@ -43,16 +43,18 @@ def ones(p):
     return {k: jnp.ones((), p.dtype) for k in p.weights}
 
 
+# 4 ok rollouts (losses 1, 5, 3, 2) and one failure: fail_penalty 10 x 1/5 = 2 on top of the tail
 @pytest.mark.parametrize("alpha, expected", [
-    (0.2, 10.0),                       # m = 1: the failure alone
-    (0.4, (10.0 + 5.0) / 2),           # m = 2: the two worst
-    (0.5, (10.0 + 5.0 + 0.5 * 3.0) / 2.5),  # m = 2.5: the third at half weight
-    (1.0, (1.0 + 5.0 + 3.0 + 2.0 + 10.0) / 5),  # the plain mean, the failure at fail_penalty
+    (0.25, 5.0 + 2.0),                           # m = 1: the worst ok rollout
+    (0.5, (5.0 + 3.0) / 2 + 2.0),                # m = 2: the two worst
+    (0.625, (5.0 + 3.0 + 0.5 * 2.0) / 2.5 + 2.0),  # m = 2.5: the third at half weight
+    (1.0, (1.0 + 5.0 + 3.0 + 2.0) / 4 + 2.0),    # the mean aggregate
 ])
 def test_cvar_is_the_hand_computed_tail_mean(alpha, expected):
     losses = jnp.asarray([1.0, 5.0, 3.0, 2.0, jnp.nan])  # the failed rollout's own loss is never read
     ok = jnp.asarray([True, True, True, True, False])
     assert float(loss_lib.cvar(losses, ok, alpha, 10.0)) == pytest.approx(expected, rel=1e-12)
+    assert float(loss_lib.cvar(losses, ok & False, alpha, 10.0)) == pytest.approx(10.0)  # all failed
 
 
 def test_aggregate_weights_are_the_derivatives_and_zero_for_failures():
@@ -60,9 +62,10 @@ def test_aggregate_weights_are_the_derivatives_and_zero_for_failures():
     losses = jnp.asarray([1.0, 5.0, 3.0, jnp.nan])
     ok = jnp.asarray([True, True, True, False])
     value, w = loss_lib.aggregate(p, losses, ok)
-    # m = 2: the failure (fail_penalty, no weight) and the worst ok rollout (loss 5) at 1/m each
-    assert float(value) == pytest.approx((p.settings.fail_penalty + 5.0) / 2, rel=1e-12)
-    np.testing.assert_allclose(np.asarray(w), [0.0, 0.5, 0.0, 0.0], atol=1e-15)
+    # m = 0.5 x 3 ok = 1.5: the worst ok rollout (5) at 1/m, the next (3) at 0.5/m; the failure
+    # adds fail_penalty / 4 and no weight
+    assert float(value) == pytest.approx((5.0 + 0.5 * 3.0) / 1.5 + p.settings.fail_penalty / 4, rel=1e-12)
+    np.testing.assert_allclose(np.asarray(w), [0.0, 1 / 1.5, 0.5 / 1.5, 0.0], rtol=1e-12, atol=1e-15)
     pm = make()  # the mean: 1 / n_ok for each ok rollout
     _, wm = loss_lib.aggregate(pm, losses, ok)
     np.testing.assert_allclose(np.asarray(wm), [1 / 3, 1 / 3, 1 / 3, 0.0], rtol=1e-12)

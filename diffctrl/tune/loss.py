@@ -4,11 +4,10 @@
 (and rmse_steady = sqrt(mse_steady)).  The batch loss (:func:`aggregate`, ``tune.aggregate``):
 
 * ``mean``: the mean of ℓ over ok rollouts plus ``fail_penalty`` times the failed fraction;
-* ``cvar``: the conditional value at risk of the batch, the mean of its worst ``cvar_alpha``
-  fraction, a failed rollout counted at ``fail_penalty`` (Rockafellar-Uryasev: with v_(1) >= v_(2)
-  >= ... the values sorted and m = alpha B, CVaR = Σ_j min(1, max(0, m - j + 1)) v_(j) / m, the
-  boundary rollout weighed by the fractional part).  A tuner on it improves the bad scenarios,
-  not the mean of the good ones.
+* ``cvar``: the conditional value at risk of the ok rollouts, the mean of their worst
+  ``cvar_alpha`` fraction (the boundary rollout weighed by the fractional part, as in
+  Rockafellar-Uryasev), plus ``fail_penalty`` times the failed fraction (:func:`cvar`).  A tuner
+  on it improves the bad scenarios, not the mean of the good ones.
 
 Failed rollouts carry no gradient either way: the gradient is Σ_i (∂loss/∂ℓ_i) ∇ℓ_i over the ok
 rollouts, with the weights ∂loss/∂ℓ_i of :func:`aggregate` (1/n_ok for the mean; 1/m, the
@@ -69,13 +68,24 @@ def _combine(problem: Problem, losses, ok):
 
 
 def cvar(losses, ok, alpha: float, fail_penalty: float):
-    """Mean of the worst ``alpha`` fraction of the batch, a failed rollout (``~ok``) counted at
-    ``fail_penalty`` (its own loss, maybe NaN, is never read): the boundary rollout of the tail
-    is weighed by the fractional part of alpha·B, so the value is continuous in alpha."""
-    v = jnp.where(ok, losses, jnp.asarray(fail_penalty, losses.dtype))
-    m = alpha * v.shape[0]
-    w = jnp.clip(m - jnp.arange(v.shape[0], dtype=v.dtype), 0.0, 1.0)  # weight of rank j (0: worst)
-    return jnp.sum(w * jnp.sort(v)[::-1]) / m
+    """Mean of the worst ``alpha`` fraction of the ok rollouts plus ``fail_penalty`` x the failed
+    fraction (a failed rollout's own loss, maybe NaN, is never read).  With m = alpha n_ok and
+    the ok losses sorted worst first, the tail mean is Σ_j min(1, max(0, m - j)) ℓ_(j) / m (j from
+    0; the boundary rollout weighed by the fractional part of m, so the value is continuous in
+    alpha); alpha = 1 is the ``mean`` aggregate.
+
+    The failures are a separate term, not members of the tail: a tail made of failures alone (as
+    many failed rollouts as alpha B) carries no gradient, and the tuner stalls (measured on the
+    sweep envelope: 10 of 32 failed with the paper's gains, alpha = 0.25, 60 steps without a move).
+    """
+    n = ok.shape[0]
+    n_ok = jnp.sum(ok)
+    order = jnp.argsort(-jnp.where(ok, losses, -jnp.inf))  # worst ok first, failures last
+    v = jnp.where(ok, losses, 0.0)[order]
+    m = alpha * n_ok.astype(v.dtype)
+    w = jnp.clip(m - jnp.arange(n, dtype=v.dtype), 0.0, 1.0)
+    tail = jnp.where(m > 0, jnp.sum(w * v) / jnp.maximum(m, 1e-30), 0.0)
+    return tail + fail_penalty * (1.0 - n_ok / n)
 
 
 def aggregate(problem: Problem, losses, ok):
