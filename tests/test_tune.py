@@ -25,7 +25,7 @@ TUNE_TOML = config.packaged_config("tune_two_link.toml")
 TINY = [
     "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
     "plant.q0=[1.95, 2.05]",
-    "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1",
+    "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1", 'tune.run.dtype="float64"',
     "tune.batch=2", "tune.val_batch=2", "tune.val_every=2", "tune.eval_batch=2",
     "tune.eps_start=0.05", "tune.eps_end=0.05",
     'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.1, high = 0.1}, '

@@ -20,7 +20,7 @@ ROBUST_TOML = config.packaged_config("tune_two_link_robust.toml")
 TINY = [
     "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
     "plant.q0=[1.95, 2.05]",
-    "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1",
+    "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1", 'tune.run.dtype="float64"',
     "tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2",
     'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.3, high = 0.3}, '
     '"disturbance.amplitude" = {dist = "uniform", low = 0.0, high = 20.0}, '
@@ -123,3 +123,15 @@ def test_packaged_robust_config_validates_and_runs_one_tiny_step(tmp_path):
     assert res.history.rows["step"] == [1] and np.isfinite(res.history.rows["loss"][0])
     rep = tuning.report(p, tuning.evaluate(p, [res.gains], trajectory=True)[0])
     assert rep["held_out"]["n"] == 2 and len(rep["held_out"]["tau_cmd_peak_steady_max"] or [0, 0]) == 2
+
+
+def test_rollout_clip_scales_each_rollout_gradient_to_the_norm():
+    gains = 'tune.gains=["observer.ndo_c2", "controller.k1", "controller.K"]'
+    p0, p1 = make("tune.batch=1", gains), make("tune.batch=1", gains, "tune.rollout_clip=1e-3")
+    th, sc = theta0(p0), ones(p0)
+    _, g0, _ = jax.jit(lambda t: tuning.value_and_grad(p0, t, 0.05, sc, "forward"))(th)
+    _, g1, _ = jax.jit(lambda t: tuning.value_and_grad(p1, t, 0.05, sc, "forward"))(th)
+    norm = float(np.sqrt(sum(float(np.sum(np.square(g))) for g in g0.values())))
+    assert norm > 1e-3  # the clip is active
+    for k in g0:
+        np.testing.assert_allclose(np.asarray(g1[k]), np.asarray(g0[k]) * 1e-3 / norm, rtol=1e-10)

@@ -128,8 +128,12 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     ok = ok & jnp.all(jnp.stack(finite_g), axis=0)  # a rollout with a non-finite gradient failed too
     value, w = aggregate(problem, losses, ok)
     col = lambda x, g: x.reshape((-1,) + (1,) * (g.ndim - 1))
-    # mask first (a failed rollout's gradient may be NaN and 0 * NaN is NaN), then weigh
-    grad = jax.tree.map(lambda g: jnp.sum(col(w, g) * jnp.where(col(ok, g), g, 0.0), axis=0), grads)
+    grads = jax.tree.map(lambda g: jnp.where(col(ok, g), g, 0.0), grads)  # mask first: 0 * NaN is NaN
+    c = problem.settings.rollout_clip
+    if c > 0:  # each rollout's gradient to global norm <= c (a rollout near divergence has ~1e27)
+        norm = jnp.sqrt(sum(jnp.sum(jnp.square(g.reshape(g.shape[0], -1)), axis=1) for g in jax.tree.leaves(grads)))
+        grads = jax.tree.map(lambda g: g * col(jnp.minimum(1.0, c / jnp.maximum(norm, 1e-30)), g), grads)
+    grad = jax.tree.map(lambda g: jnp.sum(col(w, g) * g, axis=0), grads)
     return value, grad, (ok, m)
 
 

@@ -67,6 +67,8 @@ SCHEMA = {
                        doc="batch loss: mean over ok rollouts + fail_penalty x failed fraction, or the CVaR "
                            "(mean of the worst cvar_alpha fraction, a failed rollout counted at fail_penalty)"),
     "cvar_alpha": Field("float", 0.25, gt=0.0, le=1.0, doc="aggregate = cvar: the tail fraction averaged"),
+    "rollout_clip": Field("float", 0.0, nonneg=True,
+                          doc="clip each rollout's gradient to this global norm before the batch sum (0: none)"),
     "select": Field("str", "best_val", choices=("best_val", "last"),
                     doc="result: the step with the lowest validation loss, or the last step"),
 }
@@ -106,6 +108,7 @@ class Settings:
     select: str
     aggregate: str = "mean"
     cvar_alpha: float = 0.25
+    rollout_clip: float = 0.0
 
 
 def parse_settings(raw: dict | None) -> Settings:
