@@ -25,6 +25,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import diffctrl  # noqa: E402,F401
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)  # the robust config tunes in float64 (its draws are float64)
 import numpy as np  # noqa: E402
 
 from diffctrl import config, metrics  # noqa: E402

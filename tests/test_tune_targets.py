@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffctrl import config, core, runner
+from diffctrl import config, runner
 from diffctrl import tune as tuning
 from diffctrl.tune import loss as loss_lib
 
