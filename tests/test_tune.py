@@ -28,6 +28,9 @@ TINY = [
     "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1", 'tune.run.dtype="float64"',
     "tune.batch=2", "tune.val_batch=2", "tune.val_every=2", "tune.eval_batch=2",
     "tune.eps_start=0.05", "tune.eps_end=0.05",
+    # the 8 gains of the paper, k_a included (the packaged config tunes L instead of k_a)
+    'tune.gains=["observer.l1", "observer.l2", "observer.l3", "observer.ndo_c1", "observer.ndo_c2", '
+    '"controller.k_a", "controller.k1", "controller.K"]',
     'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.1, high = 0.1}, '
     '"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}',
 ]
@@ -275,6 +278,6 @@ def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, capsys):
     assert "different config" in capsys.readouterr().err
     assert cli.main(args + sets + ["--set", "tune.lr=0.07"]) == 2  # another run on the same --out
     err = capsys.readouterr().err
-    assert "holds a run of a different config (tune.lr: 0.05 there, 0.07 here)" in err and "--fresh" in err
+    assert "holds a run of a different config (tune.lr: 0.15 there, 0.07 here)" in err and "--fresh" in err
     assert json.loads((tmp_path / "result.json").read_text()) == result  # the first run's results kept
     assert result["command"].startswith("diffctrl tune --config") and "tune.steps=2" in result["command"]
