@@ -1,5 +1,6 @@
 """``diffctrl compare``: the proposed controller against the baselines on one case (the paper's
-Table 3 and Figures 7–8 by default; library: :mod:`diffctrl.compare`)."""
+Table 3 and Figures 7–8 by default; library: :mod:`diffctrl.compare`).  ``--tuned``: every method
+tuned by the same tuner at the same budget first (library: :mod:`diffctrl.compare_tuned`)."""
 from __future__ import annotations
 
 import logging
@@ -11,17 +12,34 @@ HELP = "Compare the proposed controller with the baselines (paper Table 3, Figur
 
 
 def add_arguments(p) -> None:
+    from diffctrl import compare_tuned
+
     p.add_argument("--config", default=None,
                    help=f"compare config (TOML); default: the packaged {compare.DEFAULT_CONFIG}")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. compare.nn_adaptive.controller.gamma=100 (repeatable)")
-    p.add_argument("--out", default="results/compare", help="output directory (default: results/compare)")
+    p.add_argument("--out", default=None,
+                   help=f"output directory (default: results/compare, with --tuned {compare_tuned.DEFAULT_OUT})")
     p.add_argument("--fresh", action="store_true", help="recompute every method, replacing results in --out")
+    p.add_argument("--tuned", action="store_true",
+                   help="tune every method with the shared [compare.tune] settings first, then compare paper "
+                        "and tuned gains on the same held-out scenarios (a killed run continues when rerun)")
+    p.add_argument("--no-progress", action="store_true", help="--tuned: no progress bars")
 
 
 def main(args) -> int:
+    from diffctrl import compare_tuned
+
     path = args.config if args.config is not None else compare.default_config_path()
-    report = compare.compare(config.load_raw(path, args.set), args.out, fresh=args.fresh, config_file=path)
+    raw = config.load_raw(path, args.set)
+    if args.tuned:
+        compare_tuned.enable_float64_if_asked(raw)
+        out = args.out if args.out is not None else compare_tuned.DEFAULT_OUT
+        report = compare_tuned.compare_tuned(raw, out, fresh=args.fresh, config_file=path,
+                                             progress=not args.no_progress)
+    else:
+        out = args.out if args.out is not None else "results/compare"
+        report = compare.compare(raw, out, fresh=args.fresh, config_file=path)
     log.info(report.markdown)
-    log.info(f"compare: wrote {args.out}/" + ", ".join(report.files))
+    log.info(f"compare: wrote {out}/" + ", ".join(report.files))
     return 0
