@@ -216,8 +216,9 @@ def run_method(folder_path: Path, tm: TunedMethod, *, progress: bool, log, callb
             log(f"compare --tuned: {tm.method.name}: continuing the tuning run in {folder.path}")
         cb = None if callback is None else (lambda step, row: callback(tm.method.name, step, row))
         result = tuning.tune(problem, out=folder, progress=progress, callback=cb)
-        fp = io.fingerprint({"tune": tuning.fingerprint(problem), "initial": result.initial_gains,
-                             "tuned": result.gains})
+        # the "paper" column runs the config's own values (not exp(log(g)) rounded in the tuner's dtype)
+        initial = {p: config.get_field(problem.cfg, p) for p in problem.shapes}
+        fp = io.fingerprint({"tune": tuning.fingerprint(problem), "initial": initial, "tuned": result.gains})
         path = folder.path / EVALUATION
         if path.exists():
             stored = io.read_json(path, remedy="it is recomputed if removed")
@@ -225,11 +226,11 @@ def run_method(folder_path: Path, tm: TunedMethod, *, progress: bool, log, callb
                 return stored
         log(f"compare --tuned: {tm.method.name}: evaluating the initial and tuned gains on "
             f"{problem.settings.eval_batch} held-out scenarios")
-        before, after = tuning.evaluate(problem, [result.initial_gains, result.gains], trajectory=True)
+        before, after = tuning.evaluate(problem, [initial, result.gains], trajectory=True)
         rows = result.history.rows
         s = problem.settings
         n_val = len([v for v in rows["val_loss"] if np.isfinite(v)])
-        ev = {"fingerprint": fp, "fields": list(tm.fields), "initial_gains": result.initial_gains,
+        ev = {"fingerprint": fp, "fields": list(tm.fields), "initial_gains": initial,
               "tuned_gains": result.gains, "selected_step": result.selected_step,
               "budget": {"steps": s.steps, "train_rollouts": s.steps * s.batch,
                          "val_rollouts": n_val * s.val_batch, "tune_wall_s": float(np.nansum(rows["step_time"]))},

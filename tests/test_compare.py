@@ -53,6 +53,8 @@ def test_base_case_is_the_paper_case():
     base = config.validate({k: v for k, v in raw.items() if k != "compare"})
     assert base == config.validate(config.load_raw(None, EXPLICIT_RECORD))
     for name, table in raw["compare"].items():
+        if name == compare.TUNE_TABLE:
+            continue
         # the same state observer for all; only the disturbance observer is a method's own
         assert set(table.get("observer", {})) <= {"use_ndo", "ndo_c1", "ndo_c2"}, name
 
@@ -72,8 +74,9 @@ def test_table_values_are_those_of_direct_rollouts(compare_out):
     data = json.loads((compare_out / "table.json").read_text())
     raw = config.apply_overrides(tomllib.loads(compare.default_config_path().read_text()), EXTRA)
     rows = {r["method"]: r for r in data["rows"]}
-    assert list(rows) == list(raw["compare"])  # config order, the extra method last
-    for name, table in raw["compare"].items():
+    methods = {k: v for k, v in raw["compare"].items() if k != compare.TUNE_TABLE}  # [compare.tune]: --tuned's
+    assert list(rows) == list(methods)  # config order, the extra method last
+    for name, table in methods.items():
         ref = direct_rollout(name, table)
         row = rows[name]
         for key, metric in (("mae", "mae_deg"), ("mae_steady", "mae_steady_deg"), ("rmse", "rmse_deg"),
