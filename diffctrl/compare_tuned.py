@@ -33,8 +33,9 @@ import contextlib
 import copy
 import logging
 import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -49,7 +50,6 @@ _log = logging.getLogger(__name__)
 
 JOB = "compare_tuned"
 DEFAULT_OUT = "results/compare-tuned"
-OWN_KEYS = ("fields", "methods", "loop")  # keys of [compare.tune] that are not [tune] keys
 LOOP_SECTIONS = ("run", "plant", "disturbance", "noise", "actuator", "observer", "reference", "task")
 TUNE_DIR = "tune"
 EVALUATION = "evaluation.json"
@@ -141,8 +141,6 @@ def load(raw: dict) -> Plan:
     if "gains" in shared:
         raise ConfigError(f"{WHERE}.gains: use {WHERE}.fields (every method) and "
                           f"{compare.SECTION}.<method>.tune_fields (its own gains)")
-    for key in OWN_KEYS:  # a [tune] key may not collide with ours
-        assert key not in tuning.SCHEMA, key
     base_raw = apply_loop({k: v for k, v in raw.items() if k != compare.SECTION}, loop)
     base, methods = compare.load_methods({**base_raw, compare.SECTION: tables})
     names = [m.name for m in methods]
