@@ -37,7 +37,7 @@ def problem_for(args, horizon=None, gains=None, per_joint=True, segment=1):
     if horizon is not None:
         sets += [f"tune.run.horizon={horizon}", f"tune.run.steady_start={horizon / 2}"]
     if gains is not None:
-        sets.append("tune.gains=[" + ", ".join(f'"{g}"' for g in gains) + "]")
+        sets.append("tune.fields=[" + ", ".join(f'"{g}"' for g in gains) + "]")
     return tuning.make_problem(config.validate(config.load_raw(args.config, sets), extra_sections=("tune",)))
 
 

@@ -126,7 +126,7 @@ def test_softplus_transform_round_trips():
 @pytest.fixture(scope="module")
 def short():
     return make("tune.steps=4", "tune.lr=0.1", "tune.lr_end=0.01", "tune.checkpoint_every=2",
-                'tune.gains=["observer.ndo_c1", "observer.ndo_c2", "controller.k1", "controller.K"]')
+                'tune.fields=["observer.ndo_c1", "observer.ndo_c2", "controller.k1", "controller.K"]')
 
 
 def test_tiny_run_lowers_loss_and_validation_is_reported(short):
@@ -160,14 +160,14 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
         tuning.tune(short, out=tmp_path / "b", progress=False, callback=kill_at_3)
     resumed = tuning.tune(short, out=tmp_path / "b", resume=True, progress=False)
     for k in tuning.HISTORY_KEYS:
-        if k != "step_time":
+        if k not in tuning.TIMING_KEYS:
             np.testing.assert_array_equal(resumed.history.rows[k], full.history.rows[k], err_msg=k)
     for p in short.shapes:
         np.testing.assert_array_equal(resumed.theta[p], full.theta[p])
     assert resumed.history.gains == full.history.gains
 
     other = make("tune.steps=4", "tune.lr=0.2", "tune.lr_end=0.01", "tune.checkpoint_every=2",
-                 'tune.gains=["observer.ndo_c1", "observer.ndo_c2", "controller.k1", "controller.K"]')
+                 'tune.fields=["observer.ndo_c1", "observer.ndo_c2", "controller.k1", "controller.K"]')
     with pytest.raises(errors.CheckpointError, match="different config"):
         tuning.tune(other, out=tmp_path / "b", resume=True, progress=False)
 
@@ -183,14 +183,14 @@ NAN_VARY = 'tune.vary={"disturbance.amplitude" = {dist = "grid", values = [10.0,
 
 
 def test_nan_scenario_is_masked_and_all_nan_step_is_skipped():
-    p = make(NAN_VARY, "tune.steps=1", 'tune.gains=["controller.k1", "controller.K"]')
+    p = make(NAN_VARY, "tune.steps=1", 'tune.fields=["controller.k1", "controller.K"]')
     th, sc = theta0(p), ones(p)
     loss, grad, (ok, m) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc))(th)
     assert np.asarray(ok).tolist() == [True, False]
     assert int(m["status"][1]) == 1  # non-finite
     assert all(np.all(np.isfinite(g)) for g in grad.values())
     good = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 10.0}}', "tune.batch=1",
-                "tune.steps=1", 'tune.gains=["controller.k1", "controller.K"]')
+                "tune.steps=1", 'tune.fields=["controller.k1", "controller.K"]')
     loss1, grad1, _ = jax.jit(lambda t: tuning.value_and_grad(good, t, 0.05, sc))(th)
     # the ok rollout alone, plus fail_penalty x 1/2 for the failed one
     assert float(loss) == pytest.approx(float(loss1) + 0.5 * p.settings.fail_penalty, rel=1e-12)
@@ -199,9 +199,9 @@ def test_nan_scenario_is_masked_and_all_nan_step_is_skipped():
 
     # a batch where every rollout fails: the step is skipped and counted, theta unchanged
     bad = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 1.0e200}}', "tune.batch=1",
-               "tune.val_batch=0", "tune.steps=2", 'tune.gains=["controller.k1", "controller.K"]')
+               "tune.val_batch=0", "tune.steps=2", 'tune.fields=["controller.k1", "controller.K"]')
     res = tuning.tune(bad, progress=False)
-    assert int(res.state.skipped) == 2
+    assert int(res.state.skipped) == 2 and res.skipped == 2
     assert res.history.rows["skipped"] == [1.0, 2.0]
     for k in th:
         np.testing.assert_array_equal(res.theta[k], th[k])
@@ -211,7 +211,7 @@ def test_failed_step_after_progress_moves_halfway_back_and_damps():
     """Backtrack and skip never leave theta where the evaluation failed (a repeat of the same
     non-finite evaluation would stall the run) and halve the trust in the next update."""
     bad = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 1.0e200}}', "tune.batch=1",
-               "tune.val_batch=0", "tune.steps=2", 'tune.gains=["controller.k1", "controller.K"]')
+               "tune.val_batch=0", "tune.steps=2", 'tune.fields=["controller.k1", "controller.K"]')
     opt = tuning.make_optimizer(bad.settings)
     ref = theta0(bad)
     state = tuning.init_state(opt, ref)
@@ -230,17 +230,17 @@ def test_failed_step_after_progress_moves_halfway_back_and_damps():
 
 
 @pytest.mark.parametrize("override, message", [
-    ('tune.gains=["observer.nope"]', "tune.gains: 'observer.nope'"),
-    ('tune.gains=["plant.m1"]', "not an observer"),
-    ('tune.gains=["observer.use_ndo"]', "not a positive gain"),
-    ('tune.gains=["observer.eps"]', "set by the tuner"),
+    ('tune.fields=["observer.nope"]', "tune.fields: 'observer.nope' is not a field of this config"),
+    ('tune.fields=["observer.use_ndo"]', "tune.fields: 'observer.use_ndo' is static"),
+    ('tune.fields=["observer.eps"]', "tune.fields: 'observer.eps' is reserved"),
+    ('tune.gains=["controller.k1"]', "tune.gains was renamed tune.fields"),
     ("tune.weights.torque=1.0", "tune.weights.torque: unknown metric"),
     ("tune.steps=0", "tune.steps must be > 0"),
     ('tune.optimizer="lbfgs"', "tune.optimizer must be one of"),
     ("tune.eps_end=0.5", "tune.eps_end = 0.5 must be <="),
     ("tune.run.dt=7e-4", "tune.run: run.horizon"),
     ("controller.k_a=2.1", "controller.k_a = [2.1, 2.1] must exceed max |x_d| + tune.k_a_margin"),
-    ('tune.vary={"controller.k1" = {dist = "fixed", value = 1.0}}', "cannot be varied"),
+    ('tune.vary={"controller.k1" = {dist = "fixed", value = 1.0}}', "tune.fields: controller.k1 is varied"),
 ])
 def test_bad_settings_give_one_line_errors(override, message):
     with pytest.raises(config.ConfigError) as exc:
@@ -252,7 +252,7 @@ def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, capsys):
     from diffctrl import cli
 
     args = ["tune", "--config", str(TUNE_TOML), "--out", str(tmp_path), "--no-progress"]
-    sets = [a for s in TINY + ["tune.steps=2", 'tune.gains=["controller.k1", "controller.K"]']
+    sets = [a for s in TINY + ["tune.steps=2", 'tune.fields=["controller.k1", "controller.K"]']
             for a in ("--set", s)]
     assert cli.main(args + sets) == 0
     for name in ("tuned.toml", "history.json", "result.json", "loss.png", "tracking.png", "checkpoint.npz"):

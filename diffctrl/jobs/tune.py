@@ -1,7 +1,8 @@
-"""``diffctrl tune``: tune observer/controller gains by gradient (library: :mod:`diffctrl.tune`).
+"""``diffctrl tune``: tune config fields (observer/controller gains, any numeric field) by the
+method of ``tune.method`` -- gradient, population or CMA-ES (library: :mod:`diffctrl.tune`).
 
 Writes to ``--out`` (default ``results/tune/``): ``run.json`` (the run record), ``checkpoint.npz``
-(every ``tune.checkpoint_every`` steps; ``--resume`` continues from it, ``--fresh`` starts over),
+(every ``tune.checkpoint_every`` steps of the method; ``--resume`` continues from it, ``--fresh`` starts over),
 ``history.json``, ``tuned.toml`` (the evaluation config with the tuned gains: ``diffctrl simulate
 --config tuned.toml`` runs it), ``result.json`` (before/after evaluation on the nominal case and
 the held-out scenarios, with provenance), ``loss.png`` and ``tracking.png``.
@@ -16,7 +17,7 @@ from diffctrl.plots import tune as plots
 from diffctrl.tune.checkpoint import CHECKPOINT
 
 log = logging.getLogger(__name__)
-HELP = "tune observer and controller gains by gradient over randomized scenarios"
+HELP = "tune config fields (gains) by gradient, population or CMA-ES over randomized scenarios"
 
 
 def add_arguments(p) -> None:
@@ -37,22 +38,25 @@ def main(args) -> int:
         if args.resume and not (folder.resumed and (out / CHECKPOINT).exists()):
             log.warning("nothing to resume in %s (no %s of this run): starting from step 0",
                                                   out, CHECKPOINT)
-        log.info(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by {problem.grad_mode} mode "
-              f"on {problem.settings.batch} scenarios; output in {out}")
+        s = problem.settings
+        how = f"gradient, {problem.grad_mode} mode" if s.method != "cmaes" else "CMA-ES"
+        log.info(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by tune.method = "
+                 f"{s.method!r} ({how}) on {s.batch} scenarios, budget {s.total_budget()} rollouts; output in {out}")
         result = tuning.tune(problem, out=folder, progress=not args.no_progress)
 
         log.info("evaluating initial and tuned gains on the evaluation config (exact observer) ...")
         before, after = tuning.evaluate(problem, [result.initial_gains, result.gains], trajectory=True)
         prov = io.provenance(cfg, cfg["run"]["seed"])
-        report = {**prov, "grad_mode": problem.grad_mode, "n_params": problem.n_params, "scales": result.scales,
-                  "skipped_steps": int(result.state.skipped),
-                  "backtracked_steps": int(result.state.backtracked), "selected_step": result.selected_step,
+        report = {**prov, "method": result.method, "grad_mode": problem.grad_mode, "n_params": problem.n_params,
+                  "scales": result.scales, "rollouts": result.rollouts, "skipped_steps": result.skipped,
+                  "backtracked_steps": result.backtracked, "selected_step": result.selected_step,
                   "initial_gains": result.initial_gains, "tuned_gains": result.gains,
                   "before": tuning.report(problem, before), "after": tuning.report(problem, after)}
         io.write_json(out / "history.json", {**prov, "rows": result.history.rows, "gains": result.history.gains,
                                              "scales": result.scales})
         io.write_json(out / "result.json", report)
-        header = (f"Tuned by `{prov['command']}` ({problem.settings.steps} steps, {problem.grad_mode} mode); "
+        header = (f"Tuned by `{prov['command']}` ({result.method}, {len(result.history.rows['step'])} steps, "
+                  f"{result.rollouts} training rollouts); "
                   f"run it with `diffctrl simulate --config tuned.toml`.")
         io.write_text(out / "tuned.toml", config.to_toml(tuning.tuned_config(problem, result.gains), header))
         plots.loss_curves(out / "loss.png", result.history.rows)

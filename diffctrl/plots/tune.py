@@ -13,19 +13,21 @@ def _save(fig: Figure, path) -> None:
 
 
 def loss_curves(path, rows: dict) -> None:
-    """Training and validation loss against step, and the annealed eps / learning rate."""
+    """Training and validation loss against training rollouts spent, and the annealed eps /
+    learning rate (CMA-ES: its step size sigma) against step."""
     fig = Figure(figsize=(9, 3.6), layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
     step = np.asarray(rows["step"])
-    ax.semilogy(step, rows["loss"], label="training batch")
+    spent = np.asarray(rows.get("rollouts", rows["step"]))
+    ax.semilogy(spent, rows["loss"], label="training batch")
     val = np.asarray(rows["val_loss"], float)
     has = np.isfinite(val)
     if has.any():
-        ax.semilogy(step[has], val[has], "o-", label="validation (held out)")
-    ax.set(xlabel="step", ylabel="loss", title="loss (1.0 per weight at the initial gains)")
+        ax.semilogy(spent[has], val[has], "o-", label="validation (held out)")
+    ax.set(xlabel="training rollouts" if "rollouts" in rows else "step", ylabel="loss", title="loss (1.0 per weight at the initial gains)")
     ax.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
     ax2.semilogy(step, rows["eps"], label="observer eps (s)")
-    ax2.semilogy(step, rows["lr"], label="learning rate")
+    ax2.semilogy(step, rows["lr"], label="learning rate (CMA-ES: sigma)")
     ax2.set(xlabel="step", title="schedules")
     ax2.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
     _save(fig, path)

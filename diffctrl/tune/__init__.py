@@ -55,18 +55,23 @@ and :mod:`~diffctrl.tune.evaluate`.
 """
 from __future__ import annotations
 
-from diffctrl.tune.checkpoint import HISTORY_KEYS, History, fingerprint, load_checkpoint, save_checkpoint
+from diffctrl.tune.checkpoint import HISTORY_KEYS, TIMING_KEYS, History, fingerprint, load_checkpoint, save_checkpoint
 from diffctrl.tune.driver import TuneResult, gains_report, open_folder, tune
 from diffctrl.tune.evaluate import evaluate, report, tuned_config
 from diffctrl.tune.loss import batch_loss, initial_scales, rollout_loss, smoothing, value_and_grad
 from diffctrl.tune.optim import (BacktrackState, StepInfo, TuneState, backtrack_on_failure, eps_schedule,
                                  init_state, make_optimizer, make_schedule, train_step)
+from diffctrl.tune.methods import Gradient, Method, Population, make_fitness, make_method
+from diffctrl.tune.params import FieldMap
 from diffctrl.tune.problem import Problem, make_problem
-from diffctrl.tune.settings import (DEFAULT_GAINS, DEFAULT_WEIGHTS, EPS_FLOOR, FORWARD_MAX_PARAMS, GRAD_MODES,
-                                    LOSS_METRICS, OPTIMIZERS, SCHEDULES, SCHEMA, TRANSFORMS, TRUST_GROWTH,
-                                    Settings, parse_settings)
+from diffctrl.tune.settings import (CMAES_SCHEMA, DEFAULT_GAINS, DEFAULT_WEIGHTS, EPS_FLOOR, FORWARD_MAX_PARAMS,
+                                    GRAD_MODES, LOSS_METRICS, METHODS, OPTIMIZERS, POPULATION_SCHEMA, SCALES,
+                                    SCHEDULES, SCHEMA, TRANSFORMS, TRUST_GROWTH, FieldSpec, Settings,
+                                    parse_settings)
 
 __all__ = [
+    "CMAES_SCHEMA", "FieldMap", "FieldSpec", "Gradient", "METHODS", "Method", "POPULATION_SCHEMA", "Population",
+    "SCALES", "TIMING_KEYS", "make_fitness", "make_method",
     "BacktrackState", "DEFAULT_GAINS", "DEFAULT_WEIGHTS", "EPS_FLOOR", "FORWARD_MAX_PARAMS", "GRAD_MODES",
     "HISTORY_KEYS", "History", "LOSS_METRICS", "OPTIMIZERS", "Problem", "SCHEDULES", "SCHEMA", "Settings",
     "StepInfo", "TRANSFORMS", "TRUST_GROWTH", "TuneResult", "TuneState", "backtrack_on_failure", "batch_loss",

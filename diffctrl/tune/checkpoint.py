@@ -1,22 +1,21 @@
 """Checkpoints of the tuner: plain NPZ (no pickle) in the run folder, tied to the config and
-the tune settings by a fingerprint; the per-step history travels with them."""
+the tune settings (the method's included) by a fingerprint; the per-step history travels with
+them.  The method's state is saved as the plain arrays of its ``to_arrays``."""
 from __future__ import annotations
 
 import dataclasses
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import io
 from diffctrl.errors import CheckpointError
-from diffctrl.tune.optim import TuneState
 from diffctrl.tune.problem import Problem
 
 CHECKPOINT = "checkpoint.npz"
-FORMAT = 2  # 2: the optimiser state is backtrack_on_failure's
-HISTORY_KEYS = ("step", "loss", "val_loss", "eps", "lr", "grad_norm", "n_ok", "skipped", "backtracked",
-                "step_time")
+FORMAT = 3  # 3: any method (state_<name> arrays), rollouts / wall time in the history
+HISTORY_KEYS = ("step", "rollouts", "val_rollouts", "wall", "loss", "val_loss", "eps", "lr", "grad_norm",
+                "n_ok", "skipped", "backtracked", "step_time")
+TIMING_KEYS = ("wall", "step_time")  # differ between an interrupted and an uninterrupted run
 REMEDY = "use --fresh to start over (or another --out)"
 
 
@@ -31,7 +30,9 @@ def fingerprint(problem: Problem) -> str:
 
 
 class History:
-    """Per-step records (lists of floats) and the physical gains after every step."""
+    """Per-step records (lists of floats; :data:`HISTORY_KEYS`) and the physical values of the
+    step's recorded point (the best validated candidate at a validation step, else the
+    method's current point)."""
 
     def __init__(self, problem: Problem):
         self.rows = {k: [] for k in HISTORY_KEYS}
@@ -56,32 +57,40 @@ class History:
         return h
 
 
-def save_checkpoint(path, problem: Problem, state: TuneState, scales: dict, history: History) -> None:
-    leaves = {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
+def save_checkpoint(path, problem: Problem, method, state, scales: dict, history: History) -> None:
+    arrays = {f"state_{k}": v for k, v in method.to_arrays(state).items()}
     io.write_npz(path, fingerprint=np.asarray(fingerprint(problem)), format=np.asarray(FORMAT),
-                 scale_names=np.asarray(list(scales)), scale_values=np.asarray(list(scales.values()), np.float64),
-                 **leaves, **history.arrays())
+                 method=np.asarray(method.name), scale_names=np.asarray(list(scales)),
+                 scale_values=np.asarray(list(scales.values()), np.float64), **arrays, **history.arrays())
 
 
-def load_checkpoint(path, problem: Problem, template: TuneState):
-    """Restore (state, scales, history); a damaged checkpoint or one of another config is a
-    one-line CheckpointError naming the file."""
+def read_scales(path) -> dict:
+    """The loss scales stored in a checkpoint (the method is built with them before its state
+    is restored)."""
+    z = io.read_npz(path, remedy=REMEDY)
+    try:
+        return dict(zip(z["scale_names"].tolist(), z["scale_values"].tolist()))
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {path} is damaged ({io._one_line(exc)}): {REMEDY}") from None
+
+
+def load_checkpoint(path, problem: Problem, method):
+    """Restore (state, scales, history); a damaged checkpoint or one of another config or tune
+    settings (another method included) is a one-line CheckpointError naming the file."""
     z = io.read_npz(path, remedy=REMEDY)
     if str(z.get("fingerprint")) != fingerprint(problem):
         raise CheckpointError(f"checkpoint {path} was written by a different config or tune settings: {REMEDY}")
-    leaves, treedef = jax.tree.flatten(template)
     try:
         if int(z["format"]) != FORMAT:
             raise ValueError(f"format {int(z['format'])}, this diffctrl reads {FORMAT}")
-        arrays = [np.asarray(z[f"state_{i}"]) for i in range(len(leaves))]
-        for a, x in zip(arrays, leaves):
-            if a.shape != np.shape(x):
-                raise ValueError(f"a state entry has shape {a.shape}, expected {np.shape(x)}")
+        if str(z["method"]) != method.name:
+            raise ValueError(f"method {str(z['method'])!r}, expected {method.name!r}")
+        state = method.from_arrays({k[len("state_"):]: np.asarray(v) for k, v in z.items()
+                                    if k.startswith("state_")})
         scales = dict(zip(z["scale_names"].tolist(), z["scale_values"].tolist()))
         history = History.from_arrays(problem, z)
-        if len(history.rows["step"]) != int(arrays[0]):
+        if len(history.rows["step"]) != method.steps_done(state):
             raise ValueError("the history does not match the step count")
     except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"checkpoint {path} is damaged ({io._one_line(exc)}): {REMEDY}") from None
-    state = jax.tree.unflatten(treedef, [jnp.asarray(a, x.dtype) for a, x in zip(arrays, leaves)])
     return state, scales, history

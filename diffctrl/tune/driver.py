@@ -1,45 +1,48 @@
-"""The tuning loop: jitted steps, validation every ``val_every`` steps, checkpoints in a
-:class:`diffctrl.io.RunFolder`, a tqdm bar, and the selection of the result."""
+"""The one driver of every tuning method: steps of the method (:mod:`diffctrl.tune.methods`)
+until the rollout budget is spent, validation every ``val_every`` steps, atomic checkpoints in
+a :class:`diffctrl.io.RunFolder`, a tqdm bar, and the selection of the result by validation."""
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import time
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import config as config_lib
 from diffctrl import io
-from diffctrl.tune.checkpoint import CHECKPOINT, History, identity, load_checkpoint, save_checkpoint
+from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
+                                      save_checkpoint)
 from diffctrl.tune.loss import batch_loss, initial_scales
-from diffctrl.tune.optim import TuneState, init_state, make_optimizer, train_step
+from diffctrl.tune.methods import Method, make_method, take
 from diffctrl.tune.problem import Problem
 
 
 class TuneResult(NamedTuple):
-    gains: dict  # tuned physical gains {path: list or float} (of the selected step)
+    gains: dict  # tuned physical values {path: list or float} (of the selected step)
     initial_gains: dict
     theta: dict  # θ of the selected step
-    selected_step: int  # 0: the initial gains
+    selected_step: int  # 0: the initial values
     history: History
     scales: dict
-    state: TuneState  # the state after the last step
+    state: Any  # the method's state after the last step
+    method: str
+    rollouts: int  # training rollouts spent
+    skipped: int  # gradient steps skipped (non-finite) / backtracked (0 for CMA-ES)
+    backtracked: int
 
 
 def gains_report(problem: Problem, theta: dict) -> dict:
-    """Physical gains as plain Python, shaped like the config fields (lists per joint)."""
+    """Physical values as plain Python, shaped like the config fields (lists per joint)."""
     out = {}
     for p, g in problem.gains(theta).items():
         v = np.asarray(g, np.float64)
         base = config_lib.get_field(problem.cfg, p)
         out[p] = np.broadcast_to(v, (len(base),)).tolist() if isinstance(base, list) else float(v)
     return out
-
 
 
 def open_folder(problem: Problem, out, *, resume: bool = False, fresh: bool = False) -> io.RunFolder:
@@ -51,15 +54,17 @@ def open_folder(problem: Problem, out, *, resume: bool = False, fresh: bool = Fa
 
 def tune(problem: Problem, *, out: str | Path | io.RunFolder | None = None, resume: bool = False,
          fresh: bool = False, progress: bool = True, callback: Callable[[int, dict], None] | None = None) -> TuneResult:
-    """Run the gradient tuner; with ``out`` (a folder, or a :class:`~diffctrl.io.RunFolder`
-    already open) it checkpoints to ``out/checkpoint.npz`` every ``checkpoint_every`` steps and
-    ``resume=True`` continues from there exactly (a folder holding another run is refused,
-    ``fresh=True`` replaces it).
+    """Run the tuner of ``tune.method`` until ``tune.budget`` training rollouts are spent.
 
-    The validation loss (every ``val_every`` steps and at the end) is evaluated at the final
-    smoothing ``eps_end``, so values of different steps compare; with ``select = "best_val"``
-    the result is the step with the lowest one.  ``callback(step, row)`` is called after every
-    step (after the checkpoint is written).
+    With ``out`` (a folder, or a :class:`~diffctrl.io.RunFolder` already open) it checkpoints to
+    ``out/checkpoint.npz`` every ``checkpoint_every`` steps and ``resume=True`` continues from
+    there exactly (a folder holding another run is refused, ``fresh=True`` replaces it).
+
+    Every ``val_every`` steps and at the end the method's candidates (gradient: θ; population:
+    every member; CMA-ES: the mean and the best so far) are evaluated on the validation batch
+    (at the final smoothing ``eps_end`` for an explicit observer); with ``select = "best_val"``
+    the result is the validated point with the lowest loss.  ``callback(step, row)`` is called
+    after every step (after the checkpoint is written).
     """
     if out is None or isinstance(out, io.RunFolder):
         return _tune(problem, out, progress, callback)
@@ -67,54 +72,70 @@ def tune(problem: Problem, *, out: str | Path | io.RunFolder | None = None, resu
         return _tune(problem, folder, progress, callback)
 
 
+def _validator(problem: Problem, scales: dict):
+    s = problem.settings
+    sc = {k: jax.numpy.asarray(v, problem.dtype) for k, v in scales.items()}
+    f = jax.jit(jax.vmap(lambda th: batch_loss(problem, th, s.eps_end, sc, "val")[0]))
+    return lambda cands: np.asarray(f(cands), np.float64)
+
+
 def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callback) -> TuneResult:
     s = problem.settings
-    opt = make_optimizer(s)
-    theta0 = problem.theta({p: config_lib.get_field(problem.cfg, p) for p in problem.shapes})
-    state = init_state(opt, theta0)
+    theta0 = problem.initial_theta()
     ckpt = folder.path / CHECKPOINT if folder is not None else None
-    if folder is not None and folder.resumed and ckpt.exists():
-        state, scales, history = load_checkpoint(ckpt, problem, state)
+    resumed = folder is not None and folder.resumed and ckpt.exists()
+    # the scales live in the checkpoint: read them first (the method is built with them)
+    scales = read_scales(ckpt) if resumed else initial_scales(problem)
+    method: Method = make_method(problem, scales)
+    state = method.init(theta0)
+    if resumed:
+        state, scales, history = load_checkpoint(ckpt, problem, method)
     else:
-        scales, history = initial_scales(problem), History(problem)
-    scales_j = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items()}
-
-    step_fn = jax.jit(functools.partial(train_step, problem, opt, scales_j))
-    val_fn = jax.jit(lambda th, eps: batch_loss(problem, th, eps, scales_j, "val")[0])
+        history = History(problem)
+    validate = _validator(problem, scales)
     gains_fn = jax.jit(problem.gains)
+    n = method.n_steps
+    done = method.steps_done(state)
     bar = None
     # the bar is a message at INFO: off under `diffctrl -q` (the diffctrl logger above INFO)
     if progress and not logging.getLogger("diffctrl").level > logging.INFO:
         from tqdm.auto import tqdm
-        bar = tqdm(total=s.steps, initial=int(state.step), desc=f"tune ({problem.grad_mode})", unit="step")
-    last_val = history.rows["val_loss"][-1] if history.rows["val_loss"] else math.nan
-    for k in range(int(state.step), s.steps):
+        bar = tqdm(total=n, initial=done, desc=f"tune ({method.name})", unit="step")
+    last_val = next((v for v in reversed(history.rows["val_loss"]) if not math.isnan(v)), math.nan)
+    wall0 = history.rows["wall"][-1] if history.rows["wall"] else 0.0
+    val_rollouts = history.rows["val_rollouts"][-1] if history.rows["val_rollouts"] else 0.0
+    t_start = time.perf_counter()
+    for k in range(done, n):
         t0 = time.perf_counter()
-        state, info = step_fn(state)
-        info = jax.device_get(info)
+        state, info = method.step(state)
+        val, point = math.nan, method.current(state)
+        if s.val_batch and ((k + 1) % s.val_every == 0 or k + 1 == n):
+            cands = method.candidates(state)
+            vals = validate(cands)
+            val_rollouts += vals.size * s.val_batch
+            b = int(np.argmin(np.where(np.isfinite(vals), vals, np.inf)))
+            val, point, last_val = float(vals[b]), take(cands, b), float(vals[b])
         step_time = time.perf_counter() - t0
-        val = math.nan
-        if s.val_batch and ((k + 1) % s.val_every == 0 or k + 1 == s.steps):
-            val = float(val_fn(state.theta, s.eps_end))
-            last_val = val
-        row = dict(step=k + 1, loss=info.loss, val_loss=val, eps=info.eps, lr=info.lr, grad_norm=info.grad_norm,
-                   n_ok=info.n_ok, skipped=state.skipped, backtracked=state.backtracked, step_time=step_time)
-        history.append(row, jax.device_get(gains_fn(state.theta)))
-        if ckpt is not None and ((k + 1) % s.checkpoint_every == 0 or k + 1 == s.steps):
-            save_checkpoint(ckpt, problem, state, scales, history)
+        row = dict(step=k + 1, rollouts=(k + 1) * method.cost, val_rollouts=val_rollouts,
+                   wall=wall0 + time.perf_counter() - t_start, val_loss=val, step_time=step_time, **info)
+        history.append(row, jax.device_get(gains_fn(point)))
+        if ckpt is not None and ((k + 1) % s.checkpoint_every == 0 or k + 1 == n):
+            save_checkpoint(ckpt, problem, method, state, scales, history)
         if bar is not None:
-            bar.set_postfix(loss=f"{float(info.loss):.4g}", val=f"{last_val:.4g}", step_s=f"{step_time:.2f}",
-                            skipped=int(state.skipped), back=int(state.backtracked))
+            bar.set_postfix(loss=f"{info['loss']:.4g}", val=f"{last_val:.4g}", step_s=f"{step_time:.2f}",
+                            rollouts=(k + 1) * method.cost)
             bar.update(1)
         if callback is not None:
             callback(k + 1, row)
     if bar is not None:
         bar.close()
     val = np.asarray(history.rows["val_loss"], np.float64)
-    theta, chosen = state.theta, s.steps
+    theta, chosen = method.current(state), len(val)
     if s.select == "best_val" and np.isfinite(val).any():
         chosen = int(np.nanargmin(val)) + 1
         theta = problem.theta({p: history.gains[p][chosen - 1] for p in problem.shapes})
+    last = {k: int(history.rows[k][-1]) if history.rows[k] else 0 for k in ("skipped", "backtracked", "rollouts")}
     return TuneResult(gains=gains_report(problem, theta), initial_gains=gains_report(problem, theta0),
-                      theta=theta, selected_step=chosen, history=history, scales=scales, state=state)
-
+                      theta=theta, selected_step=chosen, history=history, scales=scales, state=state,
+                      method=method.name, rollouts=last["rollouts"], skipped=last["skipped"],
+                      backtracked=last["backtracked"])

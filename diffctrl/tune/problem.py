@@ -14,7 +14,7 @@ import numpy as np
 from diffctrl import config as config_lib
 from diffctrl import core, scenarios
 from diffctrl.config import ConfigError
-from diffctrl.tune.params import RESERVED, parametrise, positive, positive_inverse
+from diffctrl.tune.params import RESERVED, parametrise
 from diffctrl.tune.settings import FORWARD_MAX_PARAMS, Settings, parse_settings
 
 
@@ -31,30 +31,35 @@ class Problem(NamedTuple):
     loop_reverse: core.Loop  # tuning rollouts, checkpointed scan
     loop_eval: core.Loop  # evaluation rollouts (exact observer as configured)
     shapes: dict  # path -> shape of θ[path]: (n,) per joint, () shared
-    k_lo: dict  # path -> lower bound added to the positive part (k_a only)
+    k_lo: dict  # path -> the barrier bound's floor max|x_d| + margin (k_a only)
     spec: scenarios.Spec
     sets: dict  # "train" | "val" | "eval" -> (scenario values (B, ...), rollout keys (B, 2))
     weights: dict
     grad_mode: str  # "forward" | "reverse" (auto resolved)
     dtype: Any
+    maps: dict  # path -> params.FieldMap (θ <-> physical value)
 
     @property
     def n_params(self) -> int:
         return sum(math.prod(s) for s in self.shapes.values())
 
     def gains(self, theta: dict) -> dict:
-        """θ -> physical gains {path: value}: positive, and k_a >= max|x_d| + margin."""
-        tr = self.settings.transform
-        return {p: self.k_lo.get(p, 0.0) + positive(tr, theta[p]) for p in self.shapes}
+        """θ -> physical values {path: value} (traceable): within each field's bounds, and
+        k_a > max|x_d| + margin (:mod:`diffctrl.tune.params`)."""
+        return {p: self.maps[p].forward(theta[p]) for p in self.shapes}
 
     def theta(self, gains: dict) -> dict:
-        """Physical gains -> θ (the inverse of :meth:`gains`)."""
+        """Physical values -> θ (the inverse of :meth:`gains`; host side)."""
         out = {}
         for p, shape in self.shapes.items():
-            g = np.asarray(gains[p], np.float64) - np.asarray(self.k_lo.get(p, 0.0))
-            g = g if shape else np.asarray(g).reshape(-1)[0]
-            out[p] = jnp.asarray(positive_inverse(self.settings.transform, g), self.dtype)
+            g = np.asarray(gains[p], np.float64)
+            g = g if shape else g.reshape(-1)[0]
+            out[p] = jnp.asarray(self.maps[p].inverse(g), self.dtype)
         return out
+
+    def initial_theta(self) -> dict:
+        """θ of the config's own values (the start of every method)."""
+        return self.theta({p: config_lib.get_field(self.cfg, p) for p in self.shapes})
 
 
 def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
@@ -73,11 +78,14 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
     spec = scenarios.parse(base, settings.vary, where="tune.vary")
     reserved = set(RESERVED)
     for path in spec.paths:
-        if path in settings.gains or path in reserved:
-            raise ConfigError(f"tune.vary.{path!r}: a tuned or tuner-controlled field cannot be varied")
-        if path.startswith("reference.") and "controller.k_a" in settings.gains:
+        if path in settings.paths:
+            raise ConfigError(f"tune.fields: {path} is varied by tune.vary too: a field is tuned or drawn, "
+                              f"not both (it cannot be varied)")
+        if path in reserved:
+            raise ConfigError(f"tune.vary.{path!r}: a tuner-controlled field cannot be varied")
+        if path.startswith("reference.") and "controller.k_a" in settings.paths:
             raise ConfigError(f"tune.vary.{path!r}: k_a cannot be kept feasible when the reference varies")
-    shapes, k_lo = parametrise(base, cfg_train, settings, dtype)
+    shapes, maps, k_lo = parametrise(base, cfg_train, settings, dtype)
 
     # static loops that cover every draw (actuator.inverse_span raised to the widest tau_max)
     loop_f = config_lib.build_loop(scenarios.static_config(cfg_train, spec))
@@ -104,5 +112,5 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
     return Problem(settings=settings, cfg=base, cfg_train=cfg_train, loop_forward=loop_f,
                    loop_reverse=loop_r, loop_eval=loop_e, shapes=shapes, k_lo=k_lo,
                    spec=spec, sets=sets,
-                   weights=dict(settings.weights), grad_mode=mode, dtype=dtype)
+                   weights=dict(settings.weights), grad_mode=mode, dtype=dtype, maps=maps)
 

@@ -1,5 +1,11 @@
-"""The ``[tune]`` table: its schema, the loss ingredients, the optimiser choices, and
-:func:`parse_settings` (one-line :class:`ConfigError` naming ``tune.<key>``)."""
+"""The ``[tune]`` table: its schema, the loss ingredients, the optimiser and method choices, and
+:func:`parse_settings` (one-line :class:`ConfigError` naming ``tune.<key>``).
+
+``tune.fields`` lists what is tuned: each entry a field name (``"controller.k1"``) or an inline
+table ``{field = "controller.gamma", scale = "log" | "linear", low = ..., high = ...}``
+(:class:`FieldSpec`); the entries are checked against the config's fields by
+:func:`diffctrl.tune.params.parametrise`.  ``tune.method`` picks the tuner
+(:mod:`diffctrl.tune.methods`), ``tune.budget`` the training rollouts of the whole run."""
 from __future__ import annotations
 
 import dataclasses
@@ -24,6 +30,8 @@ OPTIMIZERS = {
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
 GRAD_MODES = ("auto", "forward", "reverse")
 TRANSFORMS = ("log", "softplus")
+METHODS = ("gradient", "cmaes", "population")
+SCALES = ("log", "linear")
 # Forward mode's cost grows with the number of parameters (2.3x a forward batch for 1, 3.9x for
 # 8, 5.5x for 16), reverse mode's does not (7.0x with sqrt(n) segments, 5.6x with per-step
 # remat): on 2 CPU cores forward mode is the faster up to ~20 parameters
@@ -37,8 +45,12 @@ EPS_FLOOR = 2.0
 TRUST_GROWTH = 1.1
 
 SCHEMA = {
+    "method": Field("str", "gradient", choices=METHODS,
+                    doc="gradient (optax), cmaes (the cma package) or population (vmapped gradient restarts)"),
+    "budget": Field("int", 0, nonneg=True,
+                    doc="training rollouts of the whole run (0: steps x batch); every method stops within it"),
     "per_joint": Field("bool", True, doc="one gain per joint (else one shared value)"),
-    "transform": Field("str", "log", choices=TRANSFORMS),
+    "transform": Field("str", "log", choices=TRANSFORMS, doc="map of an unbounded log-scale field: exp or softplus"),
     "k_a_margin": Field("float", 0.1, positive=True, doc="k_a >= max|x_d| + margin (rad)"),
     "steps": Field("int", 150, positive=True),
     "batch": Field("int", 8, positive=True, doc="training scenarios (fixed batch)"),
@@ -61,19 +73,71 @@ SCHEMA = {
     "select": Field("str", "best_val", choices=("best_val", "last"),
                     doc="result: the step with the lowest validation loss, or the last step"),
 }
+# [tune.cmaes] and [tune.population]: the methods' own keys.
+CMAES_SCHEMA = {
+    "popsize": Field("int", 0, nonneg=True, doc="candidates per generation (0: CMA-ES's 4 + 3 ln(dim))"),
+    "sigma0": Field("float", 0.3, positive=True, doc="initial step size in theta (log-gain: a factor e^0.3)"),
+    "seed": Field("int", 1, ge=1, lt=2**32, doc="the search's random seed (replayed on --resume)"),
+}
+POPULATION_SCHEMA = {
+    "size": Field("int", 8, positive=True, doc="gradient descents run side by side (member 0 starts at the config)"),
+    "spread": Field("float", 0.3, nonneg=True, doc="std of the other members' start around the config, in theta"),
+    "seed": Field("int", 1, nonneg=True, lt=2**32, doc="seed of the start perturbations"),
+}
 DEFAULT_WEIGHTS = {"rmse_steady": 1.0, "effort": 0.001, "overload": 0.002, "chatter": 0.01}
 REPORTED = ("mae_steady_deg", "tau_peak", "status")
 
 
 @dataclasses.dataclass(frozen=True)
+class FieldSpec:
+    """One entry of ``tune.fields``: the field, its scale (None: the default, see
+    :func:`diffctrl.tune.params.parametrise`) and optional bounds (None: unbounded)."""
+
+    path: str
+    scale: str | None = None
+    low: float | None = None
+    high: float | None = None
+
+
+def _field_spec(entry) -> FieldSpec:
+    if isinstance(entry, str):
+        return FieldSpec(entry)
+    if not isinstance(entry, dict) or not isinstance(entry.get("field"), str):
+        raise ConfigError(f"tune.fields: each entry is a field name or {{field = ..., scale = ..., low = ..., "
+                          f"high = ...}}, got {entry!r}")
+    unknown = set(entry) - {"field", "scale", "low", "high"}
+    if unknown:
+        raise ConfigError(f"tune.fields: unknown key {sorted(unknown)[0]!r} in {entry!r} (known: field, scale, low, high)")
+    path, scale = entry["field"], entry.get("scale")
+    if scale is not None and scale not in SCALES:
+        raise ConfigError(f"tune.fields: {path} scale must be \"log\" or \"linear\", got {scale!r}")
+    bounds = {}
+    for k in ("low", "high"):
+        v = entry.get(k)
+        if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)):
+            raise ConfigError(f"tune.fields: {path} {k} must be a finite number, got {v!r}")
+        bounds[k] = None if v is None else float(v)
+    if (bounds["low"] is None) != (bounds["high"] is None):
+        raise ConfigError(f"tune.fields: {path} needs both low and high (or neither), got {entry!r}")
+    if bounds["low"] is not None and not bounds["low"] < bounds["high"]:
+        raise ConfigError(f"tune.fields: {path} low = {bounds['low']} must be below high = {bounds['high']}")
+    return FieldSpec(path, scale, bounds["low"], bounds["high"])
+
+
+@dataclasses.dataclass(frozen=True)
 class Settings:
     """The validated ``[tune]`` table: the keys of :data:`SCHEMA` (defaults and meaning there)
-    and the sub-tables gains, weights, run and vary.  Build it with :func:`parse_settings`."""
+    and the sub-tables fields, weights, run, vary, cmaes and population.  Build it with
+    :func:`parse_settings`."""
 
-    gains: tuple[str, ...]
+    fields: tuple[FieldSpec, ...]
     weights: tuple[tuple[str, float], ...]
     run: tuple[tuple[str, Any], ...]  # overrides of [run] for the tuning rollouts
     vary: dict = dataclasses.field(compare=False, hash=False)  # raw scenario spec
+    cmaes: tuple[tuple[str, Any], ...]  # [tune.cmaes], validated against CMAES_SCHEMA
+    population: tuple[tuple[str, Any], ...]  # [tune.population], against POPULATION_SCHEMA
+    method: str
+    budget: int
     per_joint: bool
     transform: str
     k_a_margin: float
@@ -96,16 +160,35 @@ class Settings:
     fail_penalty: float
     select: str
 
+    @property
+    def paths(self) -> tuple[str, ...]:
+        """The tuned fields' names, in the order of ``tune.fields``."""
+        return tuple(f.path for f in self.fields)
+
+    gains = paths  # the former name (``tune.gains``)
+
+    def total_budget(self) -> int:
+        """Training rollouts of the whole run: ``budget``, or ``steps`` x ``batch`` when 0."""
+        return self.budget or self.steps * self.batch
+
 
 def parse_settings(raw: dict | None) -> Settings:
     """Validate a raw ``[tune]`` table; one-line :class:`ConfigError` naming ``tune.<key>``."""
     raw = {} if raw is None else raw
-    sec = config_lib.validate_section("tune", raw, SCHEMA, None, allow_sub=("gains", "weights", "run", "vary"))
-    gains = sec.pop("gains", list(DEFAULT_GAINS))
-    if not (isinstance(gains, list) and gains and all(isinstance(g, str) for g in gains)):
-        raise ConfigError(f"tune.gains must be a non-empty list of field names, got {gains!r}")
-    if len(set(gains)) != len(gains):
-        raise ConfigError(f"tune.gains lists a field twice, got {gains!r}")
+    if "gains" in raw:
+        raise ConfigError(f"tune.gains was renamed tune.fields (same meaning for a list of names), got "
+                          f"tune.gains = {raw['gains']!r}")
+    subs = ("fields", "weights", "run", "vary", "cmaes", "population")
+    sec = config_lib.validate_section("tune", raw, SCHEMA, None, allow_sub=subs)
+    entries = sec.pop("fields", list(DEFAULT_GAINS))
+    if not (isinstance(entries, list) and entries):
+        raise ConfigError(f"tune.fields must be a non-empty list of field names or tables, got {entries!r}")
+    fields = tuple(_field_spec(e) for e in entries)
+    paths = [f.path for f in fields]
+    if len(set(paths)) != len(paths):
+        raise ConfigError(f"tune.fields lists a field twice, got {paths!r}")
+    methods = {name: tuple(config_lib.validate_section(f"tune.{name}", sec.pop(name, {}), schema, None).items())
+               for name, schema in (("cmaes", CMAES_SCHEMA), ("population", POPULATION_SCHEMA))}
     weights = sec.pop("weights", DEFAULT_WEIGHTS)
     if not isinstance(weights, dict) or not weights:
         raise ConfigError(f"tune.weights must be a table of metric = weight, got {weights!r}")
@@ -130,6 +213,6 @@ def parse_settings(raw: dict | None) -> Settings:
         raise ConfigError(f"tune.lr_end = {sec['lr_end']} must be <= tune.lr = {sec['lr']}")
     if sec["schedule"] == "warmup_cosine" and sec["warmup"] >= sec["steps"]:
         raise ConfigError(f"tune.warmup = {sec['warmup']} must be below tune.steps = {sec['steps']}")
-    return Settings(gains=tuple(gains), weights=tuple((k, float(v)) for k, v in weights.items()),
+    return Settings(fields=fields, **methods, weights=tuple((k, float(v)) for k, v in weights.items()),
                     run=tuple(run.items()), vary=vary, **sec)
 
