@@ -87,8 +87,9 @@ def tracking(path, before, after, steady_start: float, labels=("paper gains", "t
     _save(fig, path)
 
 
-def tuner_comparison(path, curves: dict) -> None:
-    """Best loss so far against rollouts used and against wall-clock, one curve per tuner.
+def tuner_comparison(path, curves: dict, ylabel: str = "best training loss so far") -> None:
+    """Best loss so far (or any score, ``ylabel``) against rollouts used and against
+    wall-clock, one curve per tuner.
 
     ``curves``: name -> dict(rollouts=..., seconds=..., best=...).
     """
@@ -97,7 +98,7 @@ def tuner_comparison(path, curves: dict) -> None:
     for name, c in curves.items():
         ax1.semilogy(c["rollouts"], c["best"], label=name)
         ax2.semilogy(c["seconds"], c["best"], label=name)
-    ax1.set(xscale="log", xlabel="rollouts used", ylabel="best training loss so far")
+    ax1.set(xscale="log", xlabel="training rollouts used", ylabel=ylabel)
     ax2.set(xscale="log", xlabel="wall-clock (s)")
     ax1.legend()
     _save(fig, path)

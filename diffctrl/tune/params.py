@@ -81,7 +81,11 @@ def positive_inverse(transform: str, g):
 
 
 def _num(x) -> str:
-    return config_lib.schema.fmt(float(x)) if np.ndim(x) == 0 else str(np.round(np.asarray(x, float), 6).tolist())
+    """A number (or a per-joint list) as the config would write it: 100, 0.5, [2.1, 3]."""
+    if np.ndim(x):
+        return "[" + ", ".join(_num(v) for v in np.ravel(x)) + "]"
+    x = float(x)
+    return str(int(x)) if x.is_integer() and abs(x) < 1e15 else repr(round(x, 6))
 
 
 def lookup_schema(cfg: dict, path: str):

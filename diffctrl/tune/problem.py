@@ -85,6 +85,10 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
             raise ConfigError(f"tune.vary.{path!r}: a tuner-controlled field cannot be varied")
         if path.startswith("reference.") and "controller.k_a" in settings.paths:
             raise ConfigError(f"tune.vary.{path!r}: k_a cannot be kept feasible when the reference varies")
+    tuned_ref = [p for p in settings.paths if p.startswith("reference.")]
+    if tuned_ref and "controller.k_a" in settings.paths:
+        raise ConfigError(f"tune.fields: {tuned_ref[0]} is tuned with controller.k_a, which is kept feasible "
+                          f"against the config's reference: tune one of them")
     shapes, maps, k_lo = parametrise(base, cfg_train, settings, dtype)
 
     # static loops that cover every draw (actuator.inverse_span raised to the widest tau_max)
