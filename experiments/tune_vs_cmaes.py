@@ -1,14 +1,16 @@
 """Gradient, population-of-gradients and CMA-ES tuning at equal budget on the exact objective:
 held-out quality against training rollouts and against wall-clock.
 
-    python experiments/tune_vs_cmaes.py [--config diffctrl/configs/tune_two_link.toml] [--budget N]
-        [--methods gradient,population,cmaes] [--set KEY=VALUE ...] [--tag NAME]
+    PYTHONPATH=. python experiments/tune_vs_cmaes.py [--config diffctrl/configs/tune_two_link.toml]
+        [--budget N] [--cmaes-budget M] [--methods gradient,population,cmaes] [--set KEY=VALUE ...] [--tag NAME]
 
 Every method runs ``diffctrl.tune.tune`` on the same problem (the config's training, validation
 and evaluation scenarios, loss and exact implicit-observer loop) with ``tune.method`` set and
-``tune.budget`` = N training rollouts (default: the config's own steps x batch), so the
-accounting is the driver's (history: cumulative training rollouts and wall time, compilation
-included).  At every validation step the point a user would get if the run stopped there (the
+``tune.budget`` = N training rollouts (default: the config's own steps x batch; CMA-ES: M, e.g.
+3 N, so that the 1/3 question can be asked — CMA-ES has no budget-dependent schedule, so its
+curve up to N is that of a run with budget N), so the accounting is the driver's (history: cumulative training rollouts and wall time, compilation
+included).  Validation runs every ``tune.val_every`` x ``tune.batch`` training rollouts for
+every method (rounded to whole steps of that method).  At every validation step the point a user would get if the run stopped there (the
 best by validation so far) is run on the held-out evaluation batch (the config's own [run]: the
 full 20 s case, exact loop); its held-out score is the larger of the two joints' mean steady MAE
 (deg), or "fail" unless every held-out rollout is ok.  Target: the gradient-based methods reach
@@ -36,6 +38,7 @@ import numpy as np  # noqa: E402
 from diffctrl import config, io  # noqa: E402
 from diffctrl import tune as tuning  # noqa: E402
 from diffctrl.plots import tune as plots  # noqa: E402
+from diffctrl.tune.methods import method_class  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -63,7 +66,7 @@ def selected_points(problem, res):
             continue
         if v < best:
             best, pick = v, i
-        pts.append((i + 1, rows["rollouts"][i], rows["wall"][i], {p: res.history.gains[p][pick] for p in problem.shapes}))
+        pts.append((i + 1, rows["rollouts"][i], rows["wall"][i], pick))
     return pts
 
 
@@ -80,6 +83,7 @@ def main():
     ap.add_argument("--config", default=str(config.packaged_config("tune_two_link.toml")))
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--budget", type=int, default=0, help="training rollouts per method (0: the config's)")
+    ap.add_argument("--cmaes-budget", type=int, default=0, help="CMA-ES's budget (0: --budget)")
     ap.add_argument("--methods", default="gradient,population,cmaes")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--load-note", default="", help="recorded with the timings, e.g. 'loaded: 4 jobs on 2 cores'")
@@ -90,13 +94,22 @@ def main():
     curves, runs, t_all = {}, {}, time.perf_counter()
     problem = None
     for method in args.methods.split(","):
-        sets = args.set + [f'tune.method="{method}"'] + ([f"tune.budget={args.budget}"] if args.budget else [])
+        budget = args.cmaes_budget if method == "cmaes" and args.cmaes_budget else args.budget
+        sets = args.set + [f'tune.method="{method}"'] + ([f"tune.budget={budget}"] if budget else [])
         cfg = config.validate(config.load_raw(args.config, sets), extra_sections=("tune",))
+        problem = tuning.make_problem(cfg)
+        s = problem.settings  # validation every val_every x batch rollouts, in this method's steps
+        cost = method_class(method).step_cost(problem)
+        every = max(1, round(s.val_every * s.batch / cost))
+        cfg = config.validate(config.load_raw(args.config, sets + [f"tune.val_every={every}"]),
+                              extra_sections=("tune",))
         problem = tuning.make_problem(cfg)
         print(f"\n{method}: budget {problem.settings.total_budget()} training rollouts", flush=True)
         res = tuning.tune(problem, progress=True)
         pts = selected_points(problem, res)
-        evals = held_out(problem, [g for *_, g in pts])
+        picks = sorted({p[3] for p in pts})  # distinct selected steps, each evaluated once
+        ev = dict(zip(picks, held_out(problem, [{p: res.history.gains[p][i] for p in problem.shapes} for i in picks])))
+        evals = [ev[p[3]] for p in pts]
         curves[method] = dict(rollouts=[p[1] for p in pts], seconds=[p[2] for p in pts],
                               score=[e["score"] for e in evals], step=[p[0] for p in pts])
         runs[method] = dict(rollouts=res.rollouts, wall=res.history.rows["wall"][-1], selected_step=res.selected_step,

@@ -61,7 +61,7 @@ from diffctrl.tune.evaluate import evaluate, report, tuned_config
 from diffctrl.tune.loss import batch_loss, initial_scales, rollout_loss, smoothing, value_and_grad
 from diffctrl.tune.optim import (BacktrackState, StepInfo, TuneState, backtrack_on_failure, eps_schedule,
                                  init_state, make_optimizer, make_schedule, train_step)
-from diffctrl.tune.methods import Gradient, Method, Population, make_fitness, make_method
+from diffctrl.tune.methods import Gradient, Method, Population, make_fitness, make_method, method_class
 from diffctrl.tune.params import FieldMap
 from diffctrl.tune.problem import Problem, make_problem
 from diffctrl.tune.settings import (CMAES_SCHEMA, DEFAULT_GAINS, DEFAULT_WEIGHTS, EPS_FLOOR, FORWARD_MAX_PARAMS,
@@ -71,7 +71,7 @@ from diffctrl.tune.settings import (CMAES_SCHEMA, DEFAULT_GAINS, DEFAULT_WEIGHTS
 
 __all__ = [
     "CMAES_SCHEMA", "FieldMap", "FieldSpec", "Gradient", "METHODS", "Method", "POPULATION_SCHEMA", "Population",
-    "SCALES", "TIMING_KEYS", "make_fitness", "make_method",
+    "SCALES", "TIMING_KEYS", "make_fitness", "make_method", "method_class",
     "BacktrackState", "DEFAULT_GAINS", "DEFAULT_WEIGHTS", "EPS_FLOOR", "FORWARD_MAX_PARAMS", "GRAD_MODES",
     "HISTORY_KEYS", "History", "LOSS_METRICS", "OPTIMIZERS", "Problem", "SCHEDULES", "SCHEMA", "Settings",
     "StepInfo", "TRANSFORMS", "TRUST_GROWTH", "TuneResult", "TuneState", "backtrack_on_failure", "batch_loss",

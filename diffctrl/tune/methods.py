@@ -182,13 +182,18 @@ def make_fitness(problem: Problem, scales: dict):
     return jax.jit(jax.vmap(one)), unravel
 
 
+def method_class(name: str) -> type:
+    """The class of ``tune.method = name``."""
+    from diffctrl.tune.cmaes import CMAES
+
+    return {"gradient": Gradient, "population": Population, "cmaes": CMAES}[name]
+
+
 def make_method(problem: Problem, scales: dict) -> Method:
     """The method of ``tune.method``, with the steps that ``tune.budget`` allows (a method takes
     a step only while its cost still fits: each uses budget - (budget mod cost) rollouts)."""
-    from diffctrl.tune.cmaes import CMAES
-
     s = problem.settings
-    cls = {"gradient": Gradient, "population": Population, "cmaes": CMAES}[s.method]
+    cls = method_class(s.method)
     cost = cls.step_cost(problem)
     budget = s.total_budget()
     n_steps = budget // cost
