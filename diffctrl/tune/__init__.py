@@ -1,15 +1,22 @@
-"""Gain tuning by gradient through batches of closed-loop rollouts.
+"""Tuning config fields over batches of closed-loop rollouts: by gradient, by a population of
+gradient descents, or by CMA-ES, all on the same objective, scenarios and budget.
 
-What is tuned: positive gains of the observer and the controller, per joint or shared: the state
-observer gains l1, l2, l3 (Eq. (11)/(52)), the NDO gains c1, c2 (Eq. (53)), the barrier bound
-k_a (Eq. (27)), k1 (Eq. (32)) and K (Eq. (38)).  The optimiser works on unconstrained θ:
+What is tuned: ``tune.fields``, any numeric non-static field of any section and any plant /
+controller kind (default: the fields declared ``tunable``: the state observer gains l1, l2, l3
+(Eq. (11)/(52)), the NDO gains c1, c2 (Eq. (53)), the barrier bound k_a (Eq. (27)), k1 (Eq. (32))
+and K (Eq. (38))), per joint or shared.  Every method moves one unconstrained θ
+(:mod:`~diffctrl.tune.params`, ``Problem.gains`` / ``Problem.theta``): a log-scale field is
+g = exp(θ) (or softplus), a linear one g = s·θ, a bounded one stays in [low, high] through a
+logistic map; the barrier bound is k_a = k_lo + exp(θ), k_lo = max_t |x_d(t)| + ``k_a_margin``
+over the longer of the tuning and evaluation horizons, so the BLF feasibility condition
+|x_d| < k_a of Eq. (27) holds for every θ.  When the config's output constraint is the default
+(task.constraint = k_a) it follows the tuned k_a, so a breach of the barrier is a breach of the task.
 
-* a positive gain is g = exp(θ) (``transform = "log"``) or softplus(θ);
-* the barrier bound is k_a = k_lo + exp(θ) (or softplus), k_lo = max_t |x_d(t)| + ``k_a_margin``
-  over the longer of the tuning and evaluation horizons, so the BLF feasibility condition
-  |x_d| < k_a of Eq. (27) holds for every θ.  When the config's output constraint is the
-  default (task.constraint = k_a) it follows the tuned k_a, so a breach of the barrier is a
-  breach of the task.
+How (``tune.method``, :mod:`~diffctrl.tune.methods`): ``gradient`` (optax, below),
+``population`` (``tune.population.size`` such descents from perturbed starts, one vmapped step)
+or ``cmaes`` (the ``cma`` package, each generation one vmapped batch).  The driver
+(:func:`tune`) runs the method until ``tune.budget`` training rollouts are spent, validates its
+candidates every ``val_every`` steps and returns the best by validation.
 
 The loss of one rollout is a weighted sum of its metrics (:mod:`diffctrl.metrics`), each divided
 by its mean over the training batch at the initial gains, so the weights are dimensionless and
@@ -35,10 +42,13 @@ batch reported every ``val_every`` steps, and a held-out evaluation batch run at
 evaluation config (the config file's own ``[run]``, with the exact observer).  Rollout i of a
 set draws its scenario from fold_in(set_key, i), so any rollout can be re-run alone.
 
-Tuning rollouts use ``[tune.run]`` (a shorter horizon / coarser dt than the evaluation) and the
-smooth observer (``observer.smooth = true``), whose time scale ``observer.eps`` is annealed
-geometrically from ``eps_start`` to ``eps_end`` and never below 2·dt·max(l_i) (the explicit-Euler
-stability limit of the smoothed observer, see :mod:`diffctrl.observers.levant`).
+Tuning rollouts use ``[tune.run]`` (a shorter horizon / coarser dt than the evaluation).  With
+the implicit observer (``observer.discretization = "implicit"``, the packaged config) they run
+the exact loop, the same one the evaluation uses, for every method.  Only an explicit-observer
+config trains on the smooth observer (``observer.smooth = true``), whose time scale
+``observer.eps`` is annealed geometrically from ``eps_start`` to ``eps_end`` and never below
+2·dt·max(l_i) (the explicit-Euler stability limit of the smoothed observer, see
+:mod:`diffctrl.observers.levant`).
 
 Gradients: reverse mode (``jax.value_and_grad`` through ``lax.scan`` with ``jax.checkpoint``
 on segments of S steps, memory ∝ n/S + S: S ≈ √n by default, ``segment = 1`` remats every
@@ -50,8 +60,9 @@ forward mode up to :data:`FORWARD_MAX_PARAMS` parameters and reverse mode above 
 The package, one module per job: :mod:`~diffctrl.tune.settings` (the ``[tune]`` schema),
 :mod:`~diffctrl.tune.params` (parametrisation), :mod:`~diffctrl.tune.problem`,
 :mod:`~diffctrl.tune.loss`, :mod:`~diffctrl.tune.optim` (optax chain + the backtracking
-transformation), :mod:`~diffctrl.tune.checkpoint`, :mod:`~diffctrl.tune.driver` (:func:`tune`)
-and :mod:`~diffctrl.tune.evaluate`.
+transformation), :mod:`~diffctrl.tune.methods` and :mod:`~diffctrl.tune.cmaes` (the tuners),
+:mod:`~diffctrl.tune.checkpoint`, :mod:`~diffctrl.tune.driver` (:func:`tune`) and
+:mod:`~diffctrl.tune.evaluate`.
 """
 from __future__ import annotations
 
