@@ -142,7 +142,7 @@ def main():
             print(f"  {m}: {msg}")
     plots.tuner_comparison(out / f"{name}.png", {m: dict(rollouts=c["rollouts"], seconds=c["seconds"],
                                                         best=c["score"]) for m, c in curves.items()},
-                           ylabel="held-out score (deg): max joint mean steady MAE")
+                           ylabel="held-out score (deg)")
     io.write_json(out / f"{name}.json", {"config": problem.cfg, "tune": args.set, "versions": io.versions(),
                                          "args": vars(args), "load_note": args.load_note, "initial": initial,
                                          "runs": runs, "curves": curves, "verdict": verdict,
