@@ -10,7 +10,7 @@ from diffctrl import config
 from diffctrl import tune as tuning
 from diffctrl.tune.params import FieldMap
 
-from test_tune import TINY, TUNE_TOML, make, theta0
+from test_tune import make, theta0
 
 pytestmark = pytest.mark.usefixtures("x64_module")
 

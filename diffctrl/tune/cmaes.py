@@ -1,4 +1,4 @@
-"""CMA-ES (the ``cma`` package, optional extra ``cmaes``) as a :class:`~diffctrl.tune.methods.Method`.
+"""CMA-ES (the ``cma`` package, optional extra ``cmaes``) as a :class:`~diffctrl.tune.base.Method`.
 
 Each generation's ``popsize`` candidates (flat θ) are evaluated as ONE jitted vmapped batch of
 popsize x batch training rollouts (forward only).  The state is plain data: every generation's
@@ -15,7 +15,7 @@ from jax.flatten_util import ravel_pytree
 
 from diffctrl.config import ConfigError
 from diffctrl.errors import CheckpointError
-from diffctrl.tune.methods import Method, default_popsize, make_fitness
+from diffctrl.tune.base import Method, default_popsize, make_fitness
 from diffctrl.tune.problem import Problem
 
 # a candidate whose loss is not finite (cannot happen with the failure penalty, kept as a guard)

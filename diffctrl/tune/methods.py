@@ -20,50 +20,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from diffctrl.config import ConfigError
-from diffctrl.tune.loss import batch_loss
+from diffctrl.tune.base import Method, default_popsize, make_fitness, stack, take  # noqa: F401 (re-exported)
+from diffctrl.tune.cmaes import CMAES
 from diffctrl.tune.optim import TuneState, init_state, make_optimizer, train_step
 from diffctrl.tune.problem import Problem
-
-
-def stack(thetas: list[dict]) -> dict:
-    return jax.tree.map(lambda *x: jnp.stack(x), *thetas)
-
-
-def take(theta: dict, i: int) -> dict:
-    return jax.tree.map(lambda x: x[i], theta)
-
-
-class Method:
-    """Base: the problem, the loss scales (as arrays) and the step count; see the module doc."""
-
-    name = ""
-    cost = 0  # training rollouts per step
-
-    def __init__(self, problem: Problem, scales: dict, n_steps: int):
-        self.problem, self.n_steps = problem, n_steps
-        self.scales = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items()}
-
-    def _leaves(self, state) -> dict:
-        return {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
-
-    def _unleaves(self, arrays: dict, template):
-        leaves, treedef = jax.tree.flatten(template)
-        if len(arrays) != len(leaves):
-            raise ValueError(f"{len(arrays)} state entries, expected {len(leaves)}")
-        out = []
-        for i, x in enumerate(leaves):
-            a = np.asarray(arrays[str(i)])
-            if a.shape != np.shape(x):
-                raise ValueError(f"a state entry has shape {a.shape}, expected {np.shape(x)}")
-            out.append(jnp.asarray(a, x.dtype))
-        return jax.tree.unflatten(treedef, out)
 
 
 class Gradient(Method):
@@ -167,25 +133,8 @@ class Population(Method):
         return self._unleaves(arrays, self._template)
 
 
-def make_fitness(problem: Problem, scales: dict):
-    """Jitted (X (C, dim) flat θ) -> (training loss (C,), ok rollouts (C,)): C x batch rollouts
-    as one vmapped batch, forward only, at the final smoothing (unused by the exact loop)."""
-    from jax.flatten_util import ravel_pytree
-
-    _, unravel = ravel_pytree(problem.initial_theta())
-    eps = problem.settings.eps_end
-
-    def one(x):
-        loss, (ok, _) = batch_loss(problem, unravel(x), eps, scales, "train")
-        return loss, jnp.sum(ok)
-
-    return jax.jit(jax.vmap(one)), unravel
-
-
 def method_class(name: str) -> type:
     """The class of ``tune.method = name``."""
-    from diffctrl.tune.cmaes import CMAES
-
     return {"gradient": Gradient, "population": Population, "cmaes": CMAES}[name]
 
 
@@ -215,6 +164,3 @@ Gradient.step_cost = staticmethod(_gradient_cost)
 Population.step_cost = staticmethod(_population_cost)
 
 
-def default_popsize(dim: int) -> int:
-    """CMA-ES's default population, 4 + floor(3 ln dim)."""
-    return 4 + int(math.floor(3 * math.log(dim)))
