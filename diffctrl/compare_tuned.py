@@ -17,10 +17,10 @@ per method the list of its own tuned fields; each fact is declared once::
 
 A method's tuning problem is :func:`diffctrl.tune.make_problem` of its compare config (the base
 case with ``loop`` applied, its controller and observer) plus ``tune = [compare.tune]`` with
-``gains = fields + tune_fields``: the scenario sets (train / val / held-out eval) are drawn from the
+``fields = [compare.tune] fields + tune_fields``: the scenario sets (train / val / held-out eval) are drawn from the
 same spec and seed, so they are the same scenarios for every method.  Fields declared >= 0
-(adaptation gains, PD gains) are tuned in log space like the > 0 ones (:func:`_nonneg_as_log`, an
-adapter until the tuner takes ``scale = "log"`` per field).
+(adaptation gains, PD gains) are tuned in log space like the > 0 ones (the tuner's default
+scale for a positive value).
 
 Folder ``OUT`` (a :class:`diffctrl.io.RunFolder` of the shared case and tuner settings):
 ``tune/<method>/`` is that method's tuning run (checkpoint, resumable: a killed run continues
@@ -29,7 +29,6 @@ the tuned gains and provenance) are rebuilt from them on every run.
 """
 from __future__ import annotations
 
-import contextlib
 import copy
 import logging
 import re
@@ -43,8 +42,6 @@ import numpy as np
 from diffctrl import compare, config, io
 from diffctrl import tune as tuning
 from diffctrl.config import ConfigError
-from diffctrl.spec import Field
-from diffctrl.tune import params as tune_params
 
 _log = logging.getLogger(__name__)
 
@@ -73,39 +70,18 @@ class Plan(NamedTuple):
 # Config.
 
 
-@contextlib.contextmanager
-def _nonneg_as_log():
-    """Adapter on today's tuner (which takes only fields declared > 0): a float field declared
-    >= 0 whose configured value is > 0 (gamma, K_v, K_D, Kp, Kd, k_s, kappa) is handed to it as
-    declared > 0, so it is tuned in log space, g = exp(θ) > 0: inside its declared bound.  A zero
-    value stays refused ("not a positive gain").  Drop this once the tuner's ``fields`` entries
-    take ``scale = "log"``."""
-    original = tune_params.lookup_schema
-
-    def lookup(cfg, path):
-        f = original(cfg, path)
-        if f.nonneg and f.kind in ("float", "vec") and not f.static \
-                and np.all(np.asarray(config.get_field(cfg, path), float) > 0):
-            return Field(f.kind, f.default, gt=0, unit=f.unit, doc=f.doc, param=f.param)
-        return f
-
-    tune_params.lookup_schema = lookup
-    try:
-        yield
-    finally:
-        tune_params.lookup_schema = original
-
-
-def _field_list(value, where: str) -> list[str]:
-    if not (isinstance(value, list) and all(isinstance(x, str) and x for x in value)):
-        raise ConfigError(f"{where} must be a list of field names (\"section.key\"), got {value!r}")
+def _field_list(value, where: str) -> list:
+    """Entries as ``tune.fields`` takes them: names, or tables {field, scale, low, high}."""
+    if not (isinstance(value, list) and all((isinstance(x, str) and x) or isinstance(x, dict) for x in value)):
+        raise ConfigError(f"{where} must be a list of field names (\"section.key\") or "
+                          f"{{field = ..., scale = ..., low = ..., high = ...}} tables, got {value!r}")
     return list(value)
 
 
 def _renamed(exc: Exception, name: str) -> str:
-    """A tuner's message in the compare config's names: tune.gains -> the two field lists,
+    """A tuner's message in the compare config's names: tune.fields -> the two field lists,
     tune.<key> -> compare.tune.<key>."""
-    text = str(exc).replace("tune.gains", f"{WHERE}.fields + {compare.SECTION}.{name}.tune_fields")
+    text = str(exc).replace("tune.fields", f"{WHERE}.fields + {compare.SECTION}.{name}.tune_fields")
     return re.sub(r"(?<![\w.])tune\.", f"{WHERE}.", text)
 
 
@@ -159,14 +135,13 @@ def load(raw: dict) -> Plan:
             raise ConfigError(f"{compare.SECTION}.{m.name}.tune_fields: no field to tune for {m.name!r} "
                               f"({WHERE}.fields is empty too)")
         mraw = compare.method_raw(base_raw, table, constraint)
-        mraw["tune"] = {**shared, "gains": gains}
+        mraw["tune"] = {**shared, "fields": gains}
         try:
             cfg = config.validate(mraw, extra_sections=("tune",))
-            with _nonneg_as_log():
-                problem = tuning.make_problem(cfg)
+            problem = tuning.make_problem(cfg)
         except ConfigError as exc:
             raise ConfigError(f"{compare.SECTION}.{m.name}: {_renamed(exc, m.name)}") from None
-        out.append(TunedMethod(m, tuple(gains), problem))
+        out.append(TunedMethod(m, tuple(problem.settings.paths), problem))
     return Plan(base, out, shared, loop)
 
 
@@ -232,7 +207,7 @@ def run_method(folder_path: Path, tm: TunedMethod, *, progress: bool, log, callb
               "tuned_gains": result.gains, "selected_step": result.selected_step,
               "budget": {"steps": s.steps, "train_rollouts": s.steps * s.batch,
                          "val_rollouts": n_val * s.val_batch, "tune_wall_s": float(np.nansum(rows["step_time"]))},
-              "skipped_steps": int(result.state.skipped), "backtracked_steps": int(result.state.backtracked),
+              "skipped_steps": int(result.skipped), "backtracked_steps": int(result.backtracked),
               "paper": summarize(problem, before), "tuned": summarize(problem, after)}
         io.write_json(path, ev)
         return io.to_jsonable(ev)

@@ -63,7 +63,7 @@ def main(argv=None) -> int:
 
     res = json.loads(Path(args.tuned).read_text())
     tuned = res["tuned_gains"]
-    sets = [f"tune.eval_batch={args.n}", f"tune.gains={json.dumps(list(tuned))}"] + args.set
+    sets = [f"tune.eval_batch={args.n}", f"tune.fields={json.dumps(list(tuned))}"] + args.set
     cfg = config.validate(config.load_raw(args.config, sets), extra_sections=("tune",))
     problem = tuning.make_problem(cfg)
     paper = {p: config.get_field(problem.cfg, p) for p in tuned}

@@ -53,7 +53,7 @@ def test_tuned_config_changes_only_gains():
 
 SMOKE = ["tune.steps=1", "tune.batch=2", "tune.val_batch=0", "tune.eval_batch=0",
          "tune.run.horizon=0.05", "tune.run.steady_start=0.02", "tune.run.save_every=1", "tune.run.dtype='float64'",
-         "tune.gains=['controller.k1']"]
+         "tune.fields=['controller.k1']"]
 
 
 def test_tuner_smoke_on_the_jaka(x64):

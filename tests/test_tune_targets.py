@@ -75,7 +75,7 @@ def test_cvar_gradient_matches_central_differences():
     """The tuner's CVaR loss and gradient (forward mode through the rollouts, weights from the
     ranking) against central differences of the forward batch loss, every tuned gain."""
     p = make('tune.aggregate="cvar"', "tune.cvar_alpha=0.6",  # m = 2.4: a fractional boundary weight
-             'tune.gains=["observer.ndo_c2", "controller.k1", "controller.K"]')
+             'tune.fields=["observer.ndo_c2", "controller.k1", "controller.K"]')
     th, sc = theta0(p), ones(p)
     loss, grad, (ok, _) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc, "forward"))(th)
     assert bool(np.all(ok))
@@ -89,7 +89,7 @@ def test_cvar_gradient_matches_central_differences():
         fd = (float(f({**th, k: th[k] + h})) - float(f({**th, k: th[k] - h}))) / (2 * h)
         assert float(grad[k]) == pytest.approx(fd, rel=1e-4, abs=1e-8 * abs(float(loss))), k
     # the mean-aggregate gradient differs: the tail weights are in use
-    _, g_mean, _ = jax.jit(lambda t: tuning.value_and_grad(make('tune.gains=["observer.ndo_c2", '
+    _, g_mean, _ = jax.jit(lambda t: tuning.value_and_grad(make('tune.fields=["observer.ndo_c2", '
                                                                 '"controller.k1", "controller.K"]'),
                                                            t, 0.05, sc, "forward"))(th)
     assert any(abs(float(g_mean[k]) - float(grad[k])) > 1e-6 * abs(float(grad[k])) for k in p.shapes)
@@ -126,7 +126,7 @@ def test_packaged_robust_config_validates_and_runs_one_tiny_step(tmp_path):
 
 
 def test_rollout_clip_scales_each_rollout_gradient_to_the_norm():
-    gains = 'tune.gains=["observer.ndo_c2", "controller.k1", "controller.K"]'
+    gains = 'tune.fields=["observer.ndo_c2", "controller.k1", "controller.K"]'
     p0, p1 = make("tune.batch=1", gains), make("tune.batch=1", gains, "tune.rollout_clip=1e-3")
     th, sc = theta0(p0), ones(p0)
     _, g0, _ = jax.jit(lambda t: tuning.value_and_grad(p0, t, 0.05, sc, "forward"))(th)
