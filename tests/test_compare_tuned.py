@@ -143,7 +143,7 @@ def test_rerun_reuses_and_a_changed_method_is_refused(tuned_out, monkeypatch, ca
     ("compare.tune.steps=0", "compare.proposed: compare.tune.steps must be > 0"),
     ('compare.tune.gains=["observer.l1"]', "compare.tune.gains: use compare.tune.fields"),
     ("compare.pd_gravity.controller.Kd=0.0",
-     "compare.pd_gravity: compare.tune.fields + compare.pd_gravity.tune_fields: controller.Kd is not a positive gain"),
+     "compare.pd_gravity: compare.tune.fields + compare.pd_gravity.tune_fields: controller.Kd = [0, 0] on a log scale"),
     ("compare.tune=3", "--tuned needs a [compare.tune] table"),
     ("compare.tune.loop.run.dt=-1.0", "run.dt must be > 0, got -1.0"),
 ])

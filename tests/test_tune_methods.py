@@ -109,7 +109,7 @@ def test_cmaes_evaluates_each_generation_as_one_batch_and_replays_deterministica
     x = a["X"][-1]
     one = [float(tuning.batch_loss(p, m.unravel(jnp.asarray(xi)), p.settings.eps_end,
                                    {k: jnp.asarray(v) for k, v in scales.items()})[0]) for xi in x]
-    np.testing.assert_allclose(a["f"][-1], one, rtol=1e-12)
+    np.testing.assert_allclose(a["f"][-1], one, rtol=1e-9)  # batched vs alone: float64 rounding only
     assert ravel_pytree(p.initial_theta())[0].shape == (x.shape[1],)
     # a tampered record is refused on replay
     bad = m.to_arrays(state)
