@@ -149,3 +149,16 @@ def test_baseline_controller_gain_is_tuned_end_to_end(tmp_path):
     sim = config.load(tmp_path / "tuned.toml")
     assert sim.config["controller"]["kind"] == "pd_gravity"
     assert sim.config["controller"]["Kp"] == pytest.approx(kp)
+
+
+def test_a_run_that_only_gets_worse_returns_the_starting_values():
+    """Selection by validation includes the start: with an absurd learning rate (each Adam step
+    multiplies the gains by e^±20) no validated point beats the initial gains, and the result is
+    them, step 0 — never a point worse than where the user started."""
+    p = problem("gradient", 4, "tune.lr=20.0", "tune.lr_end=20.0", 'tune.schedule="constant"', "tune.val_every=1")
+    res = tuning.tune(p, progress=False)
+    val = np.asarray(res.history.rows["val_loss"], float)
+    assert res.selected_step == 0 and res.gains == res.initial_gains
+    start = float(tuning.batch_loss(p, p.initial_theta(), p.settings.eps_end,
+                                    {k: jnp.asarray(v) for k, v in res.scales.items()}, "val")[0])
+    assert np.all(~np.isfinite(val) | (val >= start))

@@ -22,11 +22,12 @@ The loss of one rollout is a weighted sum of its metrics (:mod:`diffctrl.metrics
 by its mean over the training batch at the initial gains, so the weights are dimensionless and
 the initial loss is Σ w:
 
-    ℓ = Σ_m w_m · metric_m / scale_m,   m ∈ {rmse_steady, mse_steady, mse, effort, overload,
-                                             chatter, breach}.
+    ℓ = Σ_m w_m · metric_m / scale_m,   m ∈ :data:`LOSS_METRICS` (rmse_steady, effort, chatter,
+                                             tau_cmd_peak_steady, ...).
 
-The batch loss is the mean of ℓ over the rollouts whose status is ok plus ``fail_penalty`` times
-the fraction that failed (non-finite or barrier breached); failed rollouts contribute no gradient
+The batch loss (``tune.aggregate``) is the mean of ℓ over the rollouts whose status is ok, or
+with ``"cvar"`` the mean of the worst ``cvar_alpha`` fraction of them (a tail-aware loss), plus
+``fail_penalty`` times the fraction that failed (non-finite or barrier breached); failed rollouts contribute no gradient
 (their per-rollout gradients are dropped by value, so a NaN in them cannot leak through).  A step
 whose loss or gradient is still non-finite is skipped and counted; θ is never updated to a
 non-finite value.  Because failed rollouts carry no gradient, nothing pushes θ back from a

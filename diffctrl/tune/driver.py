@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import config as config_lib
@@ -63,7 +64,8 @@ def tune(problem: Problem, *, out: str | Path | io.RunFolder | None = None, resu
     Every ``val_every`` steps and at the end the method's candidates (gradient: θ; population:
     every member; CMA-ES: the mean and the best so far) are evaluated on the validation batch
     (at the final smoothing ``eps_end`` for an explicit observer); with ``select = "best_val"``
-    the result is the validated point with the lowest loss.  ``callback(step, row)`` is called
+    the result is the validated point with the lowest loss, or the starting values (step 0)
+    when none beats them on the same validation batch.  ``callback(step, row)`` is called
     after every step (after the checkpoint is written).
     """
     if out is None or isinstance(out, io.RunFolder):
@@ -94,6 +96,8 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
         history = History(problem)
     validate = _validator(problem, scales)
     gains_fn = jax.jit(problem.gains)
+    # the starting point is a candidate too: a run that only got worse returns it (step 0)
+    val0 = float(validate(jax.tree.map(lambda x: jnp.asarray(x)[None], theta0))[0]) if s.val_batch else math.nan
     n = method.n_steps
     done = method.steps_done(state)
     bar = None
@@ -134,6 +138,8 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
     if s.select == "best_val" and np.isfinite(val).any():
         chosen = int(np.nanargmin(val)) + 1
         theta = problem.theta({p: history.gains[p][chosen - 1] for p in problem.shapes})
+    if s.select == "best_val" and math.isfinite(val0) and not (np.isfinite(val).any() and np.nanmin(val) < val0):
+        theta, chosen = theta0, 0  # no validated point beat the start
     last = {k: int(history.rows[k][-1]) if history.rows[k] else 0 for k in ("skipped", "backtracked", "rollouts")}
     return TuneResult(gains=gains_report(problem, theta), initial_gains=gains_report(problem, theta0),
                       theta=theta, selected_step=chosen, history=history, scales=scales, state=state,
