@@ -22,10 +22,13 @@ from diffctrl import tune as tuning
 ROOT = Path(__file__).resolve().parents[1]
 TUNE_TOML = config.packaged_config("tune_two_link.toml")
 
-TINY = [
+# a 0.3 s loop for the evaluation and the tuning rollouts (shared with test_tune_targets)
+TINY_RUN = [
     "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
     "plant.q0=[1.95, 2.05]",
     "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1", 'tune.run.dtype="float64"',
+]
+TINY = TINY_RUN + [
     "tune.batch=2", "tune.val_batch=2", "tune.val_every=2", "tune.eval_batch=2",
     "tune.eps_start=0.05", "tune.eps_end=0.05",
     # the 8 gains of the paper, k_a included (the packaged config tunes L instead of k_a)
@@ -44,9 +47,6 @@ def make(*overrides) -> tuning.Problem:
     return tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
 
 
-def theta0(p: tuning.Problem) -> dict:
-    return p.theta({k: config.get_field(p.cfg, k) for k in p.shapes})
-
 
 def ones(p):
     return {k: jnp.ones((), p.dtype) for k in p.weights}
@@ -59,13 +59,13 @@ def problem():
 
 @pytest.fixture(scope="module")
 def reverse_grad(problem):
-    th, sc = theta0(problem), ones(problem)
+    th, sc = problem.initial_theta(), ones(problem)
     return jax.jit(lambda t: tuning.value_and_grad(problem, t, 0.05, sc, "reverse")[:2])(th)
 
 
 def test_gradient_matches_central_differences(problem, reverse_grad):
     """d loss / d theta_i by reverse mode vs central differences, for every tuned entry."""
-    th, sc = theta0(problem), ones(problem)
+    th, sc = problem.initial_theta(), ones(problem)
     loss0, grad = reverse_grad
     assert np.isfinite(float(loss0))
     flat0 = np.concatenate([np.ravel(th[p]) for p in problem.shapes])
@@ -90,7 +90,7 @@ def test_gradient_matches_central_differences(problem, reverse_grad):
 
 
 def test_forward_and_reverse_mode_agree(problem, reverse_grad):
-    th, sc = theta0(problem), ones(problem)
+    th, sc = problem.initial_theta(), ones(problem)
     loss_f, grad_f = jax.jit(lambda t: tuning.value_and_grad(problem, t, 0.05, sc, "forward")[:2])(th)
     loss_r, grad_r = reverse_grad
     assert float(loss_f) == pytest.approx(float(loss_r), rel=1e-12)
@@ -109,7 +109,7 @@ def test_feasible_k_a_and_positive_gains_for_any_theta(problem):
         if scale < 100:  # exp underflows only far beyond any optimiser step
             assert all(np.all(np.asarray(v) > 0) for v in g.values())
     # the inverse maps the config's gains back to themselves
-    g0 = problem.gains(theta0(problem))
+    g0 = problem.gains(problem.initial_theta())
     for p in problem.shapes:
         np.testing.assert_allclose(g0[p], config.get_field(problem.cfg, p), rtol=1e-12)
     # the tuned config of the extreme corner still validates (k_a feasible over the eval horizon)
@@ -120,7 +120,7 @@ def test_feasible_k_a_and_positive_gains_for_any_theta(problem):
 
 def test_softplus_transform_round_trips():
     p = make("tune.transform=\"softplus\"", "tune.per_joint=false")
-    g0 = p.gains(theta0(p))
+    g0 = p.gains(p.initial_theta())
     assert all(s == () for s in p.shapes.values())
     for k in p.shapes:
         np.testing.assert_allclose(np.broadcast_to(g0[k], (2,)), config.get_field(p.cfg, k), rtol=1e-10)
@@ -135,7 +135,7 @@ def short():
 def test_tiny_run_lowers_loss_and_validation_is_reported(short):
     res = tuning.tune(short, progress=False)
     sc = {k: jnp.asarray(v) for k, v in res.scales.items()}
-    before = float(tuning.batch_loss(short, theta0(short), 0.05, sc)[0])
+    before = float(tuning.batch_loss(short, short.initial_theta(), 0.05, sc)[0])
     after = float(tuning.batch_loss(short, res.theta, 0.05, sc)[0])
     assert after < before
     rows = res.history.rows
@@ -149,8 +149,9 @@ def test_tiny_run_lowers_loss_and_validation_is_reported(short):
     assert rows["loss"][0] == pytest.approx(expected, rel=1e-9)
 
 
-def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
-    full = tuning.tune(short, out=tmp_path / "a", progress=False)
+def kill_and_resume(problem, out, full):
+    """Kill a run in ``out`` after step 3 (checkpoints at steps 2 and 4: step 3 is lost and
+    redone), resume it, and check its history against the uninterrupted ``full`` result."""
 
     class Killed(Exception):
         pass
@@ -159,12 +160,18 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
         if step == 3:
             raise Killed
 
-    with pytest.raises(Killed):  # checkpoints at steps 2 and 4: step 3 is lost and redone
-        tuning.tune(short, out=tmp_path / "b", progress=False, callback=kill_at_3)
-    resumed = tuning.tune(short, out=tmp_path / "b", resume=True, progress=False)
+    with pytest.raises(Killed):
+        tuning.tune(problem, out=out, progress=False, callback=kill_at_3)
+    resumed = tuning.tune(problem, out=out, resume=True, progress=False)
     for k in tuning.HISTORY_KEYS:
         if k not in tuning.TIMING_KEYS:
             np.testing.assert_array_equal(resumed.history.rows[k], full.history.rows[k], err_msg=k)
+    return resumed
+
+
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
+    full = tuning.tune(short, out=tmp_path / "a", progress=False)
+    resumed = kill_and_resume(short, tmp_path / "b", full)
     for p in short.shapes:
         np.testing.assert_array_equal(resumed.theta[p], full.theta[p])
     assert resumed.history.gains == full.history.gains
@@ -187,7 +194,7 @@ NAN_VARY = 'tune.vary={"disturbance.amplitude" = {dist = "grid", values = [10.0,
 
 def test_nan_scenario_is_masked_and_all_nan_step_is_skipped():
     p = make(NAN_VARY, "tune.steps=1", 'tune.fields=["controller.k1", "controller.K"]')
-    th, sc = theta0(p), ones(p)
+    th, sc = p.initial_theta(), ones(p)
     loss, grad, (ok, m) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc))(th)
     assert np.asarray(ok).tolist() == [True, False]
     assert int(m["status"][1]) == 1  # non-finite
@@ -216,7 +223,7 @@ def test_failed_step_after_progress_moves_halfway_back_and_damps():
     bad = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 1.0e200}}', "tune.batch=1",
                "tune.val_batch=0", "tune.steps=2", 'tune.fields=["controller.k1", "controller.K"]')
     opt = tuning.make_optimizer(bad.settings)
-    ref = theta0(bad)
+    ref = bad.initial_theta()
     state = tuning.init_state(opt, ref)
     state = state._replace(theta=jax.tree.map(lambda x: x + 0.4, ref),
                            opt_state=state.opt_state._replace(n_ok_ref=jnp.asarray(1, jnp.int32)))

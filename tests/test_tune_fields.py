@@ -10,7 +10,7 @@ from diffctrl import config
 from diffctrl import tune as tuning
 from diffctrl.tune.params import FieldMap
 
-from test_tune import make, theta0
+from test_tune import make
 
 pytestmark = pytest.mark.usefixtures("x64_module")
 
@@ -80,7 +80,7 @@ def test_problem_maps_fields_of_any_section_within_their_bounds():
     kinds = {k: m.kind for k, m in p.maps.items()}
     assert kinds == {"controller.k1": "log_bounded", "disturbance.amplitude": "linear_bounded",
                      "plant.q0": "linear", "controller.k_a": "log"}
-    g0 = p.gains(theta0(p))
+    g0 = p.gains(p.initial_theta())
     for k in p.shapes:
         np.testing.assert_allclose(np.broadcast_to(g0[k], np.shape(config.get_field(p.cfg, k))),
                                    config.get_field(p.cfg, k), rtol=1e-12)

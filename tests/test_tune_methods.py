@@ -13,7 +13,7 @@ import pytest
 from diffctrl import config, errors
 from diffctrl import tune as tuning
 
-from test_tune import make
+from test_tune import kill_and_resume, make
 
 pytestmark = pytest.mark.usefixtures("x64_module")
 
@@ -64,20 +64,7 @@ def test_each_method_lowers_the_training_loss_within_the_budget(run):
 
 def test_resume_after_a_kill_equals_the_uninterrupted_run(run, tmp_path):
     p, full = run
-
-    class Killed(Exception):
-        pass
-
-    def kill_at_3(step, row):
-        if step == 3:
-            raise Killed
-
-    with pytest.raises(Killed):  # checkpoints at steps 2 and 4: step 3 is lost and redone
-        tuning.tune(p, out=tmp_path, progress=False, callback=kill_at_3)
-    resumed = tuning.tune(p, out=tmp_path, resume=True, progress=False)
-    for k in tuning.HISTORY_KEYS:
-        if k not in tuning.TIMING_KEYS:
-            np.testing.assert_array_equal(resumed.history.rows[k], full.history.rows[k], err_msg=k)
+    resumed = kill_and_resume(p, tmp_path, full)
     assert resumed.history.gains == full.history.gains
     for k in p.shapes:
         np.testing.assert_array_equal(resumed.theta[k], full.theta[k])

@@ -15,12 +15,11 @@ from diffctrl import config, runner
 from diffctrl import tune as tuning
 from diffctrl.tune import loss as loss_lib
 
+from test_tune import TINY_RUN
+
 TUNE_TOML = config.packaged_config("tune_two_link.toml")
 ROBUST_TOML = config.packaged_config("tune_two_link_robust.toml")
-TINY = [
-    "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
-    "plant.q0=[1.95, 2.05]",
-    "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1", 'tune.run.dtype="float64"',
+TINY = TINY_RUN + [
     "tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2",
     'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.3, high = 0.3}, '
     '"disturbance.amplitude" = {dist = "uniform", low = 0.0, high = 20.0}, '
@@ -34,9 +33,6 @@ def make(*overrides, path=TUNE_TOML) -> tuning.Problem:
     raw = config.load_raw(path, TINY + list(overrides))
     return tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
 
-
-def theta0(p):
-    return p.theta({k: config.get_field(p.cfg, k) for k in p.shapes})
 
 
 def ones(p):
@@ -76,7 +72,7 @@ def test_cvar_gradient_matches_central_differences():
     ranking) against central differences of the forward batch loss, every tuned gain."""
     p = make('tune.aggregate="cvar"', "tune.cvar_alpha=0.6",  # m = 2.4: a fractional boundary weight
              'tune.fields=["observer.ndo_c2", "controller.k1", "controller.K"]')
-    th, sc = theta0(p), ones(p)
+    th, sc = p.initial_theta(), ones(p)
     loss, grad, (ok, _) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc, "forward"))(th)
     assert bool(np.all(ok))
     per = np.asarray(jax.vmap(lambda v, k: loss_lib.rollout_loss(p, p.loop_forward, th, 0.05, v, k, sc)[0])(
@@ -128,7 +124,7 @@ def test_packaged_robust_config_validates_and_runs_one_tiny_step(tmp_path):
 def test_rollout_clip_scales_each_rollout_gradient_to_the_norm():
     gains = 'tune.fields=["observer.ndo_c2", "controller.k1", "controller.K"]'
     p0, p1 = make("tune.batch=1", gains), make("tune.batch=1", gains, "tune.rollout_clip=1e-3")
-    th, sc = theta0(p0), ones(p0)
+    th, sc = p0.initial_theta(), ones(p0)
     _, g0, _ = jax.jit(lambda t: tuning.value_and_grad(p0, t, 0.05, sc, "forward"))(th)
     _, g1, _ = jax.jit(lambda t: tuning.value_and_grad(p1, t, 0.05, sc, "forward"))(th)
     norm = float(np.sqrt(sum(float(np.sum(np.square(g))) for g in g0.values())))

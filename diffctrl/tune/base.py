@@ -26,16 +26,19 @@ class Method:
 
     name = ""
     cost = 0  # training rollouts per step
+    _template = None  # a state pytree of the right structure (set by init), for from_arrays
 
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         self.problem, self.n_steps = problem, n_steps
         self.scales = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items()}
 
-    def _leaves(self, state) -> dict:
+    def to_arrays(self, state) -> dict:
+        """The state as plain arrays (its pytree leaves, numbered)."""
         return {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
 
-    def _unleaves(self, arrays: dict, template):
-        leaves, treedef = jax.tree.flatten(template)
+    def from_arrays(self, arrays: dict):
+        """The inverse of :meth:`to_arrays` (after :meth:`init`), shapes checked."""
+        leaves, treedef = jax.tree.flatten(self._template)
         if len(arrays) != len(leaves):
             raise ValueError(f"{len(arrays)} state entries, expected {len(leaves)}")
         out = []

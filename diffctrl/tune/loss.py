@@ -140,7 +140,7 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
 def initial_scales(problem: Problem) -> dict:
     """Per-metric normalisation: batch mean over ok rollouts at the initial gains and eps_start
     (1 where that mean is zero or undefined, e.g. no saturation at the start)."""
-    theta0 = problem.theta({p: config_lib.get_field(problem.cfg, p) for p in problem.shapes})
+    theta0 = problem.initial_theta()
     ones = {k: jnp.ones((), problem.dtype) for k in problem.weights}
     _, (ok, m) = jax.jit(functools.partial(batch_loss, problem))(theta0, problem.settings.eps_start, ones)
     ok = np.asarray(ok)

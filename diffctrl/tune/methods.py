@@ -32,6 +32,12 @@ from diffctrl.tune.optim import TuneState, init_state, make_optimizer, train_ste
 from diffctrl.tune.problem import Problem
 
 
+def _descent(problem: Problem, n_steps: int):
+    """(problem whose schedules span n_steps, its optax chain): what every gradient method runs."""
+    p_eff = problem._replace(settings=dataclasses.replace(problem.settings, steps=n_steps))
+    return p_eff, make_optimizer(p_eff.settings)
+
+
 class Gradient(Method):
     """Gradient descent (the optax chain of :func:`~diffctrl.tune.optim.make_optimizer`, with
     backtracking at stability boundaries) on the training batch: ``batch`` rollouts per step,
@@ -39,14 +45,15 @@ class Gradient(Method):
 
     name = "gradient"
 
+    @staticmethod
+    def step_cost(problem: Problem) -> int:
+        return problem.settings.batch
+
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         super().__init__(problem, scales, n_steps)
-        self.cost = problem.settings.batch
-        # the schedules (lr, eps) run over the steps the budget allows
-        self.p_eff = problem._replace(settings=dataclasses.replace(problem.settings, steps=n_steps))
-        self.opt = make_optimizer(self.p_eff.settings)
+        self.cost = self.step_cost(problem)
+        self.p_eff, self.opt = _descent(problem, n_steps)  # the schedules (lr, eps) span the budget's steps
         self._step = jax.jit(functools.partial(train_step, self.p_eff, self.opt, self.scales))
-        self._template = None
 
     def init(self, theta0: dict):
         self._template = init_state(self.opt, theta0)
@@ -68,12 +75,6 @@ class Gradient(Method):
     def steps_done(self, state) -> int:
         return int(state.step)
 
-    def to_arrays(self, state) -> dict:
-        return self._leaves(state)
-
-    def from_arrays(self, arrays: dict):
-        return self._unleaves(arrays, self._template)
-
 
 class Population(Method):
     """P gradient descents side by side (``tune.population``: ``size``, ``spread``, ``seed``):
@@ -82,16 +83,17 @@ class Population(Method):
 
     name = "population"
 
+    @staticmethod
+    def step_cost(problem: Problem) -> int:
+        return dict(problem.settings.population)["size"] * problem.settings.batch
+
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         super().__init__(problem, scales, n_steps)
         self.opts = dict(problem.settings.population)
         self.size = self.opts["size"]
-        self.cost = self.size * problem.settings.batch
-        self.p_eff = problem._replace(settings=dataclasses.replace(problem.settings, steps=n_steps))
-        self.opt = make_optimizer(self.p_eff.settings)
-        one = functools.partial(train_step, self.p_eff, self.opt, self.scales)
-        self._step = jax.jit(jax.vmap(one))
-        self._template = None
+        self.cost = self.step_cost(problem)
+        self.p_eff, self.opt = _descent(problem, n_steps)
+        self._step = jax.jit(jax.vmap(functools.partial(train_step, self.p_eff, self.opt, self.scales)))
 
     def init(self, theta0: dict):
         rng = np.random.default_rng(self.opts["seed"])
@@ -126,12 +128,6 @@ class Population(Method):
     def steps_done(self, state) -> int:
         return int(np.asarray(state["tune"].step)[0])
 
-    def to_arrays(self, state) -> dict:
-        return self._leaves(state)
-
-    def from_arrays(self, arrays: dict):
-        return self._unleaves(arrays, self._template)
-
 
 def method_class(name: str) -> type:
     """The class of ``tune.method = name``."""
@@ -150,17 +146,3 @@ def make_method(problem: Problem, scales: dict) -> Method:
         raise ConfigError(f"tune.budget = {budget} is below one step of tune.method = {s.method!r} "
                           f"({cost} training rollouts)")
     return cls(problem, scales, n_steps)
-
-
-def _gradient_cost(problem: Problem) -> int:
-    return problem.settings.batch
-
-
-def _population_cost(problem: Problem) -> int:
-    return dict(problem.settings.population)["size"] * problem.settings.batch
-
-
-Gradient.step_cost = staticmethod(_gradient_cost)
-Population.step_cost = staticmethod(_population_cost)
-
-
