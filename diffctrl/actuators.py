@@ -150,8 +150,11 @@ def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w, u_warm=None):
     2e-6 in float32 (reached: ~1e-6, the float32 evaluation floor of D_r near u ~ 20) — for w up to
     the last located peak (w above it is clipped to that peak: the covered range is
     ``cfg.inverse_humps``).  The iteration count is fixed (``cfg.newton_steps``, the same on
-    every path), so the cost does not depend on the data and the function jits, vmaps and
-    differentiates (the last step is a Newton step, whose derivative is 1/D_r'(u)).
+    every path), so the cost does not depend on the data and the function jits and vmaps.  The
+    iterations run on values only (``stop_gradient``); the derivative is that of the
+    implicit-function theorem at the root, du = (dw − ∂D_r/∂b_r db_r) / D_r'(u), as in
+    :mod:`diffctrl.observers.levant_implicit`: one term instead of every iteration's tangent
+    (the actuator's share of a forward-mode gradient step fell from 50 XLA fusions to a few).
 
     The start is the better (smaller residual) of two points of the branch: the secant / peak
     model, and ``u_warm`` (the previous step's root) when it lies on this branch.  A rejected
@@ -164,12 +167,18 @@ def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w, u_warm=None):
         lo, hi = jnp.where(here, start[:, i], lo), jnp.where(here, peak_u[:, i], hi)
         top, c = jnp.where(here, peak[:, i], top), jnp.where(here, curv[:, i], c)
     w = jnp.minimum(w, top)
+    w_diff, b_diff = w, b_r
+    # the search runs on values only: its iterations are not differentiated (the derivative
+    # is the implicit-function theorem's, below)
+    sg = jax.lax.stop_gradient
+    lo, hi, top, c, w, b_r = sg(lo), sg(hi), sg(top), sg(c), sg(w), sg(b_r)
     # start: the secant on the lower part of the branch, the quadratic peak model near the top
     # (where D_r' -> 0 and plain Newton would crawl)
     secant = lo + (hi - lo) * w / jnp.maximum(top, 1e-12)
     quad = jnp.clip(hi - jnp.sqrt(2.0 * (top - w) / c), lo, hi)
     u = jnp.where(w > 0.5 * top, quad, secant)
     if u_warm is not None:
+        u_warm = sg(u_warm)
         on_branch = (u_warm >= lo) & (u_warm <= hi)
         better = jnp.abs(_D_r(u_warm, b_r) - w) < jnp.abs(_D_r(u, b_r) - w)
         u = jnp.where(on_branch & better, u_warm, u)
@@ -179,7 +188,11 @@ def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w, u_warm=None):
         d = _dD_r(u, b_r)
         nxt = u - r / jnp.where(jnp.abs(d) > 1e-9, d, 1e-9)
         u = jnp.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi))
-    return u
+    # D_r(u, b_r) = w  =>  du = (dw − ∂D_r/∂b_r db_r) / D_r'(u): the value stays u exactly
+    # (g − sg(g) = 0), the derivative is exact at the root, in forward and reverse mode alike
+    g = _D_r(u, b_diff) - w_diff
+    d = _dD_r(u, b_r)
+    return u - (g - sg(g)) / jnp.where(jnp.abs(d) > 1e-9, d, 1e-9)
 
 
 def deadzone_inverse(cfg: ActuatorConfig, p: DeadzoneParams, w, humps=None, u_warm=None):

@@ -119,3 +119,36 @@ def test_warm_started_compensation_in_a_loop(x64):
     _, applied = jax.lax.scan(lambda s, x: (lambda r: (r[0], r[1].applied))(act.step(p, s, x)), act.init(p), w)
     err = np.abs(np.asarray(applied - w))[:, 0]
     assert err.max() <= actuators.INVERSE_TOL["float64"] * 50.0, err.max()
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_paper_inverse_derivative_is_the_implicit_functions(x64, dtype):
+    """The root search is not differentiated; the derivative of u = D_r⁻¹(w; b_r) is the
+    implicit-function theorem's, du/dw = 1/D_r'(u) and du/db_r = −∂_b D_r/D_r'(u), and matches
+    central differences (warm and cold start), in forward and reverse mode."""
+    dt = jnp.dtype(dtype)
+    cfg = actuators.ActuatorConfig(deadzone="paper")
+    w = jnp.array([0.7, 3.0, 12.0, 27.0, 44.0], dt)  # on the first few humps' rising branches
+    b_r = jnp.full((5,), 2.5, dt)
+
+    def inv(w_, b_, warm=None):
+        p = actuators.DeadzoneParams(b_, jnp.full_like(b_, -4.5), jnp.ones_like(b_), jnp.ones_like(b_))
+        return actuators.deadzone_inverse(cfg, p, w_, u_warm=warm)
+
+    u = inv(w, b_r)
+    dD = 2.0 * (jnp.sin(u) + 1.0) + 2.0 * (u - b_r) * jnp.cos(u)
+    dDb = -2.0 * (jnp.sin(u) + 1.0)
+    jw = jnp.diag(jax.jacfwd(inv, 0)(w, b_r))
+    jb = jnp.diag(jax.jacrev(inv, 1)(w, b_r))
+    rtol = 1e-9 if dtype == "float64" else 1e-5
+    np.testing.assert_allclose(jw, 1.0 / dD, rtol=rtol)
+    np.testing.assert_allclose(jb, -dDb / dD, rtol=rtol)
+    # against central differences (float64) and with a warm start from a nearby root
+    w64, b64 = w.astype(jnp.float64), b_r.astype(jnp.float64)
+    h = 1e-6
+    fd_w = (inv(w64 + h, b64) - inv(w64 - h, b64)) / (2 * h)
+    fd_b = (inv(w64, b64 + h) - inv(w64, b64 - h)) / (2 * h)
+    np.testing.assert_allclose(jw, fd_w, rtol=1e-4 if dtype == "float32" else 1e-6)
+    np.testing.assert_allclose(jb, fd_b, rtol=1e-4 if dtype == "float32" else 1e-6)
+    warm = jnp.diag(jax.jacfwd(inv, 0)(w, b_r, u * 0.999))
+    np.testing.assert_allclose(warm, jw, rtol=rtol)
