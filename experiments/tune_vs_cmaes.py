@@ -3,6 +3,9 @@ held-out quality against training rollouts and against wall-clock.
 
     PYTHONPATH=. python experiments/tune_vs_cmaes.py [--config diffctrl/configs/tune_two_link.toml]
         [--budget N] [--cmaes-budget M] [--methods gradient,population,cmaes] [--set KEY=VALUE ...] [--tag NAME]
+        [--x64]
+
+The numerics are those of ``diffctrl tune`` (float64 off) unless ``--x64``.
 
 Every method runs ``diffctrl.tune.tune`` on the same problem (the config's training, validation
 and evaluation scenarios, loss and exact implicit-observer loop) with ``tune.method`` set and
@@ -29,9 +32,12 @@ from diffctrl import xla_flags  # noqa: E402
 
 xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 
+import sys  # noqa: E402
+
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+if "--x64" in sys.argv:  # the CLI's numerics by default (diffctrl tune does not enable float64)
+    jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
@@ -86,6 +92,7 @@ def main():
     ap.add_argument("--cmaes-budget", type=int, default=0, help="CMA-ES's budget (0: --budget)")
     ap.add_argument("--methods", default="gradient,population,cmaes")
     ap.add_argument("--tag", default="", help="suffix of the result files")
+    ap.add_argument("--x64", action="store_true", help="enable float64 (a float64 config; not the CLI's numerics)")
     ap.add_argument("--load-note", default="", help="recorded with the timings, e.g. 'loaded: 4 jobs on 2 cores'")
     args = ap.parse_args()
     name = "tune_vs_cmaes" + (f"_{args.tag}" if args.tag else "")
@@ -143,8 +150,8 @@ def main():
     plots.tuner_comparison(out / f"{name}.png", {m: dict(rollouts=c["rollouts"], seconds=c["seconds"],
                                                         best=c["score"]) for m, c in curves.items()},
                            ylabel="held-out score (deg)")
-    io.write_json(out / f"{name}.json", {"config": problem.cfg, "tune": args.set, "versions": io.versions(),
-                                         "args": vars(args), "load_note": args.load_note, "initial": initial,
+    io.write_json(out / f"{name}.json", {**io.provenance(problem.cfg, problem.cfg["run"]["seed"]),
+                                         "tune": args.set, "x64": bool(jax.config.jax_enable_x64), "args": vars(args), "load_note": args.load_note, "initial": initial,
                                          "runs": runs, "curves": curves, "verdict": verdict,
                                          "total_wall": time.perf_counter() - t_all})
     print(f"written {out / name}.json, .png")
