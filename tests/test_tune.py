@@ -239,6 +239,33 @@ def test_failed_step_after_progress_moves_halfway_back_and_damps():
         np.testing.assert_allclose(new2.theta[k], ref[k] + 0.1, rtol=1e-12)
 
 
+def test_a_step_that_jumps_the_loss_is_backtracked():
+    """Past the start-up cliff the rollouts stay finite and ok but stop tracking: a loss above
+    LOSS_JUMP x the last accepted one is backtracked (halfway back, trust halved) although no
+    rollout failed; at or below it the step is taken."""
+    good = make('tune.vary={"disturbance.amplitude" = {dist = "fixed", value = 10.0}}', "tune.batch=1",
+                "tune.val_batch=0", "tune.steps=2", 'tune.fields=["controller.k1", "controller.K"]')
+    opt = tuning.make_optimizer(good.settings)
+    ref = good.initial_theta()
+    step = jax.jit(lambda st: tuning.train_step(good, opt, ones(good), st))
+    start = tuning.init_state(opt, ref)
+    start = start._replace(theta=jax.tree.map(lambda x: x + 0.4, ref),
+                           opt_state=start.opt_state._replace(n_ok_ref=jnp.asarray(1, jnp.int32)))
+    loss = float(step(start)[1].loss)
+    assert np.isfinite(loss) and loss > 0
+    for loss_ref, backtracked in ((loss / tuning.LOSS_JUMP * 0.99, True), (loss / tuning.LOSS_JUMP * 1.01, False)):
+        st = start._replace(opt_state=start.opt_state._replace(loss_ref=jnp.asarray(loss_ref, start.trust.dtype)))
+        new, info = step(st)
+        assert int(info.n_ok) == 1 and int(new.skipped) == 0
+        assert int(new.backtracked) == int(backtracked)
+        if backtracked:
+            for k in ref:
+                np.testing.assert_allclose(new.theta[k], ref[k] + 0.2, rtol=1e-6)
+            assert float(new.trust) == 0.5 and float(new.opt_state.loss_ref) == pytest.approx(loss_ref)
+        else:
+            assert float(new.trust) == 1.0 and float(new.opt_state.loss_ref) == pytest.approx(loss)
+
+
 @pytest.mark.parametrize("override, message", [
     ('tune.fields=["observer.nope"]', "tune.fields: 'observer.nope' is not a field of this config"),
     ('tune.fields=["observer.use_ndo"]', "tune.fields: 'observer.use_ndo' is static"),

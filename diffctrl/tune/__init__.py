@@ -78,7 +78,7 @@ from diffctrl.tune.params import FieldMap
 from diffctrl.tune.problem import Problem, make_problem
 from diffctrl.tune.settings import (CMAES_SCHEMA, DEFAULT_GAINS, DEFAULT_WEIGHTS, EPS_FLOOR, FORWARD_MAX_PARAMS,
                                     GRAD_MODES, LOSS_METRICS, METHODS, OPTIMIZERS, POPULATION_SCHEMA, SCALES,
-                                    SCHEDULES, SCHEMA, TRANSFORMS, TRUST_GROWTH, FieldSpec, Settings,
+                                    SCHEDULES, SCHEMA, TRANSFORMS, TRUST_GROWTH, LOSS_JUMP, FieldSpec, Settings,
                                     parse_settings)
 
 __all__ = [
@@ -86,7 +86,7 @@ __all__ = [
     "SCALES", "TIMING_KEYS", "make_fitness", "make_method", "method_class",
     "BacktrackState", "DEFAULT_GAINS", "DEFAULT_WEIGHTS", "EPS_FLOOR", "FORWARD_MAX_PARAMS", "GRAD_MODES",
     "HISTORY_KEYS", "History", "LOSS_METRICS", "OPTIMIZERS", "Problem", "SCHEDULES", "SCHEMA", "Settings",
-    "StepInfo", "TRANSFORMS", "TRUST_GROWTH", "TuneResult", "TuneState", "backtrack_on_failure", "batch_loss",
+    "StepInfo", "TRANSFORMS", "TRUST_GROWTH", "LOSS_JUMP", "TuneResult", "TuneState", "backtrack_on_failure", "batch_loss",
     "eps_schedule", "evaluate", "fingerprint", "gains_report", "init_state", "initial_scales", "load_checkpoint",
     "make_optimizer", "make_problem", "make_schedule", "open_folder", "parse_settings", "report", "rollout_loss",
     "save_checkpoint", "smoothing", "train_step", "tune", "tuned_config", "value_and_grad",

@@ -12,7 +12,7 @@ from diffctrl.errors import CheckpointError
 from diffctrl.tune.problem import Problem
 
 CHECKPOINT = "checkpoint.npz"
-FORMAT = 3  # 3: any method (state_<name> arrays), rollouts / wall time in the history
+FORMAT = 4  # 3: any method (state_<name> arrays), rollouts / wall time in the history; 4: the backtrack keeps its reference loss
 HISTORY_KEYS = ("step", "rollouts", "val_rollouts", "wall", "loss", "val_loss", "eps", "lr", "grad_norm",
                 "n_ok", "skipped", "backtracked", "step_time")
 TIMING_KEYS = ("wall", "step_time")  # differ between an interrupted and an uninterrupted run

@@ -2,9 +2,11 @@
 wrapped in :func:`backtrack_on_failure`, and the pure :func:`train_step`.
 
 Because failed rollouts carry no gradient, nothing pushes θ back from a stability boundary once
-it is crossed.  So a step is accepted only if it is finite and keeps as many training rollouts
-ok as the last accepted point; otherwise θ moves halfway back to that point (a *backtrack* when
-fewer rollouts are ok, a *skip* when the loss or gradient is non-finite or no rollout is ok) and
+it is crossed.  So a step is accepted only if it is finite, keeps as many training rollouts
+ok as the last accepted point and does not raise the loss above :data:`LOSS_JUMP` times that
+point's (past the start-up cliff the rollouts stay finite but stop tracking); otherwise θ moves
+halfway back to that point (a *backtrack* when fewer rollouts are ok or the loss jumped, a
+*skip* when the loss or gradient is non-finite or no rollout is ok) and
 the inner optimiser's state is kept.  Each rejection halves a trust factor multiplying the
 update, each accepted step regrows it by :data:`TRUST_GROWTH` (at most 1): without it Adam's
 momentum carries θ straight back across the boundary it just retreated from.  This acceptance
@@ -21,7 +23,7 @@ import optax
 
 from diffctrl.tune.loss import smoothing, value_and_grad
 from diffctrl.tune.problem import Problem
-from diffctrl.tune.settings import OPTIMIZERS, TRUST_GROWTH, Settings
+from diffctrl.tune.settings import LOSS_JUMP, OPTIMIZERS, TRUST_GROWTH, Settings
 
 
 def make_schedule(s: Settings) -> optax.Schedule:
@@ -44,8 +46,9 @@ class BacktrackState(NamedTuple):
     inner: Any  # the wrapped optimiser's state (kept on a rejected step)
     ref: Any  # the last accepted point
     n_ok_ref: jax.Array  # () int32, its number of ok rollouts (-1 before the first step)
+    loss_ref: jax.Array  # () its loss (inf before the first step)
     skipped: jax.Array  # () int32, steps rejected for a non-finite loss / gradient or no ok rollout
-    backtracked: jax.Array  # () int32, steps rejected for fewer ok rollouts than at ref
+    backtracked: jax.Array  # () int32, steps rejected for fewer ok rollouts than at ref or a loss jump
     trust: jax.Array  # () multiplier of the inner update
 
 
@@ -54,23 +57,27 @@ def _finite(tree):
 
 
 def backtrack_on_failure(inner: optax.GradientTransformation,
-                         growth: float = TRUST_GROWTH) -> optax.GradientTransformationExtraArgs:
+                         growth: float = TRUST_GROWTH,
+                         loss_jump: float = LOSS_JUMP) -> optax.GradientTransformationExtraArgs:
     """Accept ``trust`` x the inner update, or move halfway back to the last accepted point.
 
     ``update(grads, state, params, *, loss, n_ok)``: ``loss`` and ``n_ok`` (ok rollouts) are
-    those at ``params``.  Accepted when finite and ``n_ok`` >= the reference's (and > 0).
+    those at ``params``.  Accepted when finite, ``n_ok`` >= the reference's (and > 0) and
+    ``loss`` <= ``loss_jump`` x the reference's.
     """
 
     def init(params):
         zero = jnp.zeros((), jnp.int32)
-        return BacktrackState(inner=inner.init(params), ref=params, n_ok_ref=zero - 1, skipped=zero,
-                              backtracked=zero, trust=jnp.ones((), jax.tree.leaves(params)[0].dtype))
+        dtype = jax.tree.leaves(params)[0].dtype
+        return BacktrackState(inner=inner.init(params), ref=params, n_ok_ref=zero - 1,
+                              loss_ref=jnp.full((), jnp.inf, dtype), skipped=zero,
+                              backtracked=zero, trust=jnp.ones((), dtype))
 
     def update(grads, state, params=None, *, loss, n_ok, **extra):
         del extra
         u, inner_state = inner.update(grads, state.inner, params)
         step = jax.tree.map(lambda x: state.trust * x, u)
-        back = n_ok < state.n_ok_ref
+        back = (n_ok < state.n_ok_ref) | (loss > loss_jump * state.loss_ref)
         good = ~back & jnp.isfinite(loss) & _finite(grads) & _finite(optax.apply_updates(params, step)) & (n_ok > 0)
         # to halfway between ref and θ, written h - θ so that θ + (h - θ) is h exactly whenever
         # h and θ are within a factor 2 of each other (Sterbenz), as with the former direct update
@@ -79,6 +86,7 @@ def backtrack_on_failure(inner: optax.GradientTransformation,
         new = BacktrackState(inner=pick(inner_state, state.inner),
                              ref=pick(params, state.ref),
                              n_ok_ref=jnp.where(good, n_ok, state.n_ok_ref),
+                             loss_ref=jnp.where(good, loss, state.loss_ref).astype(state.loss_ref.dtype),
                              skipped=state.skipped + (~good & ~back).astype(jnp.int32),
                              backtracked=state.backtracked + back.astype(jnp.int32),
                              trust=jnp.where(good, jnp.minimum(1.0, growth * state.trust), 0.5 * state.trust))

@@ -48,6 +48,11 @@ FORWARD_MAX_PARAMS = 20
 EPS_FLOOR = 2.0
 # Regrowth of the update's trust factor per accepted step after a backtrack halved it (10 steps ~ x2.6).
 TRUST_GROWTH = 1.1
+# A step whose training loss exceeds LOSS_JUMP x the last accepted loss is backtracked like one
+# that loses rollouts: past the start-up stability cliff the loop stays finite and "ok" but stops
+# tracking (the default tune's loss went 0.24 -> 3.5 -> 48.6 with all 32 rollouts ok, and never came
+# back: docs/tuning.md).  Adam's ordinary steps raise the loss by far less than 2x.
+LOSS_JUMP = 2.0
 
 SCHEMA = {
     "method": Field("str", "gradient", choices=METHODS,
