@@ -46,12 +46,33 @@ K1 = 'tune.fields=[{field = "controller.k1", low = %s, high = %s}]'
     ("tune.cmaes.popsize=-1", "tune.cmaes.popsize must be >= 0"),
     ("tune.population.size=0", "tune.population.size must be > 0"),
     ("tune.budget=1", "tune.budget = 1 is below one step of tune.method = 'gradient' (2 training rollouts)"),
+    ("tune.init=3", "tune.init must be a table of tuned field = starting value, got 3"),
+    ('tune.init={"controller.gamma" = 1.0}', "tune.init.controller.gamma: not a tuned field (tune.fields: "),
+    ('tune.init={"controller.k1" = "big"}', "tune.init.controller.k1 must be a finite number or a list of finite "
+                                            "numbers, got 'big'"),
+    ('tune.init={"controller.k1" = -3.0}', "tune.init.controller.k1 = -3 is outside the field's declared bounds (> 0)"),
+    ('tune.init={"controller.k1" = [1.0, 2.0, 3.0]}', "tune.init.controller.k1 must be a number or a list of 2 "
+                                                      "numbers, got [1, 2, 3]"),
+    ('tune.init={"controller.K" = [4.0, 6.0]}', "tune.per_joint = false needs one value for all joints of "
+                                                "controller.K, got [4.0, 6.0]"),
 ])
 def test_field_and_method_errors_are_one_line(override, message):
     with pytest.raises(config.ConfigError) as exc:
         p = make(override)
         tuning.make_method(p, {k: 1.0 for k in p.weights})  # the budget is checked when the method is built
     assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_tune_init_is_the_start_and_the_config_stays_the_baseline():
+    p = make('tune.init={"controller.k1" = 250.0, "observer.l2" = [40.0, 40.0]}')
+    start = p.gains(p.initial_theta())
+    np.testing.assert_allclose(float(start["controller.k1"]), 250.0, rtol=1e-12)
+    np.testing.assert_allclose(float(start["observer.l2"]), 40.0, rtol=1e-12)
+    np.testing.assert_allclose(float(start["controller.K"]), config.get_field(p.cfg, "controller.K")[0], rtol=1e-12)
+    assert config.get_field(p.cfg, "controller.k1") == [100.0, 100.0]  # the evaluation config is untouched
+    cands = tuning.make_method(p, {k: 1.0 for k in p.weights})
+    state = cands.init(p.initial_theta())
+    np.testing.assert_allclose(float(p.gains(cands.current(state))["controller.k1"]), 250.0, rtol=1e-12)
 
 
 @pytest.mark.parametrize("fmap", [FieldMap("log"), FieldMap("softplus"), FieldMap("log", offset=3.1),

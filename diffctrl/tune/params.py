@@ -144,9 +144,31 @@ def _field_map(spec: FieldSpec, field, value, k_lo, transform: str) -> FieldMap:
     return FieldMap("linear", scale=s if s > 0 else 1.0)
 
 
+def start_value(base: dict, settings: Settings, path: str):
+    """Where the tuner starts for ``path``: ``tune.init``'s value (shaped like the config's
+    field: a number broadcast to every joint) or the config's value."""
+    value = config_lib.get_field(base, path)
+    init = dict(settings.init)
+    if path not in init:
+        return value
+    v = given = init[path]
+    where = f"tune.init.{path}"
+    if isinstance(value, list):
+        v = [v] * len(value) if isinstance(v, float) else list(v)
+        if len(v) != len(value):
+            raise ConfigError(f"{where} must be a number or a list of {len(value)} numbers, got {_num(given)}")
+    elif not isinstance(v, float):
+        raise ConfigError(f"{where} must be a number ({path} is not per joint), got {_num(given)}")
+    field = config_lib.field_schema(base, path)
+    if field is not None and not all(field.admits(x) for x in np.atleast_1d(v)):
+        raise ConfigError(f"{where} = {_num(given)} is outside the field's declared bounds ({field.bounds_text()})")
+    return v
+
+
 def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple[dict, dict, dict]:
     """(shapes, maps, k_lo): path -> shape of θ[path] ((n,) per joint, () shared), its
-    :class:`FieldMap`, and the barrier bound's floor (k_a only), checked against the config."""
+    :class:`FieldMap`, and the barrier bound's floor (k_a only), checked against the config
+    and against the starting values (:func:`start_value`)."""
     n = len(base["plant"]["q0"])
     horizon = max(base["run"]["horizon"], cfg_train["run"]["horizon"])
     xd_max = references.max_abs(config_lib._reference_params(base["reference"], np.float64), horizon)
@@ -156,7 +178,7 @@ def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple
     for spec in settings.fields:
         path = spec.path
         field = lookup_schema(base, path)
-        value = config_lib.get_field(base, path)
+        value = start_value(base, settings, path)
         vec = isinstance(value, list)
         if vec and not settings.per_joint and len(set(value)) > 1:
             raise ConfigError(f"tune.per_joint = false needs one value for all joints of {path}, got {value}")

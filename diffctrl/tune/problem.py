@@ -14,7 +14,7 @@ import numpy as np
 from diffctrl import config as config_lib
 from diffctrl import core, scenarios
 from diffctrl.config import ConfigError
-from diffctrl.tune.params import RESERVED, parametrise
+from diffctrl.tune.params import RESERVED, parametrise, start_value
 from diffctrl.tune.settings import FORWARD_MAX_PARAMS, Settings, parse_settings
 
 
@@ -58,8 +58,9 @@ class Problem(NamedTuple):
         return out
 
     def initial_theta(self) -> dict:
-        """θ of the config's own values (the start of every method)."""
-        return self.theta({p: config_lib.get_field(self.cfg, p) for p in self.shapes})
+        """θ of the starting values (the start of every method): ``tune.init``'s, else the
+        config's own values."""
+        return self.theta({p: start_value(self.cfg, self.settings, p) for p in self.shapes})
 
 
 def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:

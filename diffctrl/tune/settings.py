@@ -5,7 +5,9 @@
 table ``{field = "controller.gamma", scale = "log" | "linear", low = ..., high = ...}``
 (:class:`FieldSpec`); the entries are checked against the config's fields by
 :func:`diffctrl.tune.params.parametrise`.  ``tune.method`` picks the tuner
-(:mod:`diffctrl.tune.methods`), ``tune.budget`` the training rollouts of the whole run."""
+(:mod:`diffctrl.tune.methods`), ``tune.budget`` the training rollouts of the whole run,
+``[tune.init]`` where the tuner starts (``field = value`` for some tuned fields; the others start
+at the config's values, which stay the evaluation's baseline either way)."""
 from __future__ import annotations
 
 import dataclasses
@@ -173,6 +175,9 @@ class Settings:
     aggregate: str = "mean"
     cvar_alpha: float = 0.25
     rollout_clip: float = 0.0
+    # [tune.init]: (path, value) pairs, value a float or a tuple per joint: where the tuner starts
+    # for those tuned fields instead of the config's value (checked by parametrise)
+    init: tuple[tuple[str, Any], ...] = ()
 
     @property
     def paths(self) -> tuple[str, ...]:
@@ -192,7 +197,7 @@ def parse_settings(raw: dict | None) -> Settings:
     if "gains" in raw:
         raise ConfigError(f"tune.gains was renamed tune.fields (same meaning for a list of names), got "
                           f"tune.gains = {raw['gains']!r}")
-    subs = ("fields", "weights", "run", "vary", "cmaes", "population")
+    subs = ("fields", "weights", "run", "vary", "cmaes", "population", "init")
     sec = config_lib.validate_section("tune", raw, SCHEMA, None, allow_sub=subs)
     entries = sec.pop("fields", list(DEFAULT_GAINS))
     if not (isinstance(entries, list) and entries):
@@ -221,6 +226,7 @@ def parse_settings(raw: dict | None) -> Settings:
             raise ConfigError(f"unknown key tune.run.{key} (known: {', '.join(sorted(config_lib.RUN))})")
     run = config_lib.validate_section("tune.run", run, {k: config_lib.RUN[k] for k in run}, None)
     vary = sec.pop("vary", {})
+    init = _init(sec.pop("init", {}), paths)
     if sec["eps_end"] > sec["eps_start"]:
         raise ConfigError(f"tune.eps_end = {sec['eps_end']} must be <= tune.eps_start = {sec['eps_start']}")
     if sec["lr_end"] > sec["lr"]:
@@ -228,5 +234,23 @@ def parse_settings(raw: dict | None) -> Settings:
     if sec["schedule"] == "warmup_cosine" and sec["warmup"] >= sec["steps"]:
         raise ConfigError(f"tune.warmup = {sec['warmup']} must be below tune.steps = {sec['steps']}")
     return Settings(fields=fields, **methods, weights=tuple((k, float(v)) for k, v in weights.items()),
-                    run=tuple(run.items()), vary=vary, **sec)
+                    run=tuple(run.items()), vary=vary, init=init, **sec)
+
+
+def _init(raw, paths: list[str]) -> tuple[tuple[str, Any], ...]:
+    """``[tune.init]``: a table of tuned field = number or list of numbers (the start)."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"tune.init must be a table of tuned field = starting value, got {raw!r}")
+    finite = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    out = []
+    for path, v in raw.items():
+        if path not in paths:
+            raise ConfigError(f"tune.init.{path}: not a tuned field (tune.fields: {', '.join(paths)})")
+        if finite(v):
+            out.append((path, float(v)))
+        elif isinstance(v, list) and v and all(finite(x) for x in v):
+            out.append((path, tuple(float(x) for x in v)))
+        else:
+            raise ConfigError(f"tune.init.{path} must be a finite number or a list of finite numbers, got {v!r}")
+    return tuple(out)
 
