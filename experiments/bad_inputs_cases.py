@@ -317,6 +317,9 @@ CASES = [
          check=lambda tmp, o, e: ("nothing to resume" in e, "no 'nothing to resume' warning")),
     Case("tune_second_run_other_settings", lambda tmp, p: tune_argv(tmp, p, "--set", "tune.lr=0.5"),
          setup=done_tune()),
+    # tune.init names a field that is not tuned (TUNE_SETS tune k1 and K), and a start out of bounds
+    Case("tune_init_not_a_tuned_field", lambda tmp, p: tune_argv(tmp, p, "--set", 'tune.init={"observer.l1" = 5.0}')),
+    Case("tune_init_out_of_bounds", lambda tmp, p: tune_argv(tmp, p, "--set", 'tune.init={"controller.K" = -1.0}')),
     # ---- kills during writes (judged on the follow-up run)
     Case("kill_sweep_then_resume", lambda tmp, p: sweep_argv(tmp, p), expect="ok",
          setup=write("s.toml", SWEEP_BIG),

@@ -17,7 +17,8 @@ SUBSET = ["toml_unclosed_table", "toml_duplicate_key", "toml_non_utf8", "toml_bi
           "type_horizon_string", "type_custom_reference_without_offset", "set_without_equals",
           "nan_gain", "nan_in_reference_matrix", "bound_steady_start_in_last_step", "bound_seed_2_32",
           "bound_seed_2_63", "bound_k_a_below_reference", "bound_delta_minus_one", "bound_huge_trajectory_memory",
-          "out_is_an_existing_file", "out_under_a_file", "out_empty_string", "out_in_proc"]
+          "out_is_an_existing_file", "out_under_a_file", "out_empty_string", "out_in_proc",
+          "tune_init_not_a_tuned_field", "tune_init_out_of_bounds"]
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=PENDING[n], strict=False))
