@@ -113,8 +113,11 @@ def test_packaged_robust_config_validates_and_runs_one_tiny_step(tmp_path):
     assert set(sweep["sweep"]["vary"]) <= set(cfg["tune"]["vary"])
     p = tuning.make_problem(config.validate(config.load_raw(ROBUST_TOML, [
         "run.horizon=0.3", "run.steady_start=0.1", "tune.run.horizon=0.3", "tune.run.steady_start=0.1",
-        "tune.steps=1", "tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2"]),
-        extra_sections=("tune",)))
+        "tune.budget=40", "tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2"]),
+        extra_sections=("tune",)))  # one CMA-ES generation: popsize 10 x batch 4
+    assert p.settings.method == "cmaes" and dict(p.settings.init)["controller.k1"] == 253.0
+    np.testing.assert_allclose(float(p.gains(p.initial_theta())["controller.k1"]), 253.0, rtol=1e-9)
+    assert config.get_field(p.cfg, "controller.k1") == [100.0, 100.0]  # the paper's gains stay the baseline
     res = tuning.tune(p, out=tmp_path / "t", progress=False)
     assert res.history.rows["step"] == [1] and np.isfinite(res.history.rows["loss"][0])
     rep = tuning.report(p, tuning.evaluate(p, [res.gains], trajectory=True)[0])
