@@ -57,19 +57,36 @@ class History:
         return h
 
 
+def _scale_arrays(scales: dict) -> dict:
+    """The loss scales as arrays: the scalars in scale_names / scale_values, the references of
+    tune.limits (arrays) as scale_array_<i> named by scale_array_names."""
+    scalar = {k: v for k, v in scales.items() if np.ndim(v) == 0}
+    arrays = [(k, v) for k, v in scales.items() if np.ndim(v) > 0]
+    out = dict(scale_names=np.asarray(list(scalar)), scale_values=np.asarray(list(scalar.values()), np.float64),
+               scale_array_names=np.asarray([k for k, _ in arrays], dtype=str))
+    out.update({f"scale_array_{i}": np.asarray(v, np.float64) for i, (_, v) in enumerate(arrays)})
+    return out
+
+
+def _scales(z) -> dict:
+    out = {k: float(v) for k, v in zip(z["scale_names"].tolist(), z["scale_values"].tolist())}
+    for i, k in enumerate(np.asarray(z.get("scale_array_names", [])).tolist()):  # none before tune.limits
+        out[k] = np.asarray(z[f"scale_array_{i}"], np.float64)
+    return out
+
+
 def save_checkpoint(path, problem: Problem, method, state, scales: dict, history: History) -> None:
     arrays = {f"state_{k}": v for k, v in method.to_arrays(state).items()}
     io.write_npz(path, fingerprint=np.asarray(fingerprint(problem)), format=np.asarray(FORMAT),
-                 method=np.asarray(method.name), scale_names=np.asarray(list(scales)),
-                 scale_values=np.asarray(list(scales.values()), np.float64), **arrays, **history.arrays())
+                 method=np.asarray(method.name), **_scale_arrays(scales), **arrays, **history.arrays())
 
 
 def read_scales(path) -> dict:
     """The loss scales stored in a checkpoint (the method is built with them before its state
-    is restored)."""
+    is restored); the references of tune.limits are arrays."""
     z = io.read_npz(path, remedy=REMEDY)
     try:
-        return dict(zip(z["scale_names"].tolist(), z["scale_values"].tolist()))
+        return _scales(z)
     except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"checkpoint {path} is damaged ({io._one_line(exc)}): {REMEDY}") from None
 
@@ -87,7 +104,7 @@ def load_checkpoint(path, problem: Problem, method):
             raise ValueError(f"method {str(z['method'])!r}, expected {method.name!r}")
         state = method.from_arrays({k[len("state_"):]: np.asarray(v) for k, v in z.items()
                                     if k.startswith("state_")})
-        scales = dict(zip(z["scale_names"].tolist(), z["scale_values"].tolist()))
+        scales = _scales(z)
         history = History.from_arrays(problem, z)
         if len(history.rows["step"]) != method.steps_done(state):
             raise ValueError("the history does not match the step count")

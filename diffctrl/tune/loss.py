@@ -12,6 +12,15 @@
 Failed rollouts carry no gradient either way: the gradient is Σ_i (∂loss/∂ℓ_i) ∇ℓ_i over the ok
 rollouts, with the weights ∂loss/∂ℓ_i of :func:`aggregate` (1/n_ok for the mean; 1/m, the
 fractional weight or 0 by rank for the CVaR).
+
+Limits (``[tune.limits]``, metric = ratio): each rollout's ℓ gets the hinge
+``limit_penalty`` · Σ_metric Σ_joint max(0, metric / (ratio · reference) − 1) (:func:`limit_hinge`),
+zero while the metric is at or below ratio × its reference.  The reference is taken at the
+starting values on the same scenario set (training for the tuner, validation for the selection):
+the set's max over its ok rollouts (``tune.limit_ref = "batch"``; then the hinge is zero for every
+rollout iff the set's max is within the limit, the statistic the report gives for
+``tau_cmd_peak_steady``) or each rollout's own value (``"rollout"``).  The references live with
+the loss scales under :func:`limit_key` (arrays (B, joints)), computed by :func:`initial_scales`.
 """
 from __future__ import annotations
 
@@ -46,13 +55,33 @@ def _values(problem: Problem, theta: dict, eps) -> dict:
     return dict(problem.gains(theta), **{"observer.eps": smoothing(problem, theta, eps)})
 
 
-def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, scales: dict):
-    """ℓ of one tuning rollout; returns (ℓ, (ℓ, ok, metrics)) (the aux form suits jacfwd too)."""
+def limit_key(metric: str, which: str) -> str:
+    """The key, among the loss scales, of a limit's reference on a scenario set (train / val)."""
+    return f"limit/{metric}/{which}"
+
+
+def limit_hinge(value, ref, ratio: float):
+    """Σ over joints of max(0, value / (ratio · ref) − 1): zero at or below the limit, the
+    relative excess above it.  A reference that is not finite and > 0 sets no limit."""
+    good = jnp.isfinite(ref) & (ref > 0)
+    bound = ratio * jnp.where(good, ref, 1.0)
+    return jnp.sum(jnp.where(good, jnp.maximum(value / bound - 1.0, 0.0), 0.0))
+
+
+def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, scales: dict,
+                 refs: dict | None = None):
+    """ℓ of one tuning rollout; returns (ℓ, (ℓ, ok, metrics)) (the aux form suits jacfwd too).
+
+    ``refs``: {metric: this rollout's reference (joints,)} of ``tune.limits`` (None: no hinge,
+    as for the initial scales)."""
     build = config_lib.param_builder(problem.cfg_train, _fields(problem))
     m = core.rollout(loop, build({**scenario, **_values(problem, theta, eps)}), key).metrics
     m = dict(m, rmse_steady=jnp.sqrt(m["mse_steady"]))
     # per-joint ingredients (tau_cmd_peak_steady) enter as their mean over joints
     loss = sum(w * jnp.mean(m[name]) / scales[name] for name, w in problem.weights.items())
+    if refs is not None:
+        s = problem.settings
+        loss = loss + s.limit_penalty * sum(limit_hinge(m[name], refs[name], r) for name, r in s.limits)
     ok = (m["status"] == 0) & jnp.isfinite(loss)
     return loss, (loss, ok, {k: m[k] for k in LOSS_METRICS + REPORTED})
 
@@ -94,11 +123,21 @@ def aggregate(problem: Problem, losses, ok):
     return value, jnp.where(ok, w, 0.0)
 
 
+def _refs(problem: Problem, scales: dict, which: str):
+    """{metric: reference (B, joints)} of ``tune.limits`` on a set, or None (no limits, or the
+    scales of :func:`initial_scales`' own pass, which has none yet)."""
+    names = [name for name, _ in problem.settings.limits]
+    if not names or limit_key(names[0], which) not in scales:
+        return None
+    return {name: scales[limit_key(name, which)] for name in names}
+
+
 def batch_loss(problem: Problem, theta: dict, eps, scales: dict, which: str = "train"):
     """Batch loss of a scenario set (forward only); returns (loss, (ok, metrics))."""
     vals, keys = problem.sets[which]
-    f = lambda v, k: rollout_loss(problem, problem.loop_forward, theta, eps, v, k, scales)[1]
-    losses, ok, m = jax.vmap(f)(vals, keys)
+    refs = _refs(problem, scales, which)
+    f = lambda v, k, r: rollout_loss(problem, problem.loop_forward, theta, eps, v, k, scales, r)[1]
+    losses, ok, m = jax.vmap(f)(vals, keys, refs)
     return _combine(problem, losses, ok), (ok, m)
 
 
@@ -112,18 +151,19 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     """
     mode = mode or problem.grad_mode
     vals, keys = problem.sets["train"]
+    refs = _refs(problem, scales, "train")
     if mode == "reverse":
-        def one(v, k):
-            f = lambda th: rollout_loss(problem, problem.loop_reverse, th, eps, v, k, scales)
+        def one(v, k, r):
+            f = lambda th: rollout_loss(problem, problem.loop_reverse, th, eps, v, k, scales, r)
             (_, aux), g = jax.value_and_grad(f, has_aux=True)(theta)
             return g, aux
     elif mode == "forward":
-        def one(v, k):
-            f = lambda th: rollout_loss(problem, problem.loop_forward, th, eps, v, k, scales)
+        def one(v, k, r):
+            f = lambda th: rollout_loss(problem, problem.loop_forward, th, eps, v, k, scales, r)
             return jax.jacfwd(f, has_aux=True)(theta)
     else:
         raise ValueError(f"grad mode must be forward or reverse, got {mode!r}")
-    grads, (losses, ok, m) = jax.vmap(one)(vals, keys)
+    grads, (losses, ok, m) = jax.vmap(one)(vals, keys, refs)
     finite_g = [jnp.all(jnp.isfinite(g.reshape(g.shape[0], -1)), axis=1) for g in jax.tree.leaves(grads)]
     ok = ok & jnp.all(jnp.stack(finite_g), axis=0)  # a rollout with a non-finite gradient failed too
     value, w = aggregate(problem, losses, ok)
@@ -139,14 +179,38 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
 
 def initial_scales(problem: Problem) -> dict:
     """Per-metric normalisation: batch mean over ok rollouts at the initial gains and eps_start
-    (1 where that mean is zero or undefined, e.g. no saturation at the start)."""
+    (1 where that mean is zero or undefined, e.g. no saturation at the start); with
+    ``tune.limits``, each limit's references on the training and validation sets
+    (:func:`limit_references`, arrays under :func:`limit_key`)."""
     theta0 = problem.initial_theta()
+    s = problem.settings
     ones = {k: jnp.ones((), problem.dtype) for k in problem.weights}
-    _, (ok, m) = jax.jit(functools.partial(batch_loss, problem))(theta0, problem.settings.eps_start, ones)
+    run = jax.jit(functools.partial(batch_loss, problem), static_argnums=3)
+    _, (ok, m) = run(theta0, s.eps_start, ones, "train")
     ok = np.asarray(ok)
     out = {}
     for k in problem.weights:
         v = np.asarray(m[k], np.float64)[ok]
         mean = float(v.mean()) if v.size else 0.0
         out[k] = mean if (math.isfinite(mean) and mean > 0) else 1.0
+    for which in ("train", "val"):
+        if not s.limits or not problem.sets[which][1].shape[0]:
+            continue
+        if which != "train":  # the references are taken where the loss is used: the validation at eps_end
+            _, (ok, m) = run(theta0, s.eps_end, ones, which)
+        for name, _ in s.limits:
+            out[limit_key(name, which)] = limit_references(np.asarray(m[name]), np.asarray(ok), s.limit_ref)
     return out
+
+
+def limit_references(values, ok, how: str) -> np.ndarray:
+    """References (B, joints) of a limit from a set's values (B,) or (B, joints) at the starting
+    values: ``batch``, the max over the ok rollouts for every rollout; ``rollout``, each ok
+    rollout's own value (a failed rollout: the batch max).  No ok rollout: inf (no limit)."""
+    v = np.asarray(values, np.float64)
+    v = v.reshape(v.shape[0], -1)
+    ok = np.asarray(ok, bool)
+    top = v[ok].max(axis=0) if ok.any() else np.full(v.shape[1], np.inf)
+    if how == "batch":
+        return np.broadcast_to(top, v.shape).copy()
+    return np.where(ok[:, None] & np.isfinite(v), v, top)

@@ -1,5 +1,6 @@
 """The ``[tune]`` table: its schema, the loss ingredients, the optimiser and method choices, and
-:func:`parse_settings` (one-line :class:`ConfigError` naming ``tune.<key>``).
+:func:`parse_settings` (one-line :class:`ConfigError` naming ``tune.<key>``); ``[tune.limits]`` (metric = ratio,
+with ``limit_penalty`` and ``limit_ref``) declares the constraints that :mod:`diffctrl.tune.loss` applies as a hinge.
 
 ``tune.fields`` lists what is tuned: each entry a field name (``"controller.k1"``) or an inline
 table ``{field = "controller.gamma", scale = "log" | "linear", low = ..., high = ...}``
@@ -35,6 +36,11 @@ SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
 GRAD_MODES = ("auto", "forward", "reverse")
 AGGREGATES = ("mean", "cvar")  # the batch loss over rollouts (diffctrl.tune.loss.aggregate)
 TRANSFORMS = ("log", "softplus")
+# tune.limits: the reference of a limit "metric <= ratio x reference" (diffctrl.tune.loss.limit_hinge):
+# the scenario set's max over its ok rollouts at the starting values, for every rollout ("batch", the
+# statistic the tune report gives for tau_cmd_peak_steady: its held-out max), or each rollout's own
+# value at the starting values ("rollout").
+LIMIT_REFS = ("batch", "rollout")
 METHODS = ("gradient", "cmaes", "population")
 SCALES = ("log", "linear")
 # Forward mode's cost grows with the number of parameters (2.3x a forward batch for 1, 3.9x for
@@ -81,6 +87,12 @@ SCHEMA = {
     "cvar_alpha": Field("float", 0.25, gt=0.0, le=1.0, doc="aggregate = cvar: the tail fraction averaged"),
     "rollout_clip": Field("float", 0.0, nonneg=True,
                           doc="clip each rollout's gradient to this global norm before the batch sum (0: none)"),
+    "limit_penalty": Field("float", 100.0, nonneg=True,
+                           doc="weight of the hinge of tune.limits: loss += limit_penalty x sum over limited metrics "
+                               "and joints of max(0, metric / (ratio x reference) - 1), per rollout"),
+    "limit_ref": Field("str", "batch", choices=LIMIT_REFS,
+                       doc="reference of tune.limits: the scenario set's max over ok rollouts at the starting "
+                           "values (batch) or each rollout's own value there (rollout)"),
     "select": Field("str", "best_val", choices=("best_val", "last"),
                     doc="result: the step with the lowest validation loss, or the last step"),
 }
@@ -138,7 +150,7 @@ def _field_spec(entry) -> FieldSpec:
 @dataclasses.dataclass(frozen=True)
 class Settings:
     """The validated ``[tune]`` table: the keys of :data:`SCHEMA` (defaults and meaning there)
-    and the sub-tables fields, weights, run, vary, cmaes and population.  Build it with
+    and the sub-tables fields, weights, run, vary, cmaes, population and limits.  Build it with
     :func:`parse_settings`."""
 
     fields: tuple[FieldSpec, ...]
@@ -173,6 +185,9 @@ class Settings:
     aggregate: str = "mean"
     cvar_alpha: float = 0.25
     rollout_clip: float = 0.0
+    limits: tuple[tuple[str, float], ...] = ()  # [tune.limits]: metric -> ratio to its reference
+    limit_penalty: float = 100.0
+    limit_ref: str = "batch"
 
     @property
     def paths(self) -> tuple[str, ...]:
@@ -192,7 +207,7 @@ def parse_settings(raw: dict | None) -> Settings:
     if "gains" in raw:
         raise ConfigError(f"tune.gains was renamed tune.fields (same meaning for a list of names), got "
                           f"tune.gains = {raw['gains']!r}")
-    subs = ("fields", "weights", "run", "vary", "cmaes", "population")
+    subs = ("fields", "weights", "run", "vary", "cmaes", "population", "limits")
     sec = config_lib.validate_section("tune", raw, SCHEMA, None, allow_sub=subs)
     entries = sec.pop("fields", list(DEFAULT_GAINS))
     if not (isinstance(entries, list) and entries):
@@ -213,6 +228,7 @@ def parse_settings(raw: dict | None) -> Settings:
             raise ConfigError(f"tune.weights.{name} must be a number >= 0, got {w!r}")
     if not any(w > 0 for w in weights.values()):
         raise ConfigError(f"tune.weights needs at least one weight > 0, got {weights!r}")
+    limits = _limits(sec.pop("limits", {}))
     run = sec.pop("run", {})
     if not isinstance(run, dict):
         raise ConfigError(f"tune.run must be a table of [run] keys, got {run!r}")
@@ -228,5 +244,17 @@ def parse_settings(raw: dict | None) -> Settings:
     if sec["schedule"] == "warmup_cosine" and sec["warmup"] >= sec["steps"]:
         raise ConfigError(f"tune.warmup = {sec['warmup']} must be below tune.steps = {sec['steps']}")
     return Settings(fields=fields, **methods, weights=tuple((k, float(v)) for k, v in weights.items()),
-                    run=tuple(run.items()), vary=vary, **sec)
+                    run=tuple(run.items()), vary=vary, limits=limits, **sec)
+
+
+def _limits(raw) -> tuple[tuple[str, float], ...]:
+    """``[tune.limits]``: metric = ratio (> 0) to its reference at the starting values (``tune.limit_ref``)."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"tune.limits must be a table of metric = ratio, got {raw!r}")
+    for name, r in raw.items():
+        if name not in LOSS_METRICS:
+            raise ConfigError(f"tune.limits.{name}: unknown metric (known: {', '.join(LOSS_METRICS)})")
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) or r <= 0:
+            raise ConfigError(f"tune.limits.{name} must be a ratio > 0 (to its value at the starting values), got {r!r}")
+    return tuple((k, float(v)) for k, v in raw.items())
 
