@@ -1,6 +1,26 @@
+import atexit
+import os
+import shutil
+import tempfile
+
 from diffctrl import xla_flags
 
 xla_flags.apply_defaults()  # first, before jax: the suite runs with the CLI's XLA flags
+
+# One compiled loop reused by several tests: many tests build the same computation again (a fresh
+# jax.jit of a new lambda, a Problem made again with the same settings, the CLI run in a
+# subprocess), and on 2 CPU cores the XLA compile, not the rollout, is most of their cost.  JAX's
+# persistent compilation cache, keyed on the lowered program, the compile options and XLA_FLAGS,
+# hands such a repeat the executable compiled the first time: the same machine code, so the same
+# numbers.  It lives in a fresh folder per test session (a clean checkout starts cold, as CI
+# does; nothing carries over between runs) and is set through the environment before jax is
+# imported, so the CLI subprocesses of the tests share it too.  A JAX_COMPILATION_CACHE_DIR of the
+# user's own is left as it is.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="diffctrl-tests-xla-cache-")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")  # not the ~ms trivia
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
