@@ -77,23 +77,44 @@ def test_second_call_does_not_recompile():
     assert fn._cache_size() == n0 == 1
 
 
+@pytest.fixture(scope="module")
+def grads_and_differences():
+    """d(tracking MSE)/d(gain) of every gain in GAINS by reverse mode and by central differences
+    (float64, smooth sign), from one loop traced with all the gains: one forward and one reverse
+    compile for the nine gains instead of two per gain (the values are the config's either way)."""
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    try:
+        sim = short_sim("run.dtype='float64'", "observer.smooth=true", "observer.eps=0.05",  # time scale: h l/eps = 0.3
+                        "actuator.deadzone='linear'", "actuator.tau_max=1e4", "plant.q0=[1.9, 2.1]",
+                        "controller.k_a=[2.6, 2.4]",  # close enough to bind, so d/dk_a is not ~0
+                        base=["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.0", "run.save_every=1"])
+        build = config.param_builder(sim.config, GAINS)
+        x0 = {f: jnp.asarray(config.get_field(sim.config, f), jnp.float64) for f in GAINS}
+        loss = jax.jit(lambda x: core.rollout(sim.loop, build(x)).metrics["mse"])
+        g = jax.grad(loss)(x0)
+        out = {"loss": float(loss(x0))}
+        for field in GAINS:
+            fd = []
+            for j in range(x0[field].shape[0]):
+                h = 1e-5 * float(x0[field][j])
+                e = jnp.zeros_like(x0[field]).at[j].set(h)
+                fd.append(float(loss({**x0, field: x0[field] + e}) - loss({**x0, field: x0[field] - e})) / (2 * h))
+            out[field] = (np.asarray(g[field]), np.asarray(fd))
+        return out
+    finally:
+        jax.config.update("jax_enable_x64", old)
+
+
 @pytest.mark.parametrize("field", GAINS)
-def test_grad_matches_central_differences(x64, field):
+def test_grad_matches_central_differences(grads_and_differences, field):
     """d(tracking MSE)/d(gain) by reverse mode equals central differences (float64, smooth sign)."""
-    sim = short_sim("run.dtype='float64'", "observer.smooth=true", "observer.eps=0.05",  # time scale: h l/eps = 0.3
-                    "actuator.deadzone='linear'", "actuator.tau_max=1e4", "plant.q0=[1.9, 2.1]",
-                    "controller.k_a=[2.6, 2.4]",  # close enough to bind, so d/dk_a is not ~0
-                    base=["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.0", "run.save_every=1"])
-    build = config.param_builder(sim.config, [field])
-    x0 = jnp.asarray(config.get_field(sim.config, field), jnp.float64)
-    loss = jax.jit(lambda x: core.rollout(sim.loop, build({field: x})).metrics["mse"])
-    g = jax.grad(loss)(x0)
-    for j in range(x0.shape[0]):
-        h = 1e-5 * float(x0[j])
-        e = jnp.zeros_like(x0).at[j].set(h)
-        fd = (loss(x0 + e) - loss(x0 - e)) / (2 * h)
+    g, fd = grads_and_differences[field]
+    loss0 = grads_and_differences["loss"]
+    assert g.shape == fd.shape and fd.size > 0
+    for j in range(fd.size):
         assert np.isfinite(g[j])
-        np.testing.assert_allclose(g[j], fd, rtol=2e-4, atol=1e-12 * abs(float(loss(x0))), err_msg=f"{field}[{j}]")
+        np.testing.assert_allclose(g[j], fd[j], rtol=2e-4, atol=1e-12 * abs(loss0), err_msg=f"{field}[{j}]")
 
 
 def test_noise_is_reproducible_and_keyed():
