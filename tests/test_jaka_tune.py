@@ -2,6 +2,7 @@
 paper config, the tuned config changes only gains, the tuner runs on the MJX plant (smoke: a few
 control steps, batch 2) with forward-mode gradients matching central differences, and the
 reference scales of experiments/jaka_rates.py match their closed forms."""
+import functools
 import importlib.util
 import math
 from pathlib import Path
@@ -70,8 +71,11 @@ def test_tuner_smoke_on_the_jaka(x64):
     assert row["n_ok"] == 2 and math.isfinite(row["loss"]) and row["grad_norm"] > 0
     (p,) = problem.shapes
     theta0 = problem.theta(result.initial_gains)
-    scales = {k: np.float64(v) for k, v in result.scales.items()}
-    f = jax.jit(lambda th: tuning.batch_loss(problem, th, problem.settings.eps_start, scales)[0])
+    # the training loss as the tuner's initial_scales compiled it (the same function and argument
+    # types: the compile cache serves it, no third compile of the MJX loop), at the tuned scales
+    scales = {k: jax.numpy.asarray(v, problem.dtype) for k, v in result.scales.items()}
+    loss = jax.jit(functools.partial(tuning.batch_loss, problem))
+    f = lambda th: loss(th, problem.settings.eps_start, scales)[0]
     assert float(f(theta0)) == pytest.approx(row["loss"], rel=1e-9)
     h = 1e-4
     fd = float(f({p: theta0[p] + h}) - f({p: theta0[p] - h})) / (2 * h)

@@ -7,6 +7,7 @@ gain has an effect from the first step.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -50,6 +51,18 @@ def make(*overrides) -> tuning.Problem:
 
 def ones(p):
     return {k: jnp.ones((), p.dtype) for k in p.weights}
+
+
+def jitted_loss(problem: tuning.Problem, which: str = "train"):
+    """``batch_loss(theta, eps, scales)`` of ``problem`` compiled once for every call of a test
+    (called eagerly, each call traced and compiled its rollouts anew).  For the training set it
+    is the very function the tuner's initial_scales compiles: with scales as arrays of
+    problem.dtype and eps a float, the compile cache serves it."""
+    return jax.jit(functools.partial(tuning.batch_loss, problem, which=which))
+
+
+def as_scales(problem: tuning.Problem, scales: dict) -> dict:
+    return {k: jnp.asarray(v, problem.dtype) for k, v in scales.items()}
 
 
 @pytest.fixture(scope="module")
@@ -134,9 +147,9 @@ def short():
 
 def test_tiny_run_lowers_loss_and_validation_is_reported(short):
     res = tuning.tune(short, progress=False)
-    sc = {k: jnp.asarray(v) for k, v in res.scales.items()}
-    before = float(tuning.batch_loss(short, short.initial_theta(), 0.05, sc)[0])
-    after = float(tuning.batch_loss(short, res.theta, 0.05, sc)[0])
+    sc, loss = as_scales(short, res.scales), jitted_loss(short)
+    before = float(loss(short.initial_theta(), 0.05, sc)[0])
+    after = float(loss(res.theta, 0.05, sc)[0])
     assert after < before
     rows = res.history.rows
     assert rows["step"] == [1.0, 2.0, 3.0, 4.0]

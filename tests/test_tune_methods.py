@@ -13,7 +13,7 @@ import pytest
 from diffctrl import config, errors
 from diffctrl import tune as tuning
 
-from test_tune import kill_and_resume, make
+from test_tune import as_scales, jitted_loss, kill_and_resume, make
 
 pytestmark = pytest.mark.usefixtures("x64_module")
 
@@ -46,8 +46,8 @@ def test_each_method_lowers_the_training_loss_within_the_budget(run):
     cost = {"gradient": 2, "population": 6, "cmaes": 8}[res.method]
     assert rows["rollouts"] == [cost * k for k in (1, 2, 3, 4)] and res.rollouts == p.settings.total_budget()
     assert np.all(np.diff(rows["wall"]) > 0)
-    sc = {k: jnp.asarray(v) for k, v in res.scales.items()}
-    before = float(tuning.batch_loss(p, p.initial_theta(), 0.05, sc)[0])
+    sc = as_scales(p, res.scales)
+    before = float(jitted_loss(p)(p.initial_theta(), 0.05, sc)[0])
     # normalised: 1 per unit weight (overload is 0 at the start near the reference: unit scale)
     assert before == pytest.approx(sum(w for k, w in p.weights.items() if k != "overload"), rel=1e-9)
     assert min(rows["loss"]) < before
@@ -55,7 +55,7 @@ def test_each_method_lowers_the_training_loss_within_the_budget(run):
     val = np.asarray(rows["val_loss"])
     assert np.isnan(val[0]) and np.isfinite(val[1]) and np.isfinite(val[3])
     assert res.selected_step == int(np.nanargmin(val)) + 1
-    again = float(tuning.batch_loss(p, res.theta, 0.05, sc, "val")[0])
+    again = float(jitted_loss(p, "val")(res.theta, 0.05, sc)[0])
     assert again == pytest.approx(np.nanmin(val), rel=1e-9)
     # every validated candidate was counted
     n_cands = {"gradient": 1, "population": 3, "cmaes": 2}[res.method]
@@ -94,8 +94,8 @@ def test_cmaes_evaluates_each_generation_as_one_batch_and_replays_deterministica
     # the fitness of a generation equals the batch loss of each candidate alone
     from jax.flatten_util import ravel_pytree
     x = a["X"][-1]
-    one = [float(tuning.batch_loss(p, m.unravel(jnp.asarray(xi)), p.settings.eps_end,
-                                   {k: jnp.asarray(v) for k, v in scales.items()})[0]) for xi in x]
+    loss, sc = jitted_loss(p), as_scales(p, scales)
+    one = [float(loss(m.unravel(jnp.asarray(xi)), p.settings.eps_end, sc)[0]) for xi in x]
     np.testing.assert_allclose(a["f"][-1], one, rtol=1e-9)  # batched vs alone: float64 rounding only
     assert ravel_pytree(p.initial_theta())[0].shape == (x.shape[1],)
     # a tampered record is refused on replay
@@ -146,6 +146,5 @@ def test_a_run_that_only_gets_worse_returns_the_starting_values():
     res = tuning.tune(p, progress=False)
     val = np.asarray(res.history.rows["val_loss"], float)
     assert res.selected_step == 0 and res.gains == res.initial_gains
-    start = float(tuning.batch_loss(p, p.initial_theta(), p.settings.eps_end,
-                                    {k: jnp.asarray(v) for k, v in res.scales.items()}, "val")[0])
+    start = float(jitted_loss(p, "val")(p.initial_theta(), p.settings.eps_end, as_scales(p, res.scales))[0])
     assert np.all(~np.isfinite(val) | (val >= start))

@@ -75,7 +75,7 @@ def test_cvar_gradient_matches_central_differences():
     th, sc = p.initial_theta(), ones(p)
     loss, grad, (ok, _) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc, "forward"))(th)
     assert bool(np.all(ok))
-    per = np.asarray(jax.vmap(lambda v, k: loss_lib.rollout_loss(p, p.loop_forward, th, 0.05, v, k, sc)[0])(
+    per = np.asarray(jax.jit(jax.vmap(lambda v, k: loss_lib.rollout_loss(p, p.loop_forward, th, 0.05, v, k, sc)[0]))(
         *p.sets["train"]))
     assert np.min(np.diff(np.sort(per))) > 1e-6 * np.max(per)  # distinct: the ranking is locally constant
     f = jax.jit(lambda t: tuning.batch_loss(p, t, 0.05, sc)[0])
