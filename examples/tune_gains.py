@@ -48,7 +48,7 @@ def main(argv=None):
     for name, res in (("before", before), ("after", after)):
         mae = np.asarray(res["nominal"]["mae_steady_deg"])
         print(f"nominal case {name}: steady MAE {np.array2string(mae, precision=4)} deg")
-    print("(a short run on few scenarios: the default config tunes 60 steps on 32 scenarios of 4 s and selects by "
+    print("(a short run on few scenarios: the default config tunes 120 steps on 32 scenarios of 4 s and selects by "
           "validation before claiming anything)")
     return result
 
