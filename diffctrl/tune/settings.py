@@ -45,10 +45,13 @@ TRANSFORMS = ("log", "softplus")
 LIMIT_REFS = ("batch", "rollout")
 METHODS = ("gradient", "cmaes", "population")
 SCALES = ("log", "linear")
-# Forward mode's cost grows with the number of parameters (2.3x a forward batch for 1, 3.9x for
-# 8, 5.5x for 16), reverse mode's does not (7.0x with sqrt(n) segments, 5.6x with per-step
-# remat): on 2 CPU cores forward mode is the faster up to ~20 parameters
-# (experiments/bench_grad.py, experiments/results/bench_grad_cpu.json).
+# Forward mode's cost grows with the number of parameters, reverse mode's does not.  First
+# round (explicit observer, float64, batch 8): forward 2.3x a forward batch for 1, 3.9x for 8,
+# 5.5x for 16; reverse 7.0x with sqrt(n) segments, 5.6x with per-step remat, so forward mode up
+# to ~20 parameters.  The default config now (implicit, float32, batch 32, 2026-12-18): forward
+# 3.1x / 5.1x / 7.0x for 1 / 8 / 16, reverse 5.7x per-step remat: the crossover has moved to
+# ~10-12 parameters; the threshold is left at 20 until remeasured on more cases
+# (experiments/bench_grad.py, experiments/results/bench_grad_cpu*.json).
 FORWARD_MAX_PARAMS = 20
 # observer.eps >= EPS_FLOOR·dt·max(l_i): the linearised smoothed observer has gains l_i/eps and
 # explicit Euler needs dt·l_i/eps well below 1 (at dt = 2e-4, l = 15: eps = 5 ms is stable and
