@@ -59,10 +59,10 @@ UNITS = {"mae_deg": "deg", "rmse_deg": "deg", "mae_steady_deg": "deg", "rmse_ste
 
 def label(key: str) -> str:
     """``key`` with its unit for a title or axis, e.g. ``"mse_steady (rad²)"``; a per-joint
-    ``key[j]`` (0-based, as stored) becomes ``"key, joint j+1 (unit)"``."""
+    ``key[j]`` (j counted from 1, as the sweep summary stores it) becomes ``"key, joint j (unit)"``."""
     base, _, idx = key.partition("[")
     unit = UNITS.get(base)
-    name = f"{base}, joint {int(idx.rstrip(']')) + 1}" if idx.rstrip("]").isdigit() else key
+    name = f"{base}, joint {int(idx.rstrip(']'))}" if idx.rstrip("]").isdigit() else key
     return name if unit in (None, "1", "bool", "code") else f"{name} ({unit})"
 
 

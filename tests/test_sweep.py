@@ -104,6 +104,9 @@ def test_outputs_count_every_rollout(swept):
     assert q["min"] <= q["q05"] <= q["q50"] <= q["q95"] <= q["max"]
     assert q["max"] == pytest.approx(float(data["metric/mae_deg"][q["argmax"], 1]))
     assert "mae_deg[0]" not in s["metrics"] and "mae_deg[1]" in s["metrics"]
+    # titles and log lines say the joint the name says (not one more)
+    assert metrics_lib.label("mae_deg[1]") == "mae_deg, joint 1 (deg)"
+    assert metrics_lib.label("mae_deg[2]") == "mae_deg, joint 2 (deg)"
     # the grid field cycles with the index, the fixed one is fixed
     assert np.all(data["param/controller.K"][:, 0] == np.where(np.arange(250) % 2, 5.0, 3.0))
     assert np.all(data["param/plant.q0"] == np.float32([0.1, 0.0]))
