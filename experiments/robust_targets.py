@@ -43,6 +43,9 @@ import numpy as np  # noqa: E402
 from diffctrl import config, core, metrics  # noqa: E402
 from diffctrl import tune as tuning  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from robust_floor import write_compact  # noqa: E402  (the floor's compact JSON, shared)
+
 LEVELS = (0.1, 1.0, 10.0)
 
 
@@ -200,21 +203,6 @@ def main(argv=None) -> int:
     if args.json:
         write_compact(args.json, out)
     return 0
-
-
-def write_compact(path, obj) -> None:
-    """Compact JSON, floats to 6 significant digits (the per-draw arrays are --n long), atomically."""
-    from diffctrl import io
-
-    def six(x):
-        if isinstance(x, dict):
-            return {k: six(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [six(v) for v in x]
-        if isinstance(x, float) and np.isfinite(x):
-            return float(f"{x:.6g}")
-        return x
-    io.write_text(path, json.dumps(six(io.to_jsonable(obj)), separators=(",", ":")))
 
 
 if __name__ == "__main__":

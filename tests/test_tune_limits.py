@@ -18,15 +18,11 @@ from diffctrl.config import ConfigError
 from diffctrl.tune import loss as loss_lib
 
 from test_tune import TINY_RUN, kill_and_resume
+from test_tune_targets import TINY_VARY
 
 TUNE_TOML = config.packaged_config("tune_two_link.toml")
 GAINS = 'tune.fields=["observer.ndo_c2", "controller.k1", "controller.K"]'
-TINY = TINY_RUN + [
-    "tune.batch=3", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2",
-    'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.3, high = 0.3}, '
-    '"disturbance.amplitude" = {dist = "uniform", low = 0.0, high = 20.0}, '
-    '"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}',
-]
+TINY = TINY_RUN + ["tune.batch=3", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2", TINY_VARY]
 
 pytestmark = pytest.mark.usefixtures("x64_module")
 

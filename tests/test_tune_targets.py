@@ -19,12 +19,11 @@ from test_tune import TINY_RUN
 
 TUNE_TOML = config.packaged_config("tune_two_link.toml")
 ROBUST_TOML = config.packaged_config("tune_two_link_robust.toml")
-TINY = TINY_RUN + [
-    "tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2",
-    'tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.3, high = 0.3}, '
-    '"disturbance.amplitude" = {dist = "uniform", low = 0.0, high = 20.0}, '
-    '"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}',
-]
+# three drawn fields wide enough to spread the tiny batch's losses (shared with test_tune_limits)
+TINY_VARY = ('tune.vary={"plant.err_m1" = {dist = "uniform", low = -0.3, high = 0.3}, '
+             '"disturbance.amplitude" = {dist = "uniform", low = 0.0, high = 20.0}, '
+             '"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}')
+TINY = TINY_RUN + ["tune.batch=4", "tune.val_batch=2", "tune.val_every=1", "tune.eval_batch=2", TINY_VARY]
 
 pytestmark = pytest.mark.usefixtures("x64_module")
 
