@@ -28,6 +28,8 @@ TINY_RUN = [
     "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
     "plant.q0=[1.95, 2.05]",
     "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1", 'tune.run.dtype="float64"',
+    # one descent of tune.steps x tune.batch rollouts (the packaged config runs a population of 4)
+    'tune.method="gradient"', "tune.budget=0",
 ]
 TINY = TINY_RUN + [
     "tune.batch=2", "tune.val_batch=2", "tune.val_every=2", "tune.eval_batch=2",
@@ -277,6 +279,30 @@ def test_a_step_that_jumps_the_loss_is_backtracked():
             assert float(new.trust) == 0.5 and float(new.opt_state.loss_ref) == pytest.approx(loss_ref)
         else:
             assert float(new.trust) == 1.0 and float(new.opt_state.loss_ref) == pytest.approx(loss)
+
+
+def test_a_retreat_within_an_ulp_of_the_reference_lands_on_it():
+    """Halfway between two neighbouring floats rounds to one of them: a rejected θ one ulp from
+    the last accepted point must move onto that point, not stay where the step was rejected
+    (the default tune once sat at one θ for 78 steps, every step rejected)."""
+    from diffctrl.tune.optim import backtrack_on_failure
+    import optax
+
+    opt = backtrack_on_failure(optax.sgd(1.0))
+    up = lambda x: jnp.nextafter(x, jnp.asarray(10.0, jnp.float32))
+    # odd last bits: the midpoint of ref and its upper neighbour ties to the (even) neighbour
+    ref = {"a": up(jnp.asarray([1.0, 2.0, -3.0], jnp.float32))}
+    theta = {"a": up(ref["a"])}
+    state = opt.init(ref)._replace(n_ok_ref=jnp.asarray(1, jnp.int32), loss_ref=jnp.asarray(1.0, jnp.float32))
+    grads = {"a": jnp.ones(3, jnp.float32)}
+    for loss, n_ok in ((3.0, 1), (1.0, 0)):  # a loss jump, then a lost rollout: both backtrack
+        u, new = opt.update(grads, state, theta, loss=jnp.asarray(loss, jnp.float32), n_ok=jnp.asarray(n_ok))
+        assert int(new.backtracked) == 1
+        np.testing.assert_array_equal(optax.apply_updates(theta, u)["a"], ref["a"])
+    # farther away the retreat is still halfway
+    far = {"a": ref["a"] + 0.5}
+    u, _ = opt.update(grads, state, far, loss=jnp.asarray(3.0, jnp.float32), n_ok=jnp.asarray(1))
+    np.testing.assert_allclose(optax.apply_updates(far, u)["a"], ref["a"] + 0.25, rtol=1e-6)
 
 
 @pytest.mark.parametrize("override, message", [

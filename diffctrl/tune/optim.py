@@ -56,6 +56,11 @@ def _finite(tree):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
+def _retreat(r, t):
+    h = r + 0.5 * (t - r)
+    return jnp.where(h == t, r, h) - t
+
+
 def backtrack_on_failure(inner: optax.GradientTransformation,
                          growth: float = TRUST_GROWTH,
                          loss_jump: float = LOSS_JUMP) -> optax.GradientTransformationExtraArgs:
@@ -80,8 +85,10 @@ def backtrack_on_failure(inner: optax.GradientTransformation,
         back = (n_ok < state.n_ok_ref) | (loss > loss_jump * state.loss_ref)
         good = ~back & jnp.isfinite(loss) & _finite(grads) & _finite(optax.apply_updates(params, step)) & (n_ok > 0)
         # to halfway between ref and θ, written h - θ so that θ + (h - θ) is h exactly whenever
-        # h and θ are within a factor 2 of each other (Sterbenz), as with the former direct update
-        retreat = jax.tree.map(lambda r, t: (r + 0.5 * (t - r)) - t, state.ref, params)
+        # h and θ are within a factor 2 of each other (Sterbenz), as with the former direct update.
+        # Where θ is within an ulp of ref the midpoint rounds to θ itself: go to ref, or the
+        # retreat would stand still and every later step be rejected at the same θ.
+        retreat = jax.tree.map(_retreat, state.ref, params)
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(good, x, y), a, b)
         new = BacktrackState(inner=pick(inner_state, state.inner),
                              ref=pick(params, state.ref),
