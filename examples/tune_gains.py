@@ -2,8 +2,8 @@
 steady-state error over randomised scenarios, then compare before and after.
 
 Uses the packaged tuning config (diffctrl/configs/tune_two_link.toml: scenarios, loss weights,
-Adam on log-gains, float64 rollouts with the smoothed observer) with a short horizon, few
-scenarios and few steps.  The same at full size, checkpointed and resumable:
+Adam on log-gains, the exact implicit loop) as one descent with a short horizon, few scenarios
+and few steps.  The same at full size, checkpointed and resumable:
 ``diffctrl tune --config configs/tune_two_link.toml`` (see docs/tuning.md).
 
     python examples/tune_gains.py            # 10 steps x 4 scenarios of 1 s (23 s CPU time, measured on a loaded machine)
@@ -29,8 +29,9 @@ def main(argv=None):
     ap.add_argument("--tiny", action="store_true", help="a few short steps (for tests)")
     args = ap.parse_args(argv)
     steps, batch, horizon = (2, 2, 0.3) if args.tiny else (10, 4, 1.0)
-    jax.config.update("jax_enable_x64", True)  # the tuning rollouts are float64 (tune.run.dtype)
+    jax.config.update("jax_enable_x64", True)  # allows float64 rollouts; tune.run.dtype (float32 here) decides
     raw = config.load_raw(CONFIG, [
+        'tune.method="gradient"', "tune.budget=0",  # one descent (the packaged config: a population of 4)
         f"tune.steps={steps}", f"tune.batch={batch}", f"tune.val_batch={batch}", f"tune.val_every={steps}",
         "tune.eval_batch=2",
         f"tune.run.horizon={horizon}", f"tune.run.steady_start={horizon / 2}", "tune.run.dt=5e-4",
@@ -48,8 +49,8 @@ def main(argv=None):
     for name, res in (("before", before), ("after", after)):
         mae = np.asarray(res["nominal"]["mae_steady_deg"])
         print(f"nominal case {name}: steady MAE {np.array2string(mae, precision=4)} deg")
-    print("(a short run on few scenarios: the default config tunes 120 steps on 32 scenarios of 4 s and selects by "
-          "validation before claiming anything)")
+    print("(a short run on few scenarios: the default config tunes 4 descents of 120 steps on 32 scenarios of 4 s "
+          "and selects by validation before claiming anything)")
     return result
 
 

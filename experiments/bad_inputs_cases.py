@@ -97,7 +97,7 @@ TUNE_SETS = ["run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save
              "plant.q0=[1.95, 2.05]", "tune.run.horizon=0.3", "tune.run.dt=1e-3",
              "tune.run.steady_start=0.1", "tune.batch=2", "tune.val_batch=2", "tune.val_every=2",
              "tune.eval_batch=2", "tune.steps=4", "tune.checkpoint_every=1",
-             'tune.fields=["controller.k1", "controller.K"]']
+             'tune.fields=["controller.k1", "controller.K"]', 'tune.method="gradient"', "tune.budget=0"]
 SWEEP_BIG = SWEEP.replace("n = 8\nbatch = 2", "n = 600\nbatch = 4")
 ROOT = Path(__file__).resolve().parents[1]
 

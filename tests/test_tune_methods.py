@@ -110,7 +110,7 @@ def test_missing_cma_package_is_a_one_line_error(monkeypatch):
     p = problem("cmaes", 32)
     with pytest.raises(config.ConfigError) as exc:
         tuning.make_method(p, {k: 1.0 for k in p.weights})
-    assert 'pip install "diffctrl[cmaes]"' in str(exc.value) and "\n" not in str(exc.value)
+    assert 'pip install cma' in str(exc.value) and "\n" not in str(exc.value)
 
 
 def test_baseline_controller_gain_is_tuned_end_to_end(tmp_path):

@@ -26,8 +26,8 @@ def _cma():
     try:
         import cma
     except ImportError:
-        raise ConfigError('tune.method = "cmaes" needs the cma package: pip install "diffctrl[cmaes]" '
-                          '(or pip install cma)') from None
+        raise ConfigError('tune.method = "cmaes" needs the cma package (a dependency of diffctrl): '
+                          'pip install cma') from None
     return cma
 
 
