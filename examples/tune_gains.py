@@ -31,7 +31,7 @@ def main(argv=None):
     steps, batch, horizon = (2, 2, 0.3) if args.tiny else (10, 4, 1.0)
     jax.config.update("jax_enable_x64", True)  # allows float64 rollouts; tune.run.dtype (float32 here) decides
     raw = config.load_raw(CONFIG, [
-        'tune.method="gradient"', "tune.budget=0",  # one descent (the packaged config: a population of 4)
+        'tune.method="gradient"', "tune.budget=0",  # one descent (the packaged config runs CMA-ES)
         f"tune.steps={steps}", f"tune.batch={batch}", f"tune.val_batch={batch}", f"tune.val_every={steps}",
         "tune.eval_batch=2",
         f"tune.run.horizon={horizon}", f"tune.run.steady_start={horizon / 2}", "tune.run.dt=5e-4",
@@ -49,8 +49,8 @@ def main(argv=None):
     for name, res in (("before", before), ("after", after)):
         mae = np.asarray(res["nominal"]["mae_steady_deg"])
         print(f"nominal case {name}: steady MAE {np.array2string(mae, precision=4)} deg")
-    print("(a short run on few scenarios: the default config tunes 4 descents of 120 steps on 32 scenarios of 4 s "
-          "and selects by validation before claiming anything)")
+    print("(a short run on few scenarios: the default config tunes by CMA-ES, 11,520 rollouts on 32 scenarios of "
+          "4 s, and selects by validation before claiming anything)")
     return result
 
 

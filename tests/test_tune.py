@@ -15,10 +15,12 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from diffctrl import config, errors
 from diffctrl import tune as tuning
+from diffctrl.tune.optim import backtrack_on_failure
 
 ROOT = Path(__file__).resolve().parents[1]
 TUNE_TOML = config.packaged_config("tune_two_link.toml")
@@ -28,7 +30,7 @@ TINY_RUN = [
     "run.horizon=0.3", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1",
     "plant.q0=[1.95, 2.05]",
     "tune.run.horizon=0.3", "tune.run.dt=1e-3", "tune.run.steady_start=0.1", 'tune.run.dtype="float64"',
-    # one descent of tune.steps x tune.batch rollouts (the packaged config runs a population of 4)
+    # one descent of tune.steps x tune.batch rollouts (the packaged config runs CMA-ES)
     'tune.method="gradient"', "tune.budget=0",
 ]
 TINY = TINY_RUN + [
@@ -285,9 +287,6 @@ def test_a_retreat_within_an_ulp_of_the_reference_lands_on_it():
     """Halfway between two neighbouring floats rounds to one of them: a rejected θ one ulp from
     the last accepted point must move onto that point, not stay where the step was rejected
     (the default tune once sat at one θ for 78 steps, every step rejected)."""
-    from diffctrl.tune.optim import backtrack_on_failure
-    import optax
-
     opt = backtrack_on_failure(optax.sgd(1.0))
     up = lambda x: jnp.nextafter(x, jnp.asarray(10.0, jnp.float32))
     # odd last bits: the midpoint of ref and its upper neighbour ties to the (even) neighbour
