@@ -34,7 +34,7 @@ def one(config: str, seed: int, sets: list[str], tmp: Path) -> dict:
     proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
     row = {"seed": seed, "rc": proc.returncode, "wall_s": time.perf_counter() - t0}
     if proc.returncode != 0:
-        return dict(row, error=(proc.stderr or proc.stdout).strip().splitlines()[-1:])
+        return dict(row, error=((proc.stderr or proc.stdout).strip().splitlines() or [""])[-1])
     d = json.loads((out / "result.json").read_text())
     before, after = d["before"]["held_out"], d["after"]["held_out"]
     return dict(row, ratio=[b / a for b, a in zip(before["mae_steady_deg_mean"], after["mae_steady_deg_mean"])],
