@@ -182,12 +182,23 @@ def _paper_right_inverse(cfg: "ActuatorConfig", b_r, humps, w, u_warm=None):
         on_branch = (u_warm >= lo) & (u_warm <= hi)
         better = jnp.abs(_D_r(u_warm, b_r) - w) < jnp.abs(_D_r(u, b_r) - w)
         u = jnp.where(on_branch & better, u_warm, u)
+    # At the rounding floor (|r| <= 8 ulps of max(1, |w|)) u is the root as far as D_r can tell:
+    # there a step of more than 8 ulps of u is noise, and it is not taken.  Such a step happens
+    # near a peak, where D_r' ~ 0 turns a residual of one ulp into a jump far down the branch,
+    # and inside a compiled loop, where XLA may evaluate r in each fusion that uses it with its
+    # own rounding, so the bracket update and the Newton step see opposite signs, the step lands
+    # an ulp outside [lo, hi] and bisection throws the root away for the middle of the branch
+    # (issue 25: misses of 1e-4 to 25 N·m near a peak, in a lax.scan only).  Every other step,
+    # at the floor included, is the safeguarded Newton step as before.
+    floor = 8.0 * jnp.finfo(w.dtype).eps * jnp.maximum(1.0, jnp.abs(w))
     for _ in range(cfg.newton_steps):
         r = _D_r(u, b_r) - w
         lo, hi = jnp.where(r < 0, u, lo), jnp.where(r < 0, hi, u)
         d = _dD_r(u, b_r)
         nxt = u - r / jnp.where(jnp.abs(d) > 1e-9, d, 1e-9)
-        u = jnp.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi))
+        step = jnp.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi))
+        noise = (jnp.abs(r) <= floor) & (jnp.abs(step - u) > 8.0 * jnp.finfo(w.dtype).eps * jnp.abs(u))
+        u = jnp.where(noise, u, step)
     # D_r(u, b_r) = w  =>  du = (dw − ∂D_r/∂b_r db_r) / D_r'(u): the value stays u exactly
     # (g − sg(g) = 0), the derivative is exact at the root, in forward and reverse mode alike
     g = _D_r(u, b_diff) - w_diff

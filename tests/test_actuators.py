@@ -109,6 +109,29 @@ def test_inverse_meets_its_tolerance_on_the_warm_path_across_hump_peaks(x64, dty
         assert np.all(below < ww[:, None] * (1 + 1e-9)), "a smaller root was skipped"
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_inverse_meets_its_tolerance_parked_at_hump_peaks_inside_a_scan(x64, dtype):
+    """A demand parked within 1e-4 N·m below the peaks at 22.1 and 46.9 N·m, warm-started step
+    by step inside a lax.scan as in the loop (issue 25, defect 11): the residual there is at the
+    rounding floor and its sign, evaluated in several fusions of the compiled loop, need not agree;
+    a converged root must not be thrown away.  |D(D⁻¹(w)) − w| <= tol·max(1, |w|) at every step."""
+    cfg = actuators.ActuatorConfig(deadzone="paper", inverse_humps=5)
+    dt = jnp.dtype(dtype)
+    v = lambda x: jnp.full((1,), x, dt)
+    p = actuators.DeadzoneParams(v(2.5), v(-4.5), v(1.0), v(1.0))
+    peaks = np.asarray(actuators.paper_humps(cfg, p.b_r)[2], np.float64)[0, 1:3]
+    rng = np.random.default_rng(0)
+    w64 = peaks[rng.integers(0, 2, 20000)] - rng.uniform(0.0, 1e-4, 20000)
+    w = jnp.asarray(w64, dt)
+    humps = actuators.paper_humps(cfg, p.b_r)
+    step = lambda c, wi: (lambda u: (u, u))(actuators.deadzone_inverse(cfg, p, wi[None], humps, c[None])[0])
+    u = jax.jit(lambda w: jax.lax.scan(step, jnp.zeros((), dt), w)[1])(w)  # the carry is the answer
+    D = jax.vmap(lambda u: actuators.deadzone("paper", p, u[None])[0])
+    err = np.abs(np.asarray(D(u), np.float64) - np.asarray(w, np.float64))
+    tol = actuators.INVERSE_TOL[dtype] * np.maximum(1.0, np.abs(w64))
+    assert np.all(err <= tol), (int(np.sum(err > tol)), err.max())
+
+
 def test_warm_started_compensation_in_a_loop(x64):
     """Stepping a torque demand that crosses hump peaks through the actuator component:
     applied = demanded at every step, hump switches included (no tolerance for a switch)."""
