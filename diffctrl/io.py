@@ -245,9 +245,9 @@ def prepare_folder(path) -> Path:
     if isinstance(path, str) and not path.strip():
         raise RunFolderError(f"output folder {path!r} is empty: name a folder (--out DIR)")
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise RunFolderError(f"output folder {path} is an existing file, not a folder")
     try:
+        if path.exists() and not path.is_dir():
+            raise RunFolderError(f"output folder {path} is an existing file, not a folder")
         path.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(dir=path, prefix=".diffctrl-probe.", suffix=TMP_SUFFIX)
         os.close(fd)
@@ -336,7 +336,11 @@ class RunFolder:
         return z
 
     def close(self) -> None:
+        """Release the lock and remove ``.diffctrl.lock`` (a finished run leaves no lock file;
+        one left by a kill is reused by the next run)."""
         if self._fd is not None:
+            with contextlib.suppress(OSError):
+                (self.path / LOCK_NAME).unlink()  # while still held: a waiting opener re-checks
             os.close(self._fd)  # releases the lock
             self._fd = None
 
@@ -348,17 +352,30 @@ class RunFolder:
 
 
 def _lock(path: Path) -> int:
-    try:
-        fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
-    except OSError as exc:
-        raise RunFolderError(f"cannot write to output folder {path}: {exc.strerror or exc}") from None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-        os.close(fd)
-        raise RunFolderError(f"{path} is in use by another run (pid {other}): wait for it to finish "
-                             f"or choose another --out") from None
+    """An fcntl lock on ``path/.diffctrl.lock`` (created); its file descriptor.  The holder
+    removes the file when it closes (:meth:`RunFolder.close`), so a lock taken on a file that
+    was removed meanwhile is no lock: the file is opened again."""
+    for _ in range(100):
+        try:
+            fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        except OSError as exc:
+            raise RunFolderError(f"cannot write to output folder {path}: {exc.strerror or exc}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise RunFolderError(f"{path} is in use by another run (pid {other}): wait for it to finish "
+                                 f"or choose another --out") from None
+        try:
+            same = os.stat(path / LOCK_NAME).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # the previous holder removed this file as we locked it: lock the new one
+    else:
+        raise RunFolderError(f"cannot lock output folder {path}: its lock file keeps changing")
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return fd

@@ -124,6 +124,21 @@ def test_run_folder_refuses_a_second_run_while_one_holds_it(tmp_path):
         assert f.resumed
 
 
+def test_a_finished_run_leaves_no_lock_file(tmp_path):
+    """Issue 25, defect 10: the lock file goes with the run; one left by a kill is taken over."""
+    out = tmp_path / "out"
+    with io.RunFolder.open(out, {"a": 1}, job="tune"):
+        assert (out / io.LOCK_NAME).is_file()
+    assert not (out / io.LOCK_NAME).exists() and sorted(p.name for p in out.iterdir()) == ["run.json"]
+    with io.RunFolder.open(out, job="simulate"):
+        pass
+    assert not (out / io.LOCK_NAME).exists()
+    (out / io.LOCK_NAME).write_text("12345\n")  # a killed run's lock file, no process holds it
+    with io.RunFolder.open(out, {"a": 1}, job="tune", resume=True) as f:
+        assert f.resumed and (out / io.LOCK_NAME).read_text() == f"{os.getpid()}\n"
+    assert not (out / io.LOCK_NAME).exists()
+
+
 def test_run_folder_refuses_another_run_and_a_foreign_resume(tmp_path):
     out = tmp_path / "out"
     with io.RunFolder.open(out, {"config": {"plant": {"m1": 1.0}}}, job="tune") as f:
