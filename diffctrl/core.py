@@ -41,6 +41,9 @@ from diffctrl.memory import RECORD_FIELDS, check_rollout_memory
 from diffctrl import timebase
 
 
+MAX_STEPS = 2 ** 31  # k0 + n_steps of one run stay below this: the step counter is int32
+
+
 class Component(NamedTuple):
     """A pair of pure functions ``init(params, ...) -> state``, ``step(params, state, inputs)``."""
 
@@ -128,9 +131,11 @@ class LoopConfig:
     track_fail_deg: float = metrics_lib.TRACK_FAIL_DEG  # status "tracking lost" when a steady |e_i| exceeds it
 
     def __post_init__(self):
+        if not 0 < self.n_steps < MAX_STEPS:
+            raise ValueError(f"n_steps={self.n_steps} must lie in [1, 2^31) (the step counter is int32)")
         if self.n_steps % self.save_every:
             raise ValueError(f"n_steps={self.n_steps} is not a multiple of save_every={self.save_every}")
-        if not 0 <= self.k0 < 2 ** 31 - self.n_steps:
+        if not 0 <= self.k0 < MAX_STEPS - self.n_steps:
             raise ValueError(f"k0={self.k0} must lie in [0, 2^31 - n_steps)")
 
     @property

@@ -70,6 +70,8 @@ def parse(cfg: dict, raw: dict, where: str = "vary") -> Spec:
     fields = []
     for path, d in raw.items():
         loc = f"{where}.{path!r}"
+        if "." not in path and isinstance(d, dict) and "dist" not in d and isinstance(cfg.get(path), dict):
+            raise ConfigError(config_lib.quoted_field_hint(where, path, d))
         try:
             base = config_lib.get_field(cfg, path)
         except ConfigError:

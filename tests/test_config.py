@@ -112,6 +112,13 @@ MORE_BAD = [
     (["plant.err_l2=-1.0"], "plant.err_l2 must be > -1, got -1.0"),
     (["task.constraint=[3.5, 3.5]", "task.follow_k_a=true"], "task.constraint = [3.5, 3.5] differs from controller.k_a"),
     (["actuator.inverse_span=40.0"], "actuator.inverse_span = 40.0 must be >= max actuator.tau_max = 50.0"),
+    # issue 25: more steps than the int32 step counter holds, named by the fields the user set
+    (["run.horizon=3e5", "run.dt=1e-4", "run.steady_start=0.2", "run.save_every=1000000"],
+     "run.horizon = 300000 s at run.dt = 0.0001 s is 3000000000 control steps: at most 2147483647"),
+    (["run.horizon=214748.3648", "run.dt=1e-4", "run.save_every=1"], "is 2147483648 control steps"),
+    (['a."b.c=1'], "--set expects key=value, got 'a.\"b.c=1'"),
+    (['run."dt=1e-3'], "--set expects key=value"),
+    (["run.'dt'x=1e-3"], "--set run.'dt'x: not a dotted key"),
 ]
 
 
@@ -198,3 +205,58 @@ def test_static_config_sizes_the_inverse_not_the_limit():
     c = scenarios.static_config(cfg, spec)
     assert c["actuator"]["inverse_span"] == pytest.approx(120.0) and c["actuator"]["tau_max"] == [50.0, 50.0]
     assert c["noise"] == cfg["noise"]
+
+
+def test_set_reaches_a_quoted_dotted_key_inside_a_table():
+    """Issue 25, defect 2: a part of a --set key in quotes is one key, dots and all (TOML's rule)."""
+    raw = {"sweep": {"vary": {"plant.delta": {"dist": "uniform", "low": 0.0, "high": 0.1}}}}
+    out = config.apply_overrides(raw, ['tune.init."controller.k1"=70.0', "sweep.vary.'plant.delta'.high=0.5",
+                                       'tune.init."observer.l1"=[1.0, 2.0]', 'x."a=b".c = 1'])
+    assert out["tune"]["init"] == {"controller.k1": 70.0, "observer.l1": [1.0, 2.0]}
+    assert out["sweep"]["vary"]["plant.delta"] == {"dist": "uniform", "low": 0.0, "high": 0.5}
+    assert out["x"] == {"a=b": {"c": 1}} and raw["sweep"]["vary"]["plant.delta"]["high"] == 0.1
+    assert config.apply_overrides({}, ["run.dt=1e-3"]) == {"run": {"dt": 1e-3}}  # unquoted: as before
+
+
+def test_unquoted_dotted_key_says_how_to_quote_it():
+    from diffctrl import scenarios
+    from diffctrl.tune.settings import parse_settings
+
+    raw = config.apply_overrides({}, ["tune.init.controller.k1=70.0", "sweep.vary.plant.delta.high=0.5"])
+    with pytest.raises(config.ConfigError) as exc:
+        parse_settings({"fields": ["controller.k1"], **raw["tune"]})
+    assert str(exc.value).startswith("tune.init.controller.k1: a field name in [tune.init] is one key with a dot")
+    assert """--set 'tune.init."controller.k1"=...'""" in str(exc.value)
+    with pytest.raises(config.ConfigError) as exc:
+        scenarios.parse(config.validate({}), raw["sweep"]["vary"], where="sweep.vary")
+    assert """--set 'sweep.vary."plant.delta".high=...'""" in str(exc.value) and "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("raw,message", [
+    ({"cmaes": {"popsize": 1}}, "tune.cmaes.popsize = 1: CMA-ES needs at least 2 candidates"),
+    ({"budget": 2 ** 63}, "tune.budget must be in [0, 2147483648), got 9223372036854775808"),
+    ({"steps": 2 ** 40}, "tune.steps must be in (0, 2147483648)"),
+])
+def test_tune_sizes_are_bounded(raw, message):
+    from diffctrl.tune.settings import parse_settings
+
+    with pytest.raises(config.ConfigError, match=None) as exc:
+        parse_settings(raw)
+    assert message in str(exc.value), str(exc.value)
+
+
+def test_sweep_size_is_bounded():
+    from diffctrl import sweep as sweeps
+
+    raw = {"sweep": {"n": 2 ** 63, "vary": {"plant.delta": {"dist": "uniform", "low": 0.0, "high": 0.1}}}}
+    with pytest.raises(config.ConfigError, match=r"sweep.n must be in \(0, 2147483648\), got 9223372036854775808"):
+        sweeps.from_raw(raw)
+
+
+def test_paths_the_file_system_refuses_are_one_line(tmp_path):
+    from diffctrl import errors, io
+
+    with pytest.raises(config.ConfigError, match="cannot read config file .*File name too long"):
+        config.load(tmp_path / ("a" * 300 + ".toml"))
+    with pytest.raises(errors.RunFolderError, match="cannot write to output folder .*File name too long"):
+        io.prepare_folder(tmp_path / ("a" * 300))

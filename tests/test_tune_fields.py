@@ -43,7 +43,7 @@ K1 = 'tune.fields=[{field = "controller.k1", low = %s, high = %s}]'
     ("tune.fields=[3]", "tune.fields: each entry is a field name or"),
     ('tune.gains=["controller.k1"]', "tune.gains was renamed tune.fields"),
     ('tune.method="lbfgs"', "tune.method must be one of gradient, cmaes, population"),
-    ("tune.cmaes.popsize=-1", "tune.cmaes.popsize must be >= 0"),
+    ("tune.cmaes.popsize=-1", "tune.cmaes.popsize must be in [0, 2147483648)"),
     ("tune.population.size=0", "tune.population.size must be > 0"),
     ("tune.budget=1", "tune.budget = 1 is below one step of tune.method = 'gradient' (2 training rollouts)"),
     ("tune.init=3", "tune.init must be a table of tuned field = starting value, got 3"),

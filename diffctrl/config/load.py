@@ -32,8 +32,11 @@ def resolve_config(path: str | Path) -> Path:
     """A config file: the path itself if it exists, else a packaged config named by it
     (``tune_two_link.toml``, ``tune_two_link`` or ``configs/tune_two_link.toml``)."""
     p = Path(path)
-    if p.is_file():
-        return p
+    try:
+        if p.is_file():
+            return p
+    except OSError as exc:  # a name too long, a loop of links, ...
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
     name = p.name if p.suffix == ".toml" else p.name + ".toml"
     if len(p.parts) == 1 or p.parent.name == "configs":
         packaged = packaged_config(name)
@@ -50,23 +53,75 @@ def parse_value(text: str):
         return text
 
 
-def apply_overrides(raw: dict, overrides: list[str] | None) -> dict:
-    """Apply ``key.path=value`` overrides (values parsed as TOML) to a raw config dict."""
-    raw = copy.deepcopy(raw)
-    for item in overrides or []:
-        if "=" not in item:
-            raise ConfigError(f"--set expects key=value, got {item!r}")
-        key, text = item.split("=", 1)
-        parts = key.strip().split(".")
+def _split_override(item: str) -> tuple[str, str]:
+    """``key=value`` at the first ``=`` outside quotes (a quoted key part may hold one)."""
+    quote = None
+    for i, ch in enumerate(item):
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "=":
+            return item[:i], item[i + 1:]
+    raise ConfigError(f"--set expects key=value, got {item!r}")
+
+
+def override_key(key: str, item: str) -> list[str]:
+    """The parts of a --set key: split at dots, as TOML splits a dotted key, so a part in quotes
+    is one key however many dots it holds (``tune.init."controller.k1"``: three parts)."""
+    key = key.strip()
+    if '"' not in key and "'" not in key:
+        parts = key.split(".")
         if not all(parts):
             raise ConfigError(f"--set has an empty key part, got {item!r}")
+        return parts
+    try:
+        node = tomllib.loads(f"{key} = 0")
+    except tomllib.TOMLDecodeError:
+        raise ConfigError(f"--set {key}: not a dotted key (each part bare, A-Z a-z 0-9 _ -, or quoted as a "
+                          f"whole, e.g. tune.init.\"controller.k1\"), got {item!r}") from None
+    parts = []
+    while isinstance(node, dict):
+        (k, node), = node.items()
+        parts.append(k)
+    if not all(parts):
+        raise ConfigError(f"--set has an empty key part, got {item!r}")
+    return parts
+
+
+def apply_overrides(raw: dict, overrides: list[str] | None) -> dict:
+    """Apply ``key.path=value`` overrides (values parsed as TOML) to a raw config dict.  The key
+    is a TOML dotted key: quote a part that holds a dot (``--set 'sweep.vary."plant.delta".high=0.5'``)."""
+    raw = copy.deepcopy(raw)
+    if isinstance(overrides, str):
+        raise ConfigError(f"overrides must be a list of 'section.key=value' strings, got the string {overrides!r}")
+    for item in overrides or []:
+        if not isinstance(item, str):
+            raise ConfigError(f"an override must be a 'section.key=value' string, got {item!r}")
+        key, text = _split_override(item)
+        parts = override_key(key, item)
         node = raw
         for p in parts[:-1]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
-                raise ConfigError(f"--set {key}: {p} is not a table")
+                raise ConfigError(f"--set {key.strip()}: {p} is not a table")
         node[parts[-1]] = parse_value(text.strip())
     return raw
+
+
+def quoted_field_hint(table: str, section: str, value) -> str:
+    """The error for a table whose keys are field names (``[tune.init]``, ``[sweep.vary]``) given
+    a section as a table instead (``--set tune.init.controller.k1=70``: the field name split at
+    its dot): what to write instead."""
+    tail, rest = "", value
+    while isinstance(rest, dict) and rest:
+        k = next(iter(rest))
+        tail, rest = tail + "." + k, rest[k]
+    key, _, tail = tail[1:].partition(".")
+    tail = "." + tail if tail else ""
+    return (f"{table}.{section}.{key or '...'}: a field name in [{table}] is one key with a dot, quote it: "
+            f"--set '{table}.\"{section}.{key or '...'}\"{tail}=...' (in a file: \"{section}.{key or '...'}\" "
+            f"= ... under [{table}])")
 
 
 def load_raw(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
@@ -82,6 +137,8 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | None = None)
                               "a TOML config must be UTF-8") from None
         except IsADirectoryError:
             raise ConfigError(f"{where}: is a folder, not a config file") from None
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {where}: {exc.strerror or exc}") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

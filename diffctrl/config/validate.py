@@ -9,6 +9,7 @@ import numpy as np
 from diffctrl.config import kinds
 from diffctrl.config.schema import check_value, validate_section
 from diffctrl.config.sections import NOISE, RUN, TASK
+from diffctrl.core import MAX_STEPS
 from diffctrl.errors import ConfigError
 
 SECTIONS = ("run", "plant", "disturbance", "noise", "actuator", "observer", "controller",
@@ -28,6 +29,10 @@ def _run(raw: dict) -> dict:
     if run["steady_start"] >= run["horizon"]:
         raise ConfigError(f"run.steady_start = {run['steady_start']} must be below run.horizon = {run['horizon']}")
     steps = int(round(n_steps))
+    if steps >= MAX_STEPS:
+        raise ConfigError(f"run.horizon = {run['horizon']:g} s at run.dt = {run['dt']:g} s is {steps} control steps: "
+                          f"at most {MAX_STEPS - 1} in one run (the step counter is int32); shorten run.horizon "
+                          f"or raise run.dt")
     if math.ceil(run["steady_start"] / run["dt"] - 1e-9) >= steps:  # no step k with k dt >= steady_start
         raise ConfigError(f"run.steady_start = {run['steady_start']} leaves the steady window empty: the last step "
                           f"starts at {(steps - 1) * run['dt']:g} s (run.horizon = {run['horizon']}, run.dt = {run['dt']})")

@@ -12,8 +12,8 @@ from diffctrl import config as config_lib, io, metrics as metrics_lib, scenarios
 from diffctrl.config import ConfigError, Field
 
 SWEEP = {
-    "n": Field("int", None, positive=True, doc="number of rollouts"),
-    "batch": Field("int", 64, positive=True, doc="rollouts per device per compiled call"),
+    "n": Field("int", None, gt=0, lt=2 ** 31, doc="number of rollouts (rollout i is indexed by an int32)"),
+    "batch": Field("int", 64, gt=0, lt=2 ** 31, doc="rollouts per device per compiled call"),
     "rank_by": Field("str", "mae_steady_deg", doc="metric ranking the worst cases (max over joints)"),
     "levels": Field("vec", [], nonneg=True, doc="count rollouts whose rank_by exceeds each level"),
     "worst": Field("int", 10, nonneg=True, doc="worst cases listed in summary.json"),

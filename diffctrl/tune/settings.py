@@ -68,13 +68,13 @@ LOSS_JUMP = 2.0
 SCHEMA = {
     "method": Field("str", "gradient", choices=METHODS,
                     doc="gradient (optax), cmaes (the cma package) or population (vmapped gradient restarts)"),
-    "budget": Field("int", 0, nonneg=True,
+    "budget": Field("int", 0, ge=0, lt=2 ** 31,
                     doc="training rollouts of the whole run (0: steps x batch); every method stops within it"),
     "per_joint": Field("bool", True, doc="one gain per joint (else one shared value)"),
     "transform": Field("str", "log", choices=TRANSFORMS, doc="map of an unbounded log-scale field: exp or softplus"),
     "k_a_margin": Field("float", 0.1, positive=True, doc="k_a >= max|x_d| + margin (rad)"),
-    "steps": Field("int", 150, positive=True),
-    "batch": Field("int", 8, positive=True, doc="training scenarios (fixed batch)"),
+    "steps": Field("int", 150, gt=0, lt=2 ** 31),
+    "batch": Field("int", 8, gt=0, lt=2 ** 31, doc="training scenarios (fixed batch)"),
     "val_batch": Field("int", 8, nonneg=True, doc="held-out validation scenarios (0: none)"),
     "val_every": Field("int", 10, positive=True),
     "eval_batch": Field("int", 16, nonneg=True, doc="held-out scenarios of the final evaluation"),
@@ -108,7 +108,7 @@ SCHEMA = {
 }
 # [tune.cmaes] and [tune.population]: the methods' own keys.
 CMAES_SCHEMA = {
-    "popsize": Field("int", 0, nonneg=True, doc="candidates per generation (0: CMA-ES's 4 + 3 ln(dim))"),
+    "popsize": Field("int", 0, ge=0, lt=2 ** 31, doc="candidates per generation, 0 or >= 2 (0: CMA-ES's 4 + 3 ln(dim))"),
     "sigma0": Field("float", 0.3, positive=True, doc="initial step size in theta (log-gain: a factor e^0.3)"),
     "seed": Field("int", 1, ge=1, lt=2**32, doc="the search's random seed (replayed on --resume)"),
 }
@@ -231,6 +231,9 @@ def parse_settings(raw: dict | None) -> Settings:
         raise ConfigError(f"tune.fields lists a field twice, got {paths!r}")
     methods = {name: tuple(config_lib.validate_section(f"tune.{name}", sec.pop(name, {}), schema, None).items())
                for name, schema in (("cmaes", CMAES_SCHEMA), ("population", POPULATION_SCHEMA))}
+    if dict(methods["cmaes"])["popsize"] == 1:
+        raise ConfigError("tune.cmaes.popsize = 1: CMA-ES needs at least 2 candidates per generation "
+                          "(0: its default 4 + 3 ln(dim))")
     weights = sec.pop("weights", DEFAULT_WEIGHTS)
     if not isinstance(weights, dict) or not weights:
         raise ConfigError(f"tune.weights must be a table of metric = weight, got {weights!r}")
@@ -268,6 +271,8 @@ def _init(raw, paths: list[str]) -> tuple[tuple[str, Any], ...]:
     finite = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
     out = []
     for path, v in raw.items():
+        if "." not in path and isinstance(v, dict):  # --set tune.init.controller.k1=...: unquoted
+            raise ConfigError(config_lib.quoted_field_hint("tune.init", path, v))
         if path not in paths:
             raise ConfigError(f"tune.init.{path}: not a tuned field (tune.fields: {', '.join(paths)})")
         if finite(v):
