@@ -43,6 +43,11 @@ DEADZONE_FORMS = ("none", "paper", "linear")
 INVERSE_TOL = {"float64": 1e-6, "float32": 2e-6}
 
 
+# a torque within this fraction of tau_max counts as at the limit (sat_frac): well above the
+# compensation's round trip (INVERSE_TOL, ~2e-6 relative in float32), well below anything physical
+SAT_RTOL = 1e-4
+
+
 class DeadzoneParams(NamedTuple):
     b_r: jax.Array  # (n,) right breakpoint
     b_l: jax.Array  # (n,) left breakpoint
@@ -256,7 +261,10 @@ def make_actuator(cfg: ActuatorConfig) -> Component:
         if cfg.saturation:
             applied = jnp.clip(v, -tau_max, tau_max)
             excess = jax.nn.relu(jnp.abs(w) - tau_max)
-            saturated = (jnp.abs(v) >= tau_max).astype(v.dtype)
+            # at the limit within SAT_RTOL: a demand clipped to tau_max comes back through the
+            # compensation as tau_max +- the inverse's tolerance, so |v| >= tau_max alone
+            # counted float32 round-off (sat_frac 0.0173 in float32, 0.0088 in float64)
+            saturated = (jnp.abs(v) >= tau_max * (1.0 - SAT_RTOL)).astype(v.dtype)
         else:
             applied, excess, saturated = v, jnp.zeros_like(v), jnp.zeros_like(v)
         return state, ActuatorOutput(u=u, applied=applied, model=w_model, saturated=saturated,

@@ -42,6 +42,7 @@ import numpy as np
 from diffctrl import compare, config, io
 from diffctrl import tune as tuning
 from diffctrl.config import ConfigError
+from diffctrl.tune.methods import make_method, method_class
 
 _log = logging.getLogger(__name__)
 
@@ -139,6 +140,9 @@ def load(raw: dict) -> Plan:
         try:
             cfg = config.validate(mraw, extra_sections=("tune",))
             problem = tuning.make_problem(cfg)
+            s = problem.settings
+            if s.total_budget() < method_class(s.method).step_cost(problem):
+                make_method(problem, {})  # the budget's one-line error, before anything runs (renamed below)
         except ConfigError as exc:
             raise ConfigError(f"{compare.SECTION}.{m.name}: {_renamed(exc, m.name)}") from None
         out.append(TunedMethod(m, tuple(problem.settings.paths), problem))

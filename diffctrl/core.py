@@ -36,10 +36,9 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffctrl import metrics as metrics_lib
+from diffctrl import metrics as metrics_lib, timebase
+from diffctrl.errors import ConfigError
 from diffctrl.memory import RECORD_FIELDS, check_rollout_memory
-from diffctrl import timebase
-
 
 MAX_STEPS = 2 ** 31  # k0 + n_steps of one run stay below this: the step counter is int32
 
@@ -124,24 +123,21 @@ class LoopConfig:
     # per step, memory ∝ n_steps); S > 1 remats segments of S steps (one carry per segment plus
     # one segment's residuals, memory ∝ n_steps/S + S, smallest near S = √n_steps).
     checkpoint_segment: int = 0
-    # index of the first control step: the run covers t in [k0 dt, (k0 + n_steps) dt), with the
-    # plant starting from its initial state at t = k0 dt; the steady window starts steady_start
-    # after the run's start (long-time behaviour in a short run; k0 + n_steps < 2^31)
+    # first step: the run covers [k0 dt, (k0 + n_steps) dt) from the initial state (long-time behaviour)
     k0: int = 0
     track_fail_deg: float = metrics_lib.TRACK_FAIL_DEG  # status "tracking lost" when a steady |e_i| exceeds it
+    track_tol_deg: float = metrics_lib.TRACK_TOL_DEG  # status "not tracking" when a steady mean |e_i| exceeds it
 
     def __post_init__(self):
-        if not 0 < self.n_steps < MAX_STEPS:
-            raise ValueError(f"n_steps={self.n_steps} must lie in [1, 2^31) (the step counter is int32)")
+        if not (0 < self.n_steps and 0 <= self.k0 < MAX_STEPS - self.n_steps):
+            raise ValueError(f"n_steps={self.n_steps}, k0={self.k0}: need n_steps > 0 and 0 <= k0 < 2^31 - n_steps "
+                             f"(the step counter is int32)")
         if self.n_steps % self.save_every:
             raise ValueError(f"n_steps={self.n_steps} is not a multiple of save_every={self.save_every}")
-        if not 0 <= self.k0 < MAX_STEPS - self.n_steps:
-            raise ValueError(f"k0={self.k0} must lie in [0, 2^31 - n_steps)")
 
     @property
     def steady_step(self) -> int:
-        """First step of the steady window: the smallest k >= 0 with k dt >= steady_start (a
-        steady_start within 1e-9 dt of a step counts as that step); n_steps if none."""
+        """First step of the steady window: the smallest k >= 0 with k dt >= steady_start - 1e-9 dt; n_steps if none."""
         return min(self.n_steps, max(0, math.ceil(self.steady_start / self.dt - 1e-9)))
 
 
@@ -322,9 +318,9 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
 
     Raises
     ------
-    ValueError
-        ``loop.config.noise`` without a ``key``.
+    ConfigError / ValueError: params that do not fit the loop / ``loop.config.noise`` without a ``key``.
     """
+    _check_rollout_args(loop, params)
     cfg = loop.config
     if trajectory:  # refuse a recording that cannot fit, at trace time: before compiling or allocating
         check_rollout_memory(cfg, jax.tree.leaves(params)[0].dtype)
@@ -369,8 +365,36 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
         carry, _ = jax.lax.scan(body_no_rec, carry, ks, unroll=cfg.unroll)
         traj = None
     m = metrics_lib.finalize(carry.acc, n_steps=cfg.n_steps, dt=cfg.dt, steady_start=cfg.steady_start,
-                             constraint=params.constraint, track_fail_deg=cfg.track_fail_deg)
+                             constraint=params.constraint, track_fail_deg=cfg.track_fail_deg,
+                             track_tol_deg=cfg.track_tol_deg)
     return RolloutResult(metrics=m, trajectory=traj)
+
+
+def _check_rollout_args(loop, params) -> None:
+    """A one-line ConfigError unless ``params`` is a LoopParams that fits ``loop`` (see _params_misfit)."""
+    for name, x, want, how in (("loop", loop, Loop, "load_config().loop, make_loop"),
+                               ("params", params, LoopParams, "load_config().params, param_builder")):
+        if not isinstance(x, want):
+            raise ConfigError(f"rollout: {name} must be a {want.__name__} ({how}), got {type(x).__name__}")
+    spec = tuple((tuple(jnp.shape(x)), jnp.result_type(x).name) for x in jax.tree.leaves(params))
+    if problem := _params_misfit(loop, jax.tree.structure(params), spec):
+        raise ConfigError(f"rollout: params do not fit this loop: {problem} (param_builder checks its values)")
+
+
+@functools.lru_cache(maxsize=64)
+def _params_misfit(loop, treedef, spec: tuple) -> str | None:
+    """What goes wrong (None: nothing) in one step of ``loop``, traced abstractly for params of these
+    shapes and dtypes: a failure, or a carry leaf whose shape or dtype the step changes."""
+    params = jax.tree.unflatten(treedef, [jax.ShapeDtypeStruct(s, d) for s, d in spec])
+    try:
+        c0 = jax.eval_shape(lambda p: _init_carry(loop, p), params)
+        c1 = jax.eval_shape(lambda p, c: _step(loop, p, jax.random.PRNGKey(0), c, jnp.int32(0))[0], params, c0)
+    except (TypeError, ValueError) as exc:
+        return " ".join(str(exc).split())[:200]
+    bad = [f"state{jax.tree_util.keystr(path)} from {a.dtype}{list(a.shape)} into {b.dtype}{list(b.shape)}" for
+           (path, a), b in zip(jax.tree_util.tree_flatten_with_path(c0)[0], jax.tree.leaves(c1))
+           if (a.shape, a.dtype) != (b.shape, b.dtype)]
+    return f"one step turns {bad[0]}" if bad else None
 
 
 assert len(StepRecord._fields) == RECORD_FIELDS, "update diffctrl.memory.RECORD_FIELDS"

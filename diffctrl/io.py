@@ -132,16 +132,12 @@ def _umask() -> int:
 
 
 def _fsync_dir(folder: Path) -> None:
-    try:
+    with contextlib.suppress(OSError):
         fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def atomic_write(path, write: Callable) -> None:
@@ -336,11 +332,10 @@ class RunFolder:
         return z
 
     def close(self) -> None:
-        """Release the lock and remove ``.diffctrl.lock`` (a finished run leaves no lock file;
-        one left by a kill is reused by the next run)."""
+        """Release the lock, removing ``.diffctrl.lock`` (one left by a kill is reused)."""
         if self._fd is not None:
             with contextlib.suppress(OSError):
-                (self.path / LOCK_NAME).unlink()  # while still held: a waiting opener re-checks
+                (self.path / LOCK_NAME).unlink()  # while still held: see _lock
             os.close(self._fd)  # releases the lock
             self._fd = None
 
@@ -352,10 +347,9 @@ class RunFolder:
 
 
 def _lock(path: Path) -> int:
-    """An fcntl lock on ``path/.diffctrl.lock`` (created); its file descriptor.  The holder
-    removes the file when it closes (:meth:`RunFolder.close`), so a lock taken on a file that
-    was removed meanwhile is no lock: the file is opened again."""
-    for _ in range(100):
+    """An fcntl lock on ``path/.diffctrl.lock``; a holder removes the file as it closes, so a lock
+    won on a file removed meanwhile (another inode than the path's now) is taken again."""
+    while True:
         try:
             fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
         except OSError as exc:
@@ -367,15 +361,10 @@ def _lock(path: Path) -> int:
             os.close(fd)
             raise RunFolderError(f"{path} is in use by another run (pid {other}): wait for it to finish "
                                  f"or choose another --out") from None
-        try:
-            same = os.stat(path / LOCK_NAME).st_ino == os.fstat(fd).st_ino
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
-        os.close(fd)  # the previous holder removed this file as we locked it: lock the new one
-    else:
-        raise RunFolderError(f"cannot lock output folder {path}: its lock file keeps changing")
+        with contextlib.suppress(FileNotFoundError):
+            if os.stat(path / LOCK_NAME).st_ino == os.fstat(fd).st_ino:
+                break
+        os.close(fd)
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return fd

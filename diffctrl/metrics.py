@@ -18,8 +18,9 @@ All sums are per joint, shape (n,).  :func:`finalize` turns them into the report
 * ``status`` (:data:`STATUS_NAMES`), the first that applies of: 1 non-finite, 2 barrier
   breached, 4 empty steady window (no step with t >= ``steady_start``: the steady metrics are
   NaN, never 0; config validation refuses such a window), 3 tracking lost (some joint's error
-  |e_i| exceeds ``track_fail_deg`` inside the steady window), else 0 ok.  Every status but ok
-  is a failure.
+  |e_i| exceeds ``track_fail_deg`` inside the steady window), 5 not tracking (some joint's
+  mean |e_i| over the steady window, ``mae_steady_deg``, exceeds ``track_tol_deg``), else 0 ok.
+  Every status but ok is a failure.
 * ``first_nonfinite_step`` / ``first_nonfinite_t``: the first step (and its time t = k dt from the
   run's start) at which q or tau_cmd went non-finite: where a diverged rollout diverged (-1 / NaN
   when it never did; one int32 in the carry).
@@ -34,6 +35,16 @@ spins passes two turns within a few seconds (tau_max = 3 N·m: 1415° over [2, 4
 steady-MAE criterion was rejected: any threshold low enough to be useful (1–10°) flags short
 runs whose window still holds the start-up transient.  For long windows a lower threshold
 (e.g. 90°) also catches an arm that slips by less than two turns.
+
+Not tracking (issue 25): a loop that stays finite inside its barrier but does not follow the
+reference (a fallen arm, an observer that never converges) was "ok".  ``task.track_tol_deg``
+(default :data:`TRACK_TOL_DEG` = 1°) bounds each joint's *mean* |e_i| over the steady window:
+200x the paper case's 0.0053 / 0.0044° (20 s, t >= 5 s) and 4x the tune tests' 0.23° (0.3 s runs
+started on the reference), while a loop that does not track is off by tens to thousands of
+degrees (tau_max = 3 N·m: 72 / 421°; observer.lipschitz = 1e-9 or tau_max = 1e-30: 300-40000°,
+measured 2026-12-21).  A window that opens inside the start-up transient is not steady, and says
+so: the 0.2 s runs with t >= 0.1 s of the tests have 85 / 18° (status not tracking); such a run
+that is meant as a smoke test raises the threshold (``task.track_tol_deg = 360``).
 """
 from __future__ import annotations
 
@@ -43,10 +54,13 @@ import jax
 import jax.numpy as jnp
 
 STATUS_OK, STATUS_NONFINITE, STATUS_BREACHED, STATUS_TRACKING_LOST, STATUS_NO_WINDOW = 0, 1, 2, 3, 4
+STATUS_NOT_TRACKING = 5  # added last: the codes before it keep their meaning
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_NONFINITE: "non-finite", STATUS_BREACHED: "barrier breached",
-                STATUS_TRACKING_LOST: "tracking lost", STATUS_NO_WINDOW: "empty steady window"}
+                STATUS_TRACKING_LOST: "tracking lost", STATUS_NO_WINDOW: "empty steady window",
+                STATUS_NOT_TRACKING: "not tracking"}
 N_STATUS = len(STATUS_NAMES)  # codes are 0 .. N_STATUS - 1 (np.bincount(status, minlength=N_STATUS))
 TRACK_FAIL_DEG = 720.0  # default tracking-failure threshold on max |e_i| over the steady window (see above)
+TRACK_TOL_DEG = 1.0  # default "not tracking" threshold on the steady mean |e_i| of any joint (see above)
 RAD2DEG = 180.0 / 3.141592653589793
 # The unit of every metric key (docs/metrics.md, the table a test holds these to): for titles.
 UNITS = {"mae_deg": "deg", "rmse_deg": "deg", "mae_steady_deg": "deg", "rmse_steady_deg": "deg",
@@ -135,7 +149,7 @@ def update(acc: Accumulator, *, steady, e, q, constraint, qd_err, qdd_err, d_err
 
 
 def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, constraint,
-             track_fail_deg: float = TRACK_FAIL_DEG) -> dict:
+             track_fail_deg: float = TRACK_FAIL_DEG, track_tol_deg: float = TRACK_TOL_DEG) -> dict:
     """Turn the sums into metrics (a dict of arrays; per joint where it makes sense).
 
     An empty steady window gives NaN steady metrics and status "empty steady window"."""
@@ -147,9 +161,10 @@ def finalize(acc: Accumulator, *, n_steps: int, dt: float, steady_start: float, 
     mae_steady = acc.sum_abs_e_ss / n_ss * RAD2DEG
     max_err_steady = acc.max_abs_e_ss * RAD2DEG
     lost = jnp.max(max_err_steady) > track_fail_deg
+    loose = jnp.max(mae_steady) > track_tol_deg
     status = jnp.where(~finite, STATUS_NONFINITE, jnp.where(
         violated, STATUS_BREACHED, jnp.where(empty, STATUS_NO_WINDOW, jnp.where(
-            lost, STATUS_TRACKING_LOST, STATUS_OK))))
+            lost, STATUS_TRACKING_LOST, jnp.where(loose, STATUS_NOT_TRACKING, STATUS_OK)))))
     return {
         "mae_deg": acc.sum_abs_e / n * RAD2DEG,
         "rmse_deg": jnp.sqrt(acc.sum_sq_e / n) * RAD2DEG,
@@ -188,3 +203,36 @@ def status_counts(status) -> dict:
 
     counts = np.bincount(np.asarray(status, np.int64).ravel(), minlength=N_STATUS)
     return {STATUS_NAMES[s]: int(counts[s]) for s in range(N_STATUS)}
+
+
+def failure_rate(count: int, n: int, level: float = 0.95) -> dict:
+    """A failure count as a rate with its exact (Clopper-Pearson) two-sided interval.
+
+    ``count`` of ``n`` rollouts failed: rate = count / n, and [low, high] the interval that holds
+    the true rate with probability >= ``level`` whatever it is (the beta quantiles of the
+    binomial; low = 0 when count = 0, high = 1 when count = n).  E.g. 0 of 1024: rate <= 0.36 %;
+    5 of 20: [0.0866, 0.4910].  Returns {count, n, rate, low, high, level} (rate, low, high None
+    for n = 0)."""
+    from scipy.stats import beta
+
+    count, n = int(count), int(n)
+    if not 0 <= count <= n or not 0 < level < 1:
+        raise ValueError(f"failure_rate: need 0 <= count <= n and 0 < level < 1, got {count}, {n}, {level}")
+    if n == 0:
+        return {"count": 0, "n": 0, "rate": None, "low": None, "high": None, "level": level}
+    a = (1.0 - level) / 2
+    low = 0.0 if count == 0 else float(beta.ppf(a, count, n - count + 1))
+    high = 1.0 if count == n else float(beta.ppf(1.0 - a, count + 1, n - count))
+    return {"count": count, "n": n, "rate": count / n, "low": low, "high": high, "level": level}
+
+
+def rate_text(r: dict) -> str:
+    """One line for a :func:`failure_rate`: "0 of 1024: rate <= 0.36 % at 95 %", "5 of 20: 25 %
+    (8.66-49.1 % at 95 %)"."""
+    if not r["n"]:
+        return "0 of 0"
+    pct = lambda x: f"{100 * x:.3g} %"
+    lv = f"{100 * r['level']:g} %"
+    if r["count"] == 0:
+        return f"0 of {r['n']}: rate <= {pct(r['high'])} at {lv}"
+    return f"{r['count']} of {r['n']}: {pct(r['rate'])} ({100 * r['low']:.3g}-{pct(r['high'])} at {lv})"

@@ -175,3 +175,21 @@ def test_paper_inverse_derivative_is_the_implicit_functions(x64, dtype):
     np.testing.assert_allclose(jb, fd_b, rtol=1e-4 if dtype == "float32" else 1e-6)
     warm = jnp.diag(jax.jacfwd(inv, 0)(w, b_r, u * 0.999))
     np.testing.assert_allclose(warm, jw, rtol=rtol)
+
+
+@pytest.mark.parametrize("form", ["paper", "linear"])
+def test_saturation_is_counted_alike_in_float32_and_float64(x64, form):
+    """Issue 25, defect 5: a demand clipped to tau_max returns through the compensation as tau_max
+    +- the inverse's round-off, so an exact |v| >= tau_max made sat_frac a matter of the dtype
+    (0.0173 in float32, 0.0088 in float64 on the paper case).  At the limit means within
+    SAT_RTOL of it: the flags agree across dtypes and match the demand."""
+    w = np.array([-80.0, -50.0, -49.9, -10.0, 0.0, 10.0, 49.9, 50.0, 50.0 * (1 - 2e-6), 60.0, 1e3])
+    expected = (np.abs(w) >= 50.0 * (1 - actuators.SAT_RTOL)).astype(float)
+    assert expected.sum() == 6  # the rows at or beyond the limit, 2e-6 below it included
+    act = actuators.make_actuator(actuators.ActuatorConfig(deadzone=form, inverse_humps=5))
+    flags = {}
+    for dtype in (jnp.float32, jnp.float64):
+        p = jax.tree.map(lambda x: x.astype(dtype), params(n=1))
+        step = jax.jit(jax.vmap(lambda x: act.step(p, act.init(p), x[None])[1].saturated[0]))
+        flags[dtype] = np.asarray(step(jnp.asarray(w, dtype)))
+        np.testing.assert_array_equal(flags[dtype], expected, err_msg=str(dtype))

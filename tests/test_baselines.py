@@ -205,7 +205,8 @@ def test_adaptation_moves_parameters_and_lowers_the_error(kind):
     moved = np.asarray(jax.vmap(lambda p, s: _moved(kind, p, s))(params.controller, states))
     assert moved[1] == 0.0  # gamma = 0: nothing adapts
     assert moved[0] > (0.05 if kind == "robust_adaptive" else 0.1)  # relative θ̂ change / N·m of weights
-    assert np.all(np.asarray(met["status"]) == 0)
+    # adapting, the loop tracks; without adaptation it may not (steady mean error above 1 deg)
+    assert int(met["status"][0]) == 0 and int(met["status"][1]) in (0, metrics_lib.STATUS_NOT_TRACKING)
     on, off = np.asarray(met["mae_steady_deg"])
     if kind == "robust_adaptive":
         # The regressor adapts the 20 % model error, which matters most in joint 1's gravity

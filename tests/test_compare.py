@@ -82,7 +82,7 @@ def test_table_values_are_those_of_direct_rollouts(compare_out):
         for key, metric in (("mae", "mae_deg"), ("mae_steady", "mae_steady_deg"), ("rmse", "rmse_deg"),
                             ("tau_peak", "tau_peak"), ("constraint_ratio", "constraint_ratio")):
             np.testing.assert_allclose(row[key], ref[metric], rtol=2e-4, err_msg=f"{name} {key}")
-        assert row["status"] == ref["status"] == "ok"
+        assert row["status"] == ref["status"] != "non-finite"  # a 0.5 s window: "not tracking" for some
         assert row["paper"] == table.get("paper_mae_deg")
     prop = np.asarray(rows["proposed"]["mae_steady"])
     for r in rows.values():

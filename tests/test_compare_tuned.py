@@ -140,7 +140,10 @@ def test_rerun_reuses_and_a_changed_method_is_refused(tuned_out, monkeypatch, ca
     ('compare.pd_gravity.tune_fields="controller.Kp"', "compare.pd_gravity.tune_fields must be a list"),
     ('compare.tune.methods=["proposed", "pid"]', "compare.tune.methods: unknown method 'pid'"),
     ("compare.tune.loop.controller.k1=3.0", "compare.tune.loop.controller: not a shared section"),
-    ("compare.tune.steps=0", "compare.proposed: compare.tune.steps must be > 0"),
+    ("compare.tune.steps=0", "compare.proposed: compare.tune.steps must be in (0, 2147483648)"),
+    # issue 25, defect 8: the budget's error in the compare config's names, before anything runs
+    ('compare.tune.method="cmaes"', "compare.proposed: compare.tune.budget = 6 is below one step of "
+                                    "compare.tune.method = 'cmaes'"),
     ('compare.tune.gains=["observer.l1"]', "compare.tune.gains: use compare.tune.fields"),
     ("compare.pd_gravity.controller.Kd=0.0",
      "compare.pd_gravity: compare.tune.fields + compare.pd_gravity.tune_fields: controller.Kd = [0, 0] on a log scale"),

@@ -76,7 +76,8 @@ def test_cli_simulate_writes_metrics(tmp_path):
     for key in ("mae_deg", "mae_steady_deg", "rmse_deg", "max_abs_q", "k_a", "constraint_violated",
                 "tau_peak", "status", "config", "seed", "versions"):
         assert key in m, key
-    assert m["status"] == "ok" and m["config"]["run"]["horizon"] == 0.5 and m["versions"]["jax"]
+    # the window t in [0.1, 0.5] s lies in the start-up transient (28 / 6 deg mean error): not tracking
+    assert m["status"] == "not tracking" and m["config"]["run"]["horizon"] == 0.5 and m["versions"]["jax"]
 
 
 def test_one_copy_of_each_packaged_config():
@@ -132,7 +133,8 @@ def test_more_bad_config_messages(overrides, message):
 def test_explicit_facts_are_kept():
     """task.follow_k_a and noise.enabled are config fields, not re-derived downstream."""
     cfg = config.load().config
-    assert cfg["task"] == {"constraint": [100.0, 100.0], "follow_k_a": True, "track_fail_deg": 720.0} and config.constraint_follows_k_a(cfg)
+    assert cfg["task"] == {"constraint": [100.0, 100.0], "follow_k_a": True, "track_fail_deg": 720.0,
+                           "track_tol_deg": 1.0} and config.constraint_follows_k_a(cfg)
     assert cfg["noise"]["enabled"] is False and cfg["actuator"]["inverse_span"] == 60.0
     fixed = config.load(overrides=["task.constraint=[3.5, 3.5]"]).config
     assert fixed["task"]["follow_k_a"] is False
@@ -260,3 +262,68 @@ def test_paths_the_file_system_refuses_are_one_line(tmp_path):
         config.load(tmp_path / ("a" * 300 + ".toml"))
     with pytest.raises(errors.RunFolderError, match="cannot write to output folder .*File name too long"):
         io.prepare_folder(tmp_path / ("a" * 300))
+
+
+@pytest.mark.parametrize("value,message", [
+    (jnp.ones(3), "got shape (3,)"), (jnp.ones((2, 2)), "got shape (2, 2)"), (1 + 2j, "dtype complex"),
+    ({}, "got {}"), (None, "got None"), ("100", "got '100'"), (True, "got True"),
+    (1e300, "controller.k1 = 1e+300 is not finite in the run's dtype (float32)"), (float("nan"), "is not finite"),
+])
+def test_param_builder_refuses_a_value_of_the_wrong_type_or_shape(value, message):
+    """Issue 25, defect 6: one line at the builder, not 5-15 frames deep in JAX."""
+    sim = config.load(None, ["run.horizon=0.2", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"])
+    build = config.param_builder(sim.config, ["controller.k1"])
+    with pytest.raises(config.ConfigError) as exc:
+        build({"controller.k1": value})
+    assert str(exc.value).startswith("param_builder: controller.k1") and message in str(exc.value), str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def test_param_builder_wants_every_declared_field_unless_partial():
+    sim = config.load(None, ["run.horizon=0.2", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"])
+    build = config.param_builder(sim.config, ["controller.k1", "controller.K"])
+    with pytest.raises(config.ConfigError, match="controller.K was declared but not given"):
+        build({"controller.k1": 50.0})
+    p = config.param_builder(sim.config, ["controller.k1", "controller.K"], partial=True)({"controller.k1": 50.0})
+    np.testing.assert_array_equal(p.controller.K, sim.params.controller.K)
+    np.testing.assert_array_equal(p.controller.k1, [50.0, 50.0])
+    with pytest.raises(config.ConfigError, match="cfg must be a validated config"):
+        config.param_builder({"run": {}}, ["controller.k1"])
+    with pytest.raises(config.ConfigError, match="fields must be a list"):
+        config.param_builder(sim.config, "controller.k1")
+    with pytest.raises(config.ConfigError, match="overrides must be a list"):
+        config.load(None, "controller.k1=50")
+    with pytest.raises(config.ConfigError, match="config path must be a file name"):
+        config.load(123)
+
+
+def test_rollout_refuses_params_that_do_not_fit_the_loop():
+    from diffctrl import core
+
+    sim = config.load(None, ["run.horizon=0.2", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"])
+    p = sim.params
+    k1 = lambda v: p._replace(controller=p.controller._replace(k1=v))
+    for bad, message in ((None, "params must be a LoopParams"), (k1(jnp.ones(3)), "do not fit this loop"),
+                         (k1(jnp.ones((2, 2))), "do not fit this loop"),
+                         (p._replace(constraint=jnp.ones(3)), "do not fit this loop")):
+        with pytest.raises(config.ConfigError, match=message):
+            core.rollout(sim.loop, bad)
+    with pytest.raises(config.ConfigError, match="loop must be a Loop"):
+        core.rollout(None, p)
+
+
+def test_values_beyond_the_run_dtype_are_refused_and_no_tuned_config_is_written_that_would_be():
+    """Issue 25, defect 3: 1e300 is a float64 but overflows float32: refused at validation in
+    float32, accepted in float64; the tune job checks the tuned.toml it would write the same way."""
+    from diffctrl.jobs import tune as tune_job
+
+    with pytest.raises(config.ConfigError, match=r"controller.k1 = \[1e\+300, 1e\+300\] is not finite in run.dtype = "
+                                                 r"'float32'"):
+        config.validate(config.load_raw(None, ["controller.k1=1e300"]))
+    config.validate(config.load_raw(None, ["controller.k1=1e300", "run.dtype='float64'"]))  # finite there
+    base = config.validate(config.load_raw(None, []))
+    assert tune_job._refused(config.to_toml(base)) is None
+    bad = {**base, "controller": {**base["controller"], "k1": [float("inf"), 1.0]}}
+    assert "controller.k1" in tune_job._refused(config.to_toml(bad))
+    bad["controller"]["k1"] = [1e39, 1.0]
+    assert "not finite in run.dtype" in tune_job._refused(config.to_toml(bad))

@@ -52,18 +52,39 @@ def test_a_spinning_arm_is_tracking_lost_not_ok():
     assert np.max(np.asarray(m["max_abs_q"])) > 2 * np.pi  # really spinning
     assert int(m["status"]) == metrics.STATUS_TRACKING_LOST
     assert metrics.STATUS_NAMES[metrics.STATUS_TRACKING_LOST] == "tracking lost"
-    # the threshold is the config's: raised above the error, the same rollout is ok
+    # the threshold is the config's: raised above the error, the same rollout does not track
+    # (its mean error is 72 / 421 deg), and with that threshold raised too it is ok
     m2 = _metrics(config.load(None, SPIN + ["task.track_fail_deg=1e5"]))
-    assert int(m2["status"]) == metrics.STATUS_OK
+    assert int(m2["status"]) == metrics.STATUS_NOT_TRACKING
+    m3 = _metrics(config.load(None, SPIN + ["task.track_fail_deg=1e5", "task.track_tol_deg=1e4"]))
+    assert int(m3["status"]) == metrics.STATUS_OK
 
 
-def test_the_paper_case_and_short_test_windows_stay_ok():
+def test_the_paper_case_tracks_and_a_window_inside_the_transient_does_not():
+    """Issue 25, defect 7: status "not tracking" when a joint's steady mean |e| exceeds
+    task.track_tol_deg (1 deg): the paper case is 200x below it; the short test runs' window
+    t in [0.1, 0.5] s lies inside the start-up transient (28 / 6 deg) and says so."""
     m = _metrics(config.load(None, ["run.dt=1e-3", "run.save_every=1"]))  # full 20 s paper case
     assert int(m["status"]) == metrics.STATUS_OK
-    assert np.max(np.asarray(m["max_err_steady_deg"])) < 1.0
-    m = _metrics(short_sim())  # window inside the start-up transient: large error, still ok
-    assert int(m["status"]) == metrics.STATUS_OK
+    assert np.max(np.asarray(m["mae_steady_deg"])) < metrics.TRACK_TOL_DEG / 100
+    m = _metrics(short_sim())
     assert np.max(np.asarray(m["max_err_steady_deg"])) < metrics.TRACK_FAIL_DEG
+    assert np.max(np.asarray(m["mae_steady_deg"])) > metrics.TRACK_TOL_DEG
+    assert int(m["status"]) == metrics.STATUS_NOT_TRACKING
+    assert metrics.STATUS_NAMES[metrics.STATUS_NOT_TRACKING] == "not tracking" and metrics.N_STATUS == 6
+    loose = _metrics(short_sim("task.track_tol_deg=360"))  # a smoke test's threshold
+    assert int(loose["status"]) == metrics.STATUS_OK
+    np.testing.assert_array_equal(loose["mae_steady_deg"], m["mae_steady_deg"])  # only the status moves
+
+
+def test_a_fallen_arm_does_not_track_and_sample_every_beyond_the_run_is_refused():
+    """The issue's cases: an actuator that gives nothing (tau_max = 1e-30) and an observer that
+    never converges (lipschitz = 1e-9) are failures, never ok."""
+    for o in (["actuator.tau_max=1e-30"], ["observer.lipschitz=1e-9"]):
+        m = _metrics(config.load(None, SHORT + o))
+        assert int(m["status"]) != metrics.STATUS_OK, o
+    with pytest.raises(config.ConfigError, match=r"run.sample_every = 1000 exceeds the run's 500 control steps"):
+        config.load(None, SHORT + ["run.sample_every=1000"])
 
 
 def test_tracking_lost_in_a_batch_counts_as_failure():
@@ -118,3 +139,27 @@ def test_a_huge_trajectory_is_refused_before_allocating():
     small = short_sim()
     assert memory.check_rollout_memory(small.loop.config, "float32", available=10 ** 9) < 10 ** 6
     assert memory.available_memory_bytes() is None or memory.available_memory_bytes() > 0
+
+
+# -- failure rates -------------------------------------------------------------------------------
+
+def test_failure_rate_is_the_exact_clopper_pearson_interval():
+    """Known values (0 of 1024: <= 0.36 %; 5 of 20: [0.0866, 0.4910]) and the defining property:
+    for any true rate p the interval covers p with probability >= 95 % (exact binomial sum)."""
+    from scipy.stats import binom
+
+    r = metrics.failure_rate(0, 1024)
+    assert r["rate"] == 0.0 and r["low"] == 0.0 and abs(r["high"] - 0.0036) < 5e-5
+    assert abs(r["high"] - (1 - 0.025 ** (1 / 1024))) < 1e-12  # closed form at count 0
+    assert metrics.rate_text(r) == "0 of 1024: rate <= 0.36 % at 95 %"
+    r = metrics.failure_rate(5, 20)
+    assert r["rate"] == 0.25 and round(r["low"], 4) == 0.0866 and round(r["high"], 4) == 0.4910
+    r = metrics.failure_rate(20, 20)
+    assert r["high"] == 1.0 and abs(r["low"] - 0.025 ** (1 / 20)) < 1e-12
+    n = 20
+    bounds = [metrics.failure_rate(k, n) for k in range(n + 1)]
+    for p in (0.01, 0.1, 0.25, 0.5, 0.9):
+        cover = sum(binom.pmf(k, n, p) for k, b in enumerate(bounds) if b["low"] <= p <= b["high"])
+        assert cover >= 0.95, (p, cover)
+    with pytest.raises(ValueError):
+        metrics.failure_rate(3, 2)

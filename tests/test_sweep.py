@@ -317,7 +317,7 @@ def test_malformed_vary_one_line_error(tmp_path, capsys, line, message):
 
 @pytest.mark.parametrize("sweep_section, message", [
     ("", "missing required key sweep.n"),
-    ("n = 0", "sweep.n must be > 0, got 0"),
+    ("n = 0", "sweep.n must be in (0, 2147483648), got 0"),
     ('n = 10\nmetrics = ["mae", "status"]', "unknown metric 'mae'"),
     ('n = 10\nrank_by = "breach"', "sweep.rank_by = 'breach' must be one of the kept metrics"),
     ("n = 10\nchunk = 5", "unknown key sweep.chunk"),

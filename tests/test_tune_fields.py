@@ -97,7 +97,7 @@ def test_problem_maps_fields_of_any_section_within_their_bounds():
     bound) and the feasible k_a: the config's values map to themselves, extreme θ stays inside."""
     p = make('tune.fields=[{field = "controller.k1", low = 10.0, high = 1000.0}, '
              '{field = "disturbance.amplitude", scale = "linear", low = 0.0, high = 20.0}, '
-             '"plant.q0", "controller.k_a"]', "tune.per_joint=true", 'tune.vary={"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}')
+             '"plant.q0", "controller.k_a"]', "tune.per_joint=true", "tune.allow_plant=true", 'tune.vary={"disturbance.phase" = {dist = "uniform", low = 0.0, high = 6.0}}')
     kinds = {k: m.kind for k, m in p.maps.items()}
     assert kinds == {"controller.k1": "log_bounded", "disturbance.amplitude": "linear_bounded",
                      "plant.q0": "linear", "controller.k_a": "log"}
@@ -112,6 +112,22 @@ def test_problem_maps_fields_of_any_section_within_their_bounds():
         assert np.all(np.asarray(g["controller.k_a"]) > np.asarray(p.k_lo["controller.k_a"]) - 1e-12)
     cfg = tuning.tuned_config(p, tuning.gains_report(p, {k: jnp.full(s, 3.0) for k, s in p.shapes.items()}))
     config.validate(cfg)  # the tuned values are valid config values
+
+
+@pytest.mark.parametrize("path", ["plant.m1", "disturbance.amplitude", "actuator.tau_max", "actuator.b_r",
+                                  "reference.offset", "plant.l1"])
+def test_the_system_itself_is_tuned_only_when_asked(path):
+    """Issue 25, defect 9: tune.fields = ["plant.m1"] would tune the true plant's mass; the tuner
+    moves the controller's side (controller, observer, the compensator's nominal_b_r / nominal_b_l)
+    unless tune.allow_plant = true."""
+    entry = f'"{path}"' if path != "disturbance.amplitude" else f'{{field = "{path}", scale = "linear", low = 0.0, high = 20.0}}'
+    with pytest.raises(config.ConfigError) as exc:
+        make(f"tune.fields=[{entry}]")
+    assert str(exc.value).startswith(f"tune.fields: {path} belongs to the system being controlled")
+    assert "tune.allow_plant = true" in str(exc.value) and "\n" not in str(exc.value)
+    assert list(make(f"tune.fields=[{entry}]", "tune.allow_plant=true").shapes) == [path]
+    assert list(make('tune.fields=["actuator.nominal_b_r", "observer.l1"]').shapes) == ["actuator.nominal_b_r",
+                                                                                         "observer.l1"]
 
 
 def test_baseline_controller_fields_parse_with_their_declared_bounds():

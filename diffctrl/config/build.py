@@ -13,6 +13,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from diffctrl import core
 from diffctrl.config import kinds
@@ -69,7 +70,8 @@ def build_loop(cfg: dict) -> core.Loop:
     loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
                                sample_every=run["sample_every"], steady_start=run["steady_start"],
                                save_every=run["save_every"], noise=cfg["noise"]["enabled"], unroll=run["unroll"],
-                               track_fail_deg=cfg["task"]["track_fail_deg"], checkpoint=run["checkpoint"],
+                               track_fail_deg=cfg["task"]["track_fail_deg"], track_tol_deg=cfg["task"]["track_tol_deg"],
+                               checkpoint=run["checkpoint"],
                                checkpoint_segment=run["checkpoint_segment"])
     return core.make_loop(loop_cfg, plant=plant, actuator=make("actuator"), observer=make("observer"),
                           controller=kinds.controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx),
@@ -154,7 +156,8 @@ def check_traceable(cfg: dict, path: str) -> None:
         raise ConfigError("task.constraint follows controller.k_a (task.follow_k_a = true): set controller.k_a")
 
 
-def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[dict], core.LoopParams]:
+def param_builder(cfg: dict, fields: list[str] | tuple[str, ...], *,
+                  partial: bool = False) -> Callable[[dict], core.LoopParams]:
     """A traceable map {"section.key": value} -> LoopParams with those fields replaced.
 
     The values may be traced (under jit / vmap / grad), so sweeps and the tuner can draw or
@@ -169,25 +172,48 @@ def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[d
         A validated config (``sim.config``).
     fields : list of str
         The traceable fields to expose, e.g. ``["controller.k1", "plant.err_m2"]``.
+    partial : bool
+        False (the default): every call gives every declared field.  True: a declared field
+        left out keeps the config's value.
 
     Returns
     -------
     callable
-        ``make(values) -> LoopParams``: ``values`` maps a subset of ``fields`` to numbers or
-        arrays in the field's unit (the config's: rad, s, N·m, ...); per-joint fields take shape
-        (n,) or a scalar (broadcast).  Undeclared keys raise ConfigError.
+        ``make(values) -> LoopParams``: ``values`` maps the declared ``fields`` to real numbers
+        or arrays in the field's unit (the config's: rad, s, N·m, ...); per-joint fields take
+        shape (n,) or a scalar (broadcast), scalar fields a scalar.  A key not declared, a
+        declared field missing (unless ``partial``), a value that is not a real number of the
+        right shape (a string, None, a complex, a dict), or a concrete value that is not finite
+        in the run's dtype raise a one-line ConfigError.
 
     Raises
     ------
     ConfigError
-        A field that does not exist, is not numeric, or is static.
+        A field that does not exist, is not numeric, or is static; ``cfg`` that is not a
+        validated config.
     """
+    from diffctrl.config.validate import SECTIONS
+
+    if not (isinstance(cfg, dict) and all(isinstance(cfg.get(s), dict) for s in SECTIONS)
+            and isinstance(cfg["task"].get("follow_k_a"), bool)):
+        got = f"a dict with sections {sorted(cfg)}" if isinstance(cfg, dict) else type(cfg).__name__
+        raise ConfigError(f"param_builder: cfg must be a validated config (sim.config of diffctrl.load_config, "
+                          f"or config.validate(raw)), got {got}")
+    if isinstance(fields, str) or not isinstance(fields, (list, tuple)) or not all(isinstance(f, str) for f in fields):
+        raise ConfigError(f"param_builder: fields must be a list of 'section.key' names, got {fields!r}")
     fields = tuple(fields)
     for path in fields:
         check_traceable(cfg, path)
     dtype = _dtype(cfg)
 
     def make(values: dict) -> core.LoopParams:
+        if not isinstance(values, dict):
+            raise ConfigError(f"param_builder: values must be a dict {{field: value}}, got {type(values).__name__}")
+        if not partial:
+            missing = [p for p in fields if p not in values]
+            if missing:
+                raise ConfigError(f"param_builder: {missing[0]} was declared but not given (give every declared "
+                                  f"field, or build with partial=True to keep the config's value for those left out)")
         c = copy.copy(cfg)
         for path, v in values.items():
             if path not in fields:
@@ -195,10 +221,31 @@ def param_builder(cfg: dict, fields: list[str] | tuple[str, ...]) -> Callable[[d
             sec, _, key = path.partition(".")
             c[sec] = dict(c[sec])
             base = cfg[sec][key]
-            v = jnp.asarray(v, dtype)
-            if isinstance(base, list) and v.ndim == 0:
-                v = jnp.broadcast_to(v, (len(base),))
-            c[sec][key] = v
+            c[sec][key] = _checked_value(path, v, len(base) if isinstance(base, list) else None, dtype)
         return build_params(c)
 
     return make
+
+
+def _checked_value(path: str, v, n: int | None, dtype):
+    """One param_builder value as an array of the run's dtype: a real number, or per joint a
+    scalar (broadcast) or shape (n,); a one-line ConfigError otherwise."""
+    want = "a real number" if n is None else f"a real number or an array of shape ({n},) (one per joint)"
+    if v is None or isinstance(v, (bool, str, bytes, dict)):
+        raise ConfigError(f"param_builder: {path} must be {want}, got {v!r}")
+    try:
+        host = np.asarray(v)  # a concrete value; a tracer (jit / vmap / grad) raises
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        host = None
+    except (TypeError, ValueError):
+        raise ConfigError(f"param_builder: {path} must be {want}, got {v!r}") from None
+    kind, shape = (host.dtype.kind, host.shape) if host is not None else (jnp.result_type(v).kind, jnp.shape(v))
+    if kind not in "fiu":
+        raise ConfigError(f"param_builder: {path} must be {want}, got a value of dtype "
+                          f"{host.dtype if host is not None else jnp.result_type(v)}")
+    if shape not in ((), (n,)) if n is not None else shape != ():
+        raise ConfigError(f"param_builder: {path} must be {want}, got shape {shape}")
+    if host is not None and not np.all(np.abs(host.astype(np.float64)) <= np.finfo(dtype).max):
+        raise ConfigError(f"param_builder: {path} = {v!r} is not finite in the run's dtype ({jnp.dtype(dtype).name})")
+    a = jnp.asarray(v if host is None else host.astype(np.float64), dtype)
+    return jnp.broadcast_to(a, (n,)) if n is not None and a.ndim == 0 else a

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 import importlib.resources
 import tomllib
 from pathlib import Path
@@ -126,6 +127,8 @@ def quoted_field_hint(table: str, section: str, value) -> str:
 
 def load_raw(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
     """Read a TOML config (the packaged paper case when ``path`` is None) and apply overrides."""
+    if path is not None and not isinstance(path, (str, os.PathLike)):
+        raise ConfigError(f"config path must be a file name (str or Path) or None (the paper case), got {path!r}")
     if path is None:
         text, where = default_config_text(), f"<default {DEFAULT_CONFIG}>"
     else:

@@ -3,7 +3,7 @@
 (the output constraint the metrics judge)."""
 from __future__ import annotations
 
-from diffctrl.metrics import TRACK_FAIL_DEG
+from diffctrl.metrics import TRACK_FAIL_DEG, TRACK_TOL_DEG
 from diffctrl.spec import AUTO, Field
 
 RUN = {
@@ -28,4 +28,6 @@ TASK = {
     "follow_k_a": Field("bool", AUTO, doc="the bound is the controller's k_a (default: when constraint is unset)"),
     "track_fail_deg": Field("float", TRACK_FAIL_DEG, gt=0, static=True, unit="deg",
                             doc="status 'tracking lost' when some |e_i| exceeds this in the steady window"),
+    "track_tol_deg": Field("float", TRACK_TOL_DEG, gt=0, static=True, unit="deg",
+                           doc="status 'not tracking' when a joint's mean |e_i| over the steady window exceeds this"),
 }

@@ -30,12 +30,15 @@ def _run(raw: dict) -> dict:
         raise ConfigError(f"run.steady_start = {run['steady_start']} must be below run.horizon = {run['horizon']}")
     steps = int(round(n_steps))
     if steps >= MAX_STEPS:
-        raise ConfigError(f"run.horizon = {run['horizon']:g} s at run.dt = {run['dt']:g} s is {steps} control steps: "
-                          f"at most {MAX_STEPS - 1} in one run (the step counter is int32); shorten run.horizon "
-                          f"or raise run.dt")
+        raise ConfigError(f"run.horizon = {run['horizon']:g} s at run.dt = {run['dt']:g} s is {steps} control "
+                          f"steps: at most {MAX_STEPS - 1} in one run (the step counter is int32); shorten "
+                          f"run.horizon or raise run.dt")
     if math.ceil(run["steady_start"] / run["dt"] - 1e-9) >= steps:  # no step k with k dt >= steady_start
         raise ConfigError(f"run.steady_start = {run['steady_start']} leaves the steady window empty: the last step "
                           f"starts at {(steps - 1) * run['dt']:g} s (run.horizon = {run['horizon']}, run.dt = {run['dt']})")
+    if run["sample_every"] > steps:
+        raise ConfigError(f"run.sample_every = {run['sample_every']} exceeds the run's {steps} control steps "
+                          f"(the position would be measured once, at t = 0)")
     if steps % run["save_every"]:
         raise ConfigError(f"run.save_every = {run['save_every']} must divide the {steps} steps of the horizon")
     return run
@@ -104,10 +107,26 @@ def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
     cfg["reference"] = _reference(get("reference"), n)
     cfg["task"] = _task(get("task"), cfg["controller"], ck.bound, n)
     _check_feasible(cfg, ck.bound)
+    _check_dtype_range(cfg)
     for name in extra_sections:
         if name in raw:
             cfg[name] = raw[name]
     return cfg
+
+
+def _check_dtype_range(cfg: dict):
+    """Every number of the loop's sections must be finite in the run's dtype (1e300 is a float64
+    but overflows float32: every rollout would be non-finite)."""
+    dtype = cfg["run"]["dtype"]
+    big = float(np.finfo(dtype).max)
+    for name in SECTIONS[1:]:
+        for key, f in (kinds.section_fields(cfg, name) or {}).items():
+            v = cfg[name].get(key)
+            if f.kind not in ("float", "vec", "matrix") or v is None:
+                continue
+            if np.any(np.abs(np.asarray(v, np.float64)) > big):
+                raise ConfigError(f"{name}.{key} = {v} is not finite in run.dtype = {dtype!r} (|x| <= {big:.4g}); "
+                                  f"use a smaller value or run.dtype = \"float64\"")
 
 
 def _check_feasible(cfg: dict, bound_key: str | None):

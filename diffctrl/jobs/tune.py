@@ -58,13 +58,30 @@ def main(args) -> int:
         header = (f"Tuned by `{prov['command']}` ({result.method}, {len(result.history.rows['step'])} steps, "
                   f"{result.rollouts} training rollouts); "
                   f"run it with `diffctrl simulate --config tuned.toml`.")
-        io.write_text(out / "tuned.toml", config.to_toml(tuning.tuned_config(problem, result.gains), header))
+        tuned_text = config.to_toml(tuning.tuned_config(problem, result.gains), header)
+        refused = _refused(tuned_text)
+        if refused is None:  # a tuner never writes a tuned.toml that the project refuses
+            io.write_text(out / "tuned.toml", tuned_text)
         plots.loss_curves(out / "loss.png", result.history.rows)
         act = problem.cfg["actuator"]
         plots.tracking(out / "tracking.png", before["trajectory"], after["trajectory"],
                        problem.cfg["run"]["steady_start"], tau_max=act["tau_max"] if act["saturation"] else None)
     print_report(report)
+    if refused is not None:
+        raise config.ConfigError(f"tuned.toml not written: the tuned gains give a config diffctrl refuses ({refused}); "
+                                 f"result.json and history.json in {out} hold the run")
     return 0
+
+
+def _refused(text: str) -> str | None:
+    """Why ``diffctrl simulate --config`` would refuse this tuned config (None: it would not)."""
+    import tomllib
+
+    try:
+        config.validate(tomllib.loads(text))
+    except config.ConfigError as exc:
+        return str(exc)
+    return None
 
 
 def print_report(report: dict) -> None:

@@ -19,7 +19,8 @@ def evaluate(problem: Problem, gains_list: list[dict], *, trajectory: bool = Fal
     Each result is {"nominal": metrics, "held_out": batched metrics (if eval_batch > 0),
     "trajectory": StepRecord of the nominal case (with ``trajectory=True``)}.
     """
-    build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes))
+    build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes),
+                                  partial=True)  # the nominal case: the config's scenario fields
     loop = problem.loop_eval
     key = jax.random.PRNGKey(problem.cfg["run"]["seed"])
     one = jax.jit(lambda gv: core.rollout(loop, build(gv), key, trajectory=trajectory))

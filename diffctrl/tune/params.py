@@ -26,7 +26,7 @@ import numpy as np
 
 from diffctrl import config as config_lib, references
 from diffctrl.config import ConfigError
-from diffctrl.tune.settings import FieldSpec, Settings
+from diffctrl.tune.settings import CONTROLLER_SIDE, FieldSpec, Settings
 
 RESERVED = ("observer.eps", "task.constraint")  # set by the tuner itself
 MAP_KINDS = ("log", "softplus", "linear", "log_bounded", "linear_bounded")
@@ -179,6 +179,14 @@ def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple
         path = spec.path
         field = lookup_schema(base, path)
         value = start_value(base, settings, path)
+        start = f"tune.init.{path}" if path in dict(settings.init) else path
+        for d in dict.fromkeys([jnp.dtype(dtype).name, base["run"]["dtype"]]):  # the training and evaluation dtypes
+            big = float(np.finfo(d).max)
+            for what, v in ((start, value), (f"tune.fields: {path} low", spec.low),
+                            (f"tune.fields: {path} high", spec.high)):
+                if v is not None and np.any(np.abs(np.asarray(v, np.float64)) > big):
+                    raise ConfigError(f"{what} = {_num(v)} is not finite in the tuning run's dtype {d!r} "
+                                      f"(|x| <= {big:.4g})")
         vec = isinstance(value, list)
         if vec and not settings.per_joint and len(set(value)) > 1:
             raise ConfigError(f"tune.per_joint = false needs one value for all joints of {path}, got {value}")
@@ -192,6 +200,10 @@ def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple
                 raise ConfigError(f"{path} = {value} must exceed max |x_d| + tune.k_a_margin = "
                                   f"{np.round(np.asarray(lo), 4).tolist()} to be tuned")
         maps[path] = _field_map(spec, field, value, lo, settings.transform)
+        if not settings.allow_plant and not path.startswith(CONTROLLER_SIDE):
+            raise ConfigError(f"tune.fields: {path} belongs to the system being controlled, not to the controller: "
+                              f"a tuner moves controller.*, observer.* and actuator.nominal_b_r / nominal_b_l; set "
+                              f"tune.allow_plant = true to tune {path} anyway (e.g. to fit a model)")
         if lo is not None:
             k_lo[path] = jnp.asarray(lo, dtype)
     return shapes, maps, k_lo

@@ -105,7 +105,12 @@ SCHEMA = {
                            "values (batch) or each rollout's own value there (rollout)"),
     "select": Field("str", "best_val", choices=("best_val", "last"),
                     doc="result: the step with the lowest validation loss, or the last step"),
+    "allow_plant": Field("bool", False, doc="let tune.fields move the system itself (plant, disturbance, noise, "
+                                            "reference, task, the drive's true actuator fields), not only the "
+                                            "controller, observer and deadzone compensation (CONTROLLER_SIDE)"),
 }
+# What a tuner moves without tune.allow_plant: the controller's side of the loop.
+CONTROLLER_SIDE = ("controller.", "observer.", "actuator.nominal_b_r", "actuator.nominal_b_l")
 # [tune.cmaes] and [tune.population]: the methods' own keys.
 CMAES_SCHEMA = {
     "popsize": Field("int", 0, ge=0, lt=2 ** 31, doc="candidates per generation, 0 or >= 2 (0: CMA-ES's 4 + 3 ln(dim))"),
@@ -201,6 +206,7 @@ class Settings:
     limits: tuple[tuple[str, float], ...] = ()  # [tune.limits]: metric -> ratio to its reference
     limit_penalty: float = 100.0
     limit_ref: str = "batch"
+    allow_plant: bool = False  # tune.fields may name fields outside CONTROLLER_SIDE
 
     @property
     def paths(self) -> tuple[str, ...]:
