@@ -8,7 +8,7 @@ import io as _io
 
 import numpy as np
 
-from diffctrl import io
+from diffctrl import io, metrics
 
 # (key, header, digits); per-joint cells print "q1 / q2"
 COLUMNS = (
@@ -40,7 +40,8 @@ def _ratio(a, b):
 def _side(ev: dict, which: str) -> dict:
     rep = ev[which]
     h = rep.get("held_out", {})
-    return {"mae": h.get("mae_steady_deg_mean"), "ok": f"{h.get('n_ok', 0)}/{h.get('n', 0)}",
+    n, n_ok = h.get("n", 0), h.get("n_ok", 0)
+    return {"mae": h.get("mae_steady_deg_mean"), "ok": f"{n_ok}/{n}", "failed": metrics.failure_rate(n - n_ok, n),
             "chatter": h.get("chatter_steady_mean"), "tau_steady": rep["nominal_tau_cmd_peak_steady_sampled"],
             "tau_peak": h.get("tau_peak_max"), "nominal_mae": rep["nominal"]["mae_steady_deg"],
             "nominal_status": rep["nominal"]["status"]}
@@ -66,6 +67,7 @@ def rows(plan, evals: dict) -> list[dict]:
             "paper_tau_peak": p["tau_peak"], "tuned_tau_peak": t["tau_peak"],
             "paper_nominal_mae": p["nominal_mae"], "tuned_nominal_mae": t["nominal_mae"],
             "paper_nominal_status": p["nominal_status"], "tuned_nominal_status": t["nominal_status"],
+            "paper_failed": p["failed"], "tuned_failed": t["failed"],  # held-out failures: rate, exact 95 % interval
         })
     return out
 
@@ -83,6 +85,10 @@ def markdown(plan, rows: list[dict]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append("| " + " | ".join([r["label"]] + [_cell(r[k], d) for k, _, d in COLUMNS]) + " |")
+    lines.append("")
+    lines.append("Held-out failures (any status but ok), paper / tuned gains, with the exact 95 % interval of the "
+                 "rate: " + "; ".join(f"{r['label']} {metrics.rate_text(r['paper_failed'])} / "
+                                      f"{metrics.rate_text(r['tuned_failed'])}" for r in rows) + ".")
     cfg = plan.base.config
     run, obs = cfg["run"], cfg["observer"]
     s = plan.methods[0].problem.settings
@@ -98,7 +104,7 @@ def markdown(plan, rows: list[dict]) -> str:
                  f"method and both gain sets.")
     lines.append("")
     lines.append("Per-joint values are q1 / q2. Steady MAE: mean over the held-out scenarios that finished ok "
-                 "(ok = no non-finite value, no breach, tracking kept). \"paper / tuned\": how much tuning "
+                 "(ok = no non-finite value, no breach, tracking kept, steady mean error within task.track_tol_deg). \"paper / tuned\": how much tuning "
                  "lowered the error; \"tuned / proposed tuned\": below 1, the method beats the tuned proposed "
                  f"method ({plan.methods[0].method.label}). Steady chatter: held-out mean of the mean squared "
                  "per-step change of the commanded torque over the steady window, (N.m)^2. Peak steady "

@@ -55,14 +55,23 @@ def failure_table(name: str, h: dict) -> dict:
     bad = status != metrics.STATUS_OK
     row = {"gains": name, "n": int(status.size), "non_finite": float(np.mean(status == metrics.STATUS_NONFINITE)),
            "not_ok": float(np.mean(bad))}
+    row["not_ok, 95 % interval"] = _interval(int(bad.sum()), status.size)
     for lv in LEVELS:
-        row[f"> {lv:g} deg"] = float(np.mean(bad | ~(mae <= lv)))  # NaN counts as failed
+        over = bad | ~(mae <= lv)  # NaN counts as failed
+        row[f"> {lv:g} deg"] = float(np.mean(over))
+        row[f"> {lv:g} deg, 95 % interval"] = _interval(int(over.sum()), status.size)
     ok = ~bad
     row["median MAE (deg)"] = float(np.median(mae[ok])) if ok.any() else float("nan")
     row["p99 MAE (deg)"] = float(np.quantile(mae[ok], 0.99)) if ok.any() else float("nan")
     cmd = np.asarray(h["tau_cmd_peak_steady"], np.float64).max(axis=1)
     row["max steady |tau_cmd| (N.m)"] = float(np.max(cmd[ok])) if ok.any() else float("nan")
     return row
+
+
+def _interval(count: int, n: int) -> str:
+    """The exact (Clopper-Pearson) 95 % interval of a failure rate, as "low-high" (diffctrl.metrics.failure_rate)."""
+    r = metrics.failure_rate(count, n)
+    return f"{r['low']:.3g}-{r['high']:.3g}" if n else "-"
 
 
 RECHECK_SETS = {"dt 1e-4": ["run.dt=1e-4"],
@@ -162,7 +171,9 @@ def main(argv=None) -> int:
             return 2
         for fr in floor["rows"]:
             rows.append({"gains": f"floor ({fr['chain']} oracle)", "n": fr["n"], "non_finite": 0.0, "not_ok": float("nan"),
-                         **{f"> {lv:g} deg": fr[f"floor > {lv:g} deg"] for lv in LEVELS},
+                         "not_ok, 95 % interval": "-",
+                         **{k: v for lv in LEVELS for k, v in ((f"> {lv:g} deg", fr[f"floor > {lv:g} deg"]),
+                                                               (f"> {lv:g} deg, 95 % interval", "-"))},
                          "median MAE (deg)": fr["best oracle median MAE (deg)"], "p99 MAE (deg)": float("nan"),
                          "max steady |tau_cmd| (N.m)": float("nan")})
     _print_rows(rows)

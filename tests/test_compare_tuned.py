@@ -17,7 +17,8 @@ TINY = ["run.horizon=0.6", "run.steady_start=0.2",
         'compare.tune.methods=["proposed", "pd_gravity"]',
         "compare.tune.steps=3", "compare.tune.batch=2", "compare.tune.val_batch=2", "compare.tune.val_every=1",
         "compare.tune.eval_batch=3", "compare.tune.run.horizon=0.4", "compare.tune.run.steady_start=0.2",
-        'compare.tune.run.dtype="float32"']
+        'compare.tune.run.dtype="float32"',
+        "task.track_tol_deg=360"]  # the 0.2-0.6 s window lies in the start-up transient: a smoke test's threshold
 METHODS = ("proposed", "pd_gravity")
 
 

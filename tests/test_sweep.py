@@ -100,6 +100,12 @@ def test_outputs_count_every_rollout(swept):
     assert np.all(np.isfinite(rank))
     assert [w["index"] for w in s["worst"]] == list(np.argsort(-rank, kind="stable")[:3])
     assert s["exceedance"]["rollouts_over"] == {"0.05": int(np.sum(rank > 0.05)), "1": int(np.sum(rank > 1.0))}
+    # failure rates with their exact 95 % interval: per failure status, all together, per level
+    rates = s["failures"]["rates"]
+    assert set(rates) == {n for n in metrics_lib.STATUS_NAMES.values() if n != "ok"} | {"any"}
+    assert rates["barrier breached"] == metrics_lib.failure_rate(int(np.sum(status == 2)), 250)
+    assert rates["any"]["count"] == int(np.sum(status != 0)) and rates["any"]["n"] == 250
+    assert s["exceedance"]["rates_over"]["1"] == metrics_lib.failure_rate(int(np.sum(rank > 1.0)), 250)
     q = s["metrics"]["mae_deg[2]"]  # joint 2 (1-based names), the array's column 1
     assert q["min"] <= q["q05"] <= q["q50"] <= q["q95"] <= q["max"]
     assert q["max"] == pytest.approx(float(data["metric/mae_deg"][q["argmax"], 1]))

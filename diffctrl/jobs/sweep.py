@@ -64,12 +64,14 @@ def main(args) -> int:
         log.info(f"{t['rollouts']} rollouts on {t['devices']} {t['platform']} device(s): compile {t['compile_s']:.1f} s, "
               f"run {t['run_s']:.1f} s, {t['rollouts_per_s']:.1f} rollouts/s")
     log.info("status: " + ", ".join(f"{k} {v}" for k, v in s["status"].items()))
+    for name, r in s["failures"]["rates"].items():  # each failure status, with its exact 95 % interval
+        log.info(f"  {'failed (any status but ok)' if name == 'any' else name}: {metrics.rate_text(r)}")
     d = s.get("diverged") or {}
     if d.get("n"):
         log.info(f"diverged (state non-finite): {d['n']} rollouts, the earliest from t = {d['earliest_t']:.6g} s "
               f"(rollout {d['rollout']}; --rerun {d['rollout']} shows it)")
-    for lvl, count in s["exceedance"]["rollouts_over"].items():
-        log.info(f"max over joints of {metrics.label(rank)} > {lvl}: {count} rollouts ({100 * count / s['n']:.2f} %)")
+    for lvl, r in s["exceedance"]["rates_over"].items():
+        log.info(f"max over joints of {metrics.label(rank)} > {lvl}: {metrics.rate_text(r)}")
     for key in (k for k in s["metrics"] if k == rank or k.startswith(rank + "[")):
         m = s["metrics"][key]
         if m["n_finite"]:

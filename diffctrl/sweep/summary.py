@@ -121,9 +121,14 @@ def summarize(sw: Sweep, data: dict) -> dict:
         "fingerprint": sw.fingerprint,
         "status": counts,
         "failures": {"non-finite": counts["non-finite"], "barrier breached": counts["barrier breached"],
-                     "fraction": (n - counts["ok"]) / n, "first_indices": examples},
+                     "fraction": (n - counts["ok"]) / n, "first_indices": examples,
+                     # per failure status and all together: count, rate, exact 95 % interval
+                     "rates": {**{name: metrics_lib.failure_rate(counts[name], n) for name in counts if name != "ok"},
+                               "any": metrics_lib.failure_rate(n - counts["ok"], n)}},
         "exceedance": {"on": f"max over joints of {opts['rank_by']} (non-finite rollouts exceed every level)",
-                       "rollouts_over": {f"{lvl:g}": int(np.sum(rank > lvl)) for lvl in opts["levels"]}},
+                       "rollouts_over": {f"{lvl:g}": int(np.sum(rank > lvl)) for lvl in opts["levels"]},
+                       "rates_over": {f"{lvl:g}": metrics_lib.failure_rate(int(np.sum(rank > lvl)), n)
+                                      for lvl in opts["levels"]}},
         "saturation": {"rollouts_saturated_over": {f"{lvl:g}": int(np.sum(sat > lvl)) for lvl in SATURATION_LEVELS},
                        "max_joint_sat_frac": stats(sat)},
         "metrics": {k: stats(v) for k, v in columns(data, "metric/").items() if k != "status"},
