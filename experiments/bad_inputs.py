@@ -12,7 +12,7 @@ scratch folder, or a few lines of Python API in a subprocess.  Verdict:
 
     python experiments/bad_inputs.py                 # every case, 2 at a time
     python experiments/bad_inputs.py -k out_ -j 1    # only cases whose name contains "out_"
-    python experiments/bad_inputs.py --json table.json
+    python experiments/bad_inputs.py --json table.json   # each row with its class (bad_inputs_cases.case_class)
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bad_inputs_cases import CASES, Case, SkipCase  # noqa: E402
+from bad_inputs_cases import CASES, Case, SkipCase, case_class  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,10 +106,10 @@ def _run_case(case: Case, tmp: Path, timeout: float) -> dict:
     try:
         prep = case.setup(tmp) if case.setup else None
     except SkipCase as exc:
-        return dict(case=case.name, rc="-", message=str(exc), verdict="skip", note="", wall=0.0)
+        return dict(case=case.name, cls=case_class(case.name), rc="-", message=str(exc), verdict="skip", note="", wall=0.0)
     except Exception as exc:  # noqa: BLE001 (a setup step failed: report it, go on)
-        return dict(case=case.name, rc="-", message=f"setup failed: {exc!r}"[:200], verdict="FAIL",
-                    note="setup", wall=0.0)
+        return dict(case=case.name, cls=case_class(case.name), rc="-", message=f"setup failed: {exc!r}"[:200],
+                    verdict="FAIL", note="setup", wall=0.0)
     argv = case.argv(tmp, prep) if callable(case.argv) else list(case.argv)
     argv = [sys.executable, "-m", "diffctrl.cli", *argv] if case.cli else [sys.executable, "-c", argv[0]]
     rc, out, err = _run(argv, tmp, case.timeout or timeout, case.kill_after, case.signal)
@@ -126,8 +126,8 @@ def _run_case(case: Case, tmp: Path, timeout: float) -> dict:
         if verdict and case.check is not None:
             ok, note = case.check(tmp, out, err)
             verdict = verdict and ok
-    return dict(case=case.name, rc=rc, message=msg[:160], verdict="ok" if verdict else "FAIL", note=note,
-                wall=round(time.perf_counter() - t0, 1))
+    return dict(case=case.name, cls=case_class(case.name), rc=rc, message=msg[:160], verdict="ok" if verdict else "FAIL",
+                note=note, wall=round(time.perf_counter() - t0, 1))
 
 
 def main():

@@ -28,8 +28,10 @@ class Case(NamedTuple):
     timeout: float | None = None
 
 
+# the short runs' window t in [0.1, 0.2) s lies inside the start-up transient (85 / 18 deg mean
+# error, status "not tracking" at the default task.track_tol_deg = 1): a smoke test's threshold
 SHORT = ["--set", "run.horizon=0.2", "--set", "run.dt=1e-3", "--set", "run.steady_start=0.1",
-         "--set", "run.save_every=1"]
+         "--set", "run.save_every=1", "--set", "task.track_tol_deg=360"]
 SIM = ["simulate", "--no-plots", *SHORT]
 
 
@@ -69,9 +71,9 @@ def metrics_status(expected: str):
 def api(src: str) -> dict:
     """A Python-API case: `src` must raise the library's one-line error (printed as
     ``error: ...``, exit 2) -- anything else escaping is a FAIL."""
-    wrapped = ("import sys\nimport diffctrl\nfrom diffctrl import config, core, memory\n"
+    wrapped = ("import sys\nimport diffctrl\nimport jax.numpy as jnp\nfrom diffctrl import config, core, errors, memory\n"
                "try:\n" + "".join(f"    {ln}\n" for ln in src.splitlines()) +
-               "except (config.ConfigError, memory.ResourceError) as e:\n"
+               "except (config.ConfigError, errors.UserError) as e:\n"
                "    print('error:', e, file=sys.stderr); sys.exit(2)\n"
                "print('no error raised', file=sys.stderr); sys.exit(0)\n")
     return dict(argv=[wrapped], cli=False)
@@ -363,3 +365,241 @@ CASES = [
         "memory.check_rollout_memory(sim.loop.config, 'float32', available=10**9)")),
     Case("api_seed_2_32", **api("config.load(None, ['run.seed=4294967296'])")),
 ]
+
+
+# ---- round 3 (issue 25): every input surface ---------------------------------------------------
+
+def sweep_with(*sets, text: str = SWEEP):
+    """A sweep case on the 8-rollout SWEEP config with --set overrides."""
+    return dict(setup=write("s.toml", text), argv=lambda tmp, p: sweep_argv(tmp, p, *sum((["--set", x] for x in sets), [])))
+
+
+def tune_with(*sets):
+    return dict(argv=lambda tmp, p: tune_argv(tmp, p, *sum((["--set", x] for x in sets), [])))
+
+
+COMPARE = ["compare", "--set", "run.horizon=0.5", "--set", "run.steady_start=0.2", "--set", "run.save_every=100"]
+
+
+def compare_with(*sets, tuned=False):
+    return (COMPARE[:1] + (["--tuned", "--no-progress"] if tuned else []) + COMPARE[1:]
+            + sum((["--set", x] for x in sets), []) + ["--out", "out"])
+
+
+def status_is(*allowed: str, folder: str = "out"):
+    def check(tmp: Path, out, err):
+        path = tmp / folder / "metrics.json"
+        if not path.is_file():
+            return False, "no metrics.json"
+        st = json.loads(path.read_text())["status"]
+        return st in allowed, "" if st in allowed else f"status {st!r}, expected one of {allowed}"
+    return check
+
+
+def no_lock_left(folder: str = "out"):
+    def check(tmp: Path, out, err):
+        left = (tmp / folder / ".diffctrl.lock").exists()
+        return (not left), ("a .diffctrl.lock was left" if left else "")
+    return check
+
+
+def damage_bytes(path_glob: str, data: bytes):
+    def damage(folder: Path):
+        files = sorted(folder.glob(path_glob))
+        if not files:
+            raise RuntimeError(f"nothing matches {path_glob} in {folder}")
+        files[0].write_bytes(data)
+    return damage
+
+
+LONG = "a" * 300
+SHORT_API = "['run.horizon=0.2', 'run.dt=1e-3', 'run.steady_start=0.1', 'run.save_every=1']"
+API_SIM = f"sim = config.load(None, {SHORT_API})\n"
+API_K1 = API_SIM + "b = config.param_builder(sim.config, ['controller.k1'])\n"
+
+CASES += [
+    # ---- CLI flags of every job
+    Case("cli_simulate_unknown_flag", ["simulate", "--bogus"]),
+    Case("cli_simulate_set_without_value", ["simulate", "--set"]),
+    Case("cli_reproduce_bad_set", ["reproduce", "--set", "run.dt=0", "--out", "out"]),
+    Case("cli_compare_unknown_flag", ["compare", "--nope"]),
+    Case("cli_tune_without_config", ["tune"]),
+    Case("cli_sweep_rerun_not_an_integer", lambda tmp, p: sweep_argv(tmp, p, "--rerun", "abc"), setup=write("s.toml", SWEEP)),
+    Case("cli_sweep_devices_not_an_integer", lambda tmp, p: sweep_argv(tmp, p, "--devices", "x"), setup=write("s.toml", SWEEP)),
+    Case("cli_sweep_negative_rerun", lambda tmp, p: sweep_argv(tmp, p, "--rerun", "-1"), setup=done_sweep()),
+    Case("cli_sweep_too_many_devices", lambda tmp, p: sweep_argv(tmp, p, "--devices", "64"), setup=write("s.toml", SWEEP)),
+    Case("cli_verbose_after_the_job", ["simulate", "-v"]),
+    # ---- --set keys: quoting (defect 2)
+    Case("set_unquoted_dotted_tune_init", **tune_with("tune.init.controller.k1=70.0")),
+    Case("set_unquoted_dotted_sweep_vary", **sweep_with("sweep.vary.plant.delta.high=0.5")),
+    Case("set_unclosed_quote_in_key", SIM + ["--set", 'a."b.c=1', "--out", "out"]),
+    Case("set_bad_quoted_key", SIM + ["--set", "run.'dt'x=1e-3", "--out", "out"]),
+    Case("set_quoted_key_unknown_field", SIM + ["--set", 'run."dt.x"=1e-3', "--out", "out"]),
+    Case("valid_set_quoted_sweep_vary", expect="ok", check=lambda tmp, o, e: sweep_complete(tmp, e, ""),
+         **sweep_with('sweep.vary."plant.delta".high=0.3')),
+    # ---- [run] / [task] bounds and sizes (defects 1, 7)
+    Case("bound_more_than_2_31_steps", sim("run.horizon=3e5", "run.dt=1e-4", "run.steady_start=0.2",
+                                           "run.save_every=1000000")),
+    Case("bound_sample_every_beyond_the_run", sim("run.sample_every=1000")),
+    Case("bound_zero_unroll", sim("run.unroll=0")),
+    Case("bound_negative_checkpoint_segment", sim("run.checkpoint_segment=-1")),
+    Case("bound_zero_track_tol", sim("task.track_tol_deg=0")),
+    Case("bound_negative_track_fail", sim("task.track_fail_deg=-1")),
+    Case("nan_track_tol", sim("task.track_tol_deg=nan")),
+    Case("type_checkpoint_not_bool", sim("run.checkpoint=1")),
+    Case("type_noise_enabled_string", sim("noise.enabled='yes'")),
+    Case("bound_noise_without_enabled", sim("noise.position_std=0.01")),
+    # ---- values finite in float64, not in the run's dtype (defect 3)
+    Case("dtype_float32_overflow_gain", sim("controller.k1=1e300")),
+    Case("dtype_float32_overflow_disturbance", sim("disturbance.amplitude=[1e39, 1.0]")),
+    Case("dtype_float32_overflow_tune_init", **tune_with('tune.init."controller.k1"=1e300')),
+    Case("dtype_float32_overflow_tune_high", **tune_with('tune.fields=[{field = "controller.k1", low = 1.0, high = 1e300}]')),
+    # ---- every section and kind
+    Case("plant_err_m1_minus_one", sim("plant.err_m1=-1.0")),
+    Case("plant_q0_string", sim("plant.q0='up'")),
+    Case("plant_unknown_key", sim("plant.mass=3.0")),
+    Case("plant_kind_jaka_with_the_two_link_keys", sim("plant.kind='jaka'")),
+    Case("plant_jaka_q0_wrong_length", **cfg_file("[plant]\nkind = 'jaka'\nq0 = [0.0, 0.0]\n")),
+    Case("disturbance_wrong_length", sim("disturbance.amplitude=[1.0, 2.0, 3.0]")),
+    Case("disturbance_unknown_key", sim("disturbance.ampl=1.0")),
+    Case("actuator_zero_slope", sim("actuator.m_r=0.0")),
+    Case("actuator_zero_hysteresis_c", sim("actuator.hysteresis_c=0.0")),
+    Case("actuator_inverse_span_below_tau_max", sim("actuator.inverse_span=10.0")),
+    Case("actuator_saturation_string", sim("actuator.saturation='on'")),
+    Case("observer_zero_l1", sim("observer.l1=0.0")),
+    Case("observer_negative_ndo_c1", sim("observer.ndo_c1=-1.0")),
+    Case("observer_discretization_choice", sim("observer.discretization='rk4'")),
+    Case("observer_ndo_discretization_choice", sim("observer.ndo_discretization='magic'")),
+    Case("controller_kind_nn_adaptive_with_the_blf_keys", sim("controller.kind='nn_adaptive'")),
+    Case("controller_pd_gravity_without_constraint", **cfg_file("[controller]\nkind = 'pd_gravity'\n")),
+    Case("controller_pd_gravity_follow_k_a", **cfg_file("[controller]\nkind = 'pd_gravity'\n[task]\nfollow_k_a = true\n")),
+    Case("controller_nn_adaptive_zero_centers", **cfg_file("[controller]\nkind = 'nn_adaptive'\ncenters = 0\n")),
+    Case("controller_negative_K", sim("controller.K=[-5.0, 5.0]")),
+    Case("reference_preset_choice", sim("reference.preset='paper_99'")),
+    Case("reference_custom_unequal_rows", sim(*CUSTOM_REF[:2], "reference.amplitude=[[1.0, 2.0], [1.0]]", *CUSTOM_REF[3:])),
+    Case("task_constraint_differs_from_k_a", sim("task.constraint=[3.5, 3.5]", "task.follow_k_a=true")),
+    Case("task_negative_constraint", sim("task.follow_k_a=false", "task.constraint=[-1.0, 3.0]")),
+    # ---- [tune] (defects 4, 9)
+    Case("tune_cmaes_popsize_one", **tune_with('tune.method="cmaes"', "tune.cmaes.popsize=1", "tune.budget=64")),
+    Case("tune_budget_2_63", **tune_with("tune.budget=9223372036854775808")),
+    Case("tune_steps_2_40", **tune_with("tune.steps=1099511627776")),
+    Case("tune_unknown_key", **tune_with("tune.stepz=3")),
+    Case("tune_method_unknown", **tune_with('tune.method="lbfgs"')),
+    Case("tune_weights_unknown_metric", **tune_with("tune.weights={mae = 1.0}")),
+    Case("tune_weights_negative", **tune_with("tune.weights={rmse_steady = -1.0}")),
+    Case("tune_limits_zero_ratio", **tune_with("tune.limits={chatter = 0.0}")),
+    Case("tune_fields_the_plant_without_allow", **tune_with('tune.fields=["plant.m1"]')),
+    Case("tune_fields_empty", **tune_with("tune.fields=[]")),
+    Case("tune_fields_low_above_high", **tune_with('tune.fields=[{field = "controller.k1", low = 500.0, high = 5.0}]')),
+    Case("tune_run_unknown_key", **tune_with("tune.run.horizn=1.0")),
+    Case("tune_eps_end_above_start", **tune_with("tune.eps_end=0.5", "tune.eps_start=0.1")),
+    Case("tune_vary_static_field", **tune_with('tune.vary={"run.dt" = {dist = "uniform", low = 1e-3, high = 2e-3}}')),
+    # ---- [sweep] (defect 4)
+    Case("sweep_n_2_63", **sweep_with("sweep.n=9223372036854775808")),
+    Case("sweep_n_zero", **sweep_with("sweep.n=0")),
+    Case("sweep_batch_zero", **sweep_with("sweep.batch=0")),
+    Case("sweep_missing_section", setup=write("s.toml", "[run]\nhorizon = 0.2\n"), argv=sweep_argv),
+    Case("sweep_vary_run_field", **sweep_with('sweep.vary={"run.dt" = {dist = "uniform", low = 1e-3, high = 2e-3}}')),
+    Case("sweep_vary_unknown_dist", **sweep_with('sweep.vary={"plant.delta" = {dist = "cauchy", low = 0.0, high = 1.0}}')),
+    Case("sweep_vary_normal_on_a_positive_gain", **sweep_with('sweep.vary={"controller.k1" = {dist = "normal", mean = 100.0, std = 10.0}}')),
+    Case("sweep_metrics_unknown", **sweep_with('sweep.metrics=["nope"]')),
+    Case("sweep_rank_by_not_kept", **sweep_with('sweep.rank_by="tau_rms"')),
+    Case("sweep_grid_not_dividing_n", **sweep_with('sweep.vary={"controller.k1" = {dist = "grid", values = [50.0, 100.0, 200.0]}}')),
+    # ---- [compare] (defect 8)
+    Case("compare_negative_gain", compare_with("compare.pd_gravity.controller.Kp=-1.0")),
+    Case("compare_unknown_key_in_a_method", compare_with("compare.pd_gravity.controller.nope=1.0")),
+    Case("compare_tuned_cmaes_budget_names_compare_tune", compare_with('compare.tune.method="cmaes"', "compare.tune.steps=1",
+                                                                      "compare.tune.batch=2", tuned=True)),
+    Case("compare_tuned_unknown_method", compare_with('compare.tune.methods=["proposed", "pid"]', tuned=True)),
+    Case("compare_tuned_table_not_a_table", compare_with("compare.tune=3", tuned=True)),
+    Case("compare_tuned_the_plant_without_allow", compare_with('compare.tune.fields=["plant.m1"]', tuned=True)),
+    # ---- the Python API with wrong types and shapes (defect 6)
+    Case("api_rollout_params_none", **api(API_SIM + "core.rollout(sim.loop, None)")),
+    Case("api_rollout_loop_none", **api(API_SIM + "core.rollout(None, sim.params)")),
+    Case("api_rollout_leaf_of_the_wrong_shape", **api(
+        API_SIM + "p = sim.params\ncore.rollout(sim.loop, p._replace(controller=p.controller._replace(k1=jnp.ones(3))))")),
+    Case("api_param_builder_gain_shape_3", **api(API_K1 + "b({'controller.k1': jnp.ones(3)})")),
+    Case("api_param_builder_gain_shape_2x2", **api(API_K1 + "b({'controller.k1': jnp.ones((2, 2))})")),
+    Case("api_param_builder_complex", **api(API_K1 + "b({'controller.k1': 1 + 2j})")),
+    Case("api_param_builder_dict_value", **api(API_K1 + "b({'controller.k1': {}})")),
+    Case("api_param_builder_none_value", **api(API_K1 + "b({'controller.k1': None})")),
+    Case("api_param_builder_string_gain", **api(API_K1 + "b({'controller.k1': '100'})")),
+    Case("api_param_builder_overflow", **api(API_K1 + "b({'controller.k1': 1e300})")),
+    Case("api_param_builder_missing_declared_field", **api(
+        API_SIM + "config.param_builder(sim.config, ['controller.k1', 'controller.K'])({'controller.k1': 50.0})")),
+    Case("api_param_builder_on_a_raw_dict", **api("config.param_builder({'run': {}}, ['controller.k1'])")),
+    Case("api_param_builder_fields_a_string", **api(API_SIM + "config.param_builder(sim.config, 'controller.k1')")),
+    Case("api_param_builder_values_a_list", **api(API_K1 + "b([50.0])")),
+    Case("api_load_config_int", **api("diffctrl.load_config(123)")),
+    Case("api_load_config_overrides_a_string", **api("diffctrl.load_config(None, 'controller.k1=50')")),
+    Case("api_load_config_override_not_a_string", **api("diffctrl.load_config(None, [5])")),
+    Case("api_missing_config_file", **api("diffctrl.load_config('nope.toml')")),
+    Case("api_validate_not_a_dict_section", **api("config.validate({'run': 5})")),
+    # ---- output paths and config names the file system refuses (defect 4)
+    Case("out_name_too_long", SIM + ["--out", LONG]),
+    Case("config_name_too_long", ["simulate", "--config", LONG + ".toml", "--out", "out"]),
+    Case("out_sweep_name_too_long", lambda tmp, p: ["sweep", "--config", str(tmp / "s.toml"), "--out", LONG,
+                                                    "--no-progress", "--no-plots"], setup=write("s.toml", SWEEP)),
+    Case("config_with_a_nul_byte", **cfg_file(b"[run]\nhorizon = 0.2\x00\n")),
+    # ---- damaged files of every kind
+    Case("sweep_random_bytes_chunk_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"), expect="ok",
+         setup=lambda tmp: (partial_sweep(tmp), damage_bytes("*.npz", bytes(range(256)) * 8)(tmp / "sw" / "chunks")),
+         check=lambda tmp, o, e: sweep_complete(tmp, e, "recomputed")),
+    Case("sweep_empty_manifest_resume", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
+         setup=done_sweep(damage_bytes("sweep.json", b""))),
+    Case("sweep_manifest_of_another_job", lambda tmp, p: sweep_argv(tmp, p, "--resume"),
+         setup=done_sweep(lambda f: (f / "sweep.json").write_text('{"job": "tune", "format": 1, "fingerprint": "x"}'))),
+    Case("tune_random_bytes_checkpoint_resume", lambda tmp, p: tune_argv(tmp, p, "--resume"),
+         setup=done_tune(damage_bytes("checkpoint.npz", bytes(range(256)) * 4))),
+    Case("tune_damaged_run_record_resume", lambda tmp, p: tune_argv(tmp, p, "--resume"),
+         setup=done_tune(damage_bytes("run.json", b'{"job": "tune", "fingerpr'))),
+    Case("tune_run_record_without_fingerprint", lambda tmp, p: tune_argv(tmp, p, "--resume"),
+         setup=done_tune(damage_bytes("run.json", b'{"job": "tune"}'))),
+    # ---- kills during writes, for each job that writes a run folder
+    Case("kill_tune_sigkill_then_resume", lambda tmp, p: tune_argv(tmp, p), expect="ok", kill_after=40,
+         then=lambda tmp, p: tune_argv(tmp, p, "--resume"), check=no_tmp_left("tu")),
+    Case("kill_compare_then_rerun", compare_with(), expect="ok", kill_after=30, timeout=500,
+         then=lambda tmp, p: compare_with(), check=lambda tmp, o, e: (
+             (tmp / "out" / "table.md").is_file() and not list((tmp / "out").rglob("*.tmp")), "no table or tmp left")),
+    Case("interrupt_sweep_then_resume", lambda tmp, p: sweep_argv(tmp, p), expect="ok", setup=write("s.toml", SWEEP_BIG),
+         kill_after=25, signal=signal.SIGTERM, then=lambda tmp, p: sweep_argv(tmp, p, "--resume"), check=no_tmp_left("sw")),
+    # ---- valid inputs whose result is checked (defects 7, 10)
+    Case("valid_window_inside_the_transient_is_not_tracking",
+         SIM[:-2] + ["--set", "run.save_every=1", "--out", "out"], expect="ok", check=status_is("not tracking")),
+    Case("valid_fallen_arm_is_a_failure", sim("actuator.tau_max=1e-30"), expect="ok",
+         check=status_is("not tracking", "barrier breached", "tracking lost")),
+    Case("valid_observer_that_never_converges_is_a_failure", sim("observer.lipschitz=1e-9"), expect="ok",
+         check=status_is("not tracking", "barrier breached", "tracking lost")),
+    Case("valid_simulate_leaves_no_lock_file", sim(), expect="ok", check=no_lock_left()),
+    Case("valid_stale_lock_file_is_taken_over", sim(), expect="ok", setup=write("out/.diffctrl.lock", "99999\n"),
+         check=no_lock_left()),
+    Case("valid_sweep_leaves_no_lock_file", lambda tmp, p: sweep_argv(tmp, p), expect="ok", setup=write("s.toml", SWEEP),
+         check=lambda tmp, o, e: ((not (tmp / "sw" / ".diffctrl.lock").exists()) and
+                                  "failed (any status but ok):" in o, "lock left, or no failure rate printed")),
+]
+
+
+CLASSES = [  # (name prefix, class in docs/reliability.md)
+    ("toml_", "malformed config file"), ("config_", "config file / path"), ("type_", "wrong type"),
+    ("set_", "--set key"), ("kind_", "component kind"), ("nan_", "NaN / inf"), ("inf_", "NaN / inf"),
+    ("bound_", "bounds and sizes"), ("dtype_", "finite in float64, not in the run's dtype"),
+    ("plant_", "section: plant"), ("disturbance_", "section: disturbance"), ("actuator_", "section: actuator"),
+    ("observer_", "section: observer"), ("controller_", "section: controller"), ("reference_", "section: reference"),
+    ("task_", "section: task"), ("out_", "output path"), ("cli_", "CLI flags"), ("unknown_job", "CLI flags"),
+    ("reproduce_", "CLI flags"), ("sweep_without", "CLI flags"), ("kill_", "kill during writes"),
+    ("interrupt_", "kill during writes"), ("api_", "Python API"), ("valid_", "valid input, result checked"),
+    ("compare_", "[compare]"),
+]
+DAMAGE_WORDS = ("truncated", "garbage", "random_bytes", "damaged", "empty_manifest", "without_fingerprint",
+                "of_another_job", "foreign")
+
+
+def case_class(name: str) -> str:
+    """The class a case is counted under in docs/reliability.md."""
+    if any(w in name for w in DAMAGE_WORDS):
+        return "damaged file"
+    if name.startswith("sweep_"):
+        return "[sweep] / sweep folder"
+    if name.startswith("tune_"):
+        return "[tune] / tune folder"
+    return next((c for p, c in CLASSES if name.startswith(p)), "other")
