@@ -1,13 +1,14 @@
-"""A small gradient tuning run from Python: tune the paper's 8 shared gains against the
-steady-state error over randomised scenarios, then compare before and after.
+"""Tune the paper's 8 shared gains from Python by Levenberg-Marquardt on the tracking errors
+(``tune.method = "lm"``), then compare before and after on held-out scenarios of the full
+20-s paper case.
 
-Uses the packaged tuning config (diffctrl/configs/tune_two_link.toml: scenarios, loss weights,
-Adam on log-gains, the exact implicit loop) as one descent with a short horizon, few scenarios
-and few steps.  The same at full size, checkpointed and resumable:
-``diffctrl tune --config configs/tune_two_link.toml`` (see docs/tuning.md).
+Uses the packaged tuning config (diffctrl/configs/tune_two_link.toml: scenarios, loss, the exact
+implicit loop at dt = 2e-3, 4-s tuning rollouts) with fewer scenarios and a smaller budget.  The
+same at full size, checkpointed and resumable: ``diffctrl tune --config tune_two_link.toml``
+(docs/tuning.md).
 
-    python examples/tune_gains.py            # 10 steps x 4 scenarios of 1 s (23 s CPU time, measured on a loaded machine)
-    python examples/tune_gains.py --tiny     # 2 steps x 2 scenarios of 0.3 s (the test)
+    python examples/tune_gains.py            # 8 scenarios, 400 rollouts (docs/tuning.md gives its time)
+    python examples/tune_gains.py --tiny     # 2 scenarios of 0.4 s, 2 steps (the test)
 """
 import argparse
 
@@ -15,7 +16,6 @@ from diffctrl import xla_flags
 
 xla_flags.apply_defaults()  # the CLI's XLA flags, before jax is imported
 
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffctrl import config  # noqa: E402
@@ -28,30 +28,28 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tiny", action="store_true", help="a few short steps (for tests)")
     args = ap.parse_args(argv)
-    steps, batch, horizon = (2, 2, 0.3) if args.tiny else (10, 4, 1.0)
-    jax.config.update("jax_enable_x64", True)  # allows float64 rollouts; tune.run.dtype (float32 here) decides
-    raw = config.load_raw(CONFIG, [
-        'tune.method="gradient"', "tune.budget=0",  # one descent (the packaged config runs CMA-ES)
-        f"tune.steps={steps}", f"tune.batch={batch}", f"tune.val_batch={batch}", f"tune.val_every={steps}",
-        "tune.eval_batch=2",
-        f"tune.run.horizon={horizon}", f"tune.run.steady_start={horizon / 2}", "tune.run.dt=5e-4",
-        # the evaluation case: the tuning rollouts' horizon, but float32 and the exact observer
-        f"run.horizon={horizon}", f"run.steady_start={horizon / 2}", "run.save_every=10"])
-    problem = tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
+    batch, steps = (2, 2) if args.tiny else (8, 10)
+    trials = 4  # tune.lm.trials: one step = a Jacobian of the batch + 4 damped trial steps, one batch each
+    sets = ['tune.method="lm"', f"tune.budget={batch * (1 + trials) * steps}", f"tune.batch={batch}",
+            f"tune.val_batch={batch}", "tune.val_every=5", "tune.eval_batch=4"]
+    if args.tiny:
+        sets += ["tune.run.horizon=0.4", "tune.run.steady_start=0.2", "run.horizon=0.4", "run.steady_start=0.2",
+                 "tune.eval_batch=2"]
+    problem = tuning.make_problem(config.validate(config.load_raw(CONFIG, sets), extra_sections=("tune",)))
     result = tuning.tune(problem, progress=False)  # no `out`: nothing written
     loss = result.history.rows["loss"]
-    print(f"training loss: {loss[0]:.4g} -> {loss[-1]:.4g} over {len(loss)} steps (selected step {result.selected_step})")
+    print(f"training loss: {loss[0]:.4g} -> {loss[-1]:.4g} over {len(loss)} steps, {result.rollouts} rollouts "
+          f"(selected step {result.selected_step})")
     print(f"{'gain':22s} {'before':>10s} {'after':>10s}")
     for path, before in result.initial_gains.items():
-        after = result.gains[path]
-        print(f"{path:22s} {np.mean(before):10.4g} {np.mean(after):10.4g}")
+        print(f"{path:22s} {np.mean(before):10.4g} {np.mean(result.gains[path]):10.4g}")
     before, after = tuning.evaluate(problem, [result.initial_gains, result.gains])
-    for name, res in (("before", before), ("after", after)):
-        mae = np.asarray(res["nominal"]["mae_steady_deg"])
-        print(f"nominal case {name}: steady MAE {np.array2string(mae, precision=4)} deg")
-    print("(a short run on few scenarios: the default config tunes by CMA-ES, 11,520 rollouts on 32 scenarios of "
-          "4 s, and selects by validation before claiming anything)")
-    return result
+    mae = [np.asarray(r["held_out"]["mae_steady_deg"]).mean(axis=0) for r in (before, after)]
+    ok = int(np.sum(np.asarray(after["held_out"]["status"]) == 0))
+    print(f"held-out steady MAE (deg, mean of {len(after['held_out']['status'])} scenarios): "
+          f"{np.array2string(mae[0], precision=5)} -> {np.array2string(mae[1], precision=5)} "
+          f"({' / '.join(f'{b / a:.1f}x' for b, a in zip(mae[0], mae[1]))} lower), {ok} ok")
+    return result, mae
 
 
 if __name__ == "__main__":

@@ -40,7 +40,15 @@ def one(config: str, seed: int, sets: list[str], tmp: Path) -> dict:
     return dict(row, ratio=[b / a for b, a in zip(before["mae_steady_deg_mean"], after["mae_steady_deg_mean"])],
                 paper_mae=before["mae_steady_deg_mean"], tuned_mae=after["mae_steady_deg_mean"],
                 ok=f"{after['n_ok']} / {after['n']}", selected_step=d["selected_step"],
-                backtracked=d["backtracked_steps"], tuned_gains=d["tuned_gains"])
+                backtracked=d["backtracked_steps"], rollouts=d["rollouts"], method_report=d.get("method_report", {}),
+                initial_gains=d["initial_gains"], tuned_gains=d["tuned_gains"],
+                moved={k: _factor(d["initial_gains"][k], v) for k, v in d["tuned_gains"].items()})
+
+
+def _factor(start, end):
+    """tuned / start per field (the first joint's for a per-joint field)."""
+    first = lambda v: v[0] if isinstance(v, list) else v
+    return first(end) / first(start) if first(start) else float("nan")
 
 
 def main() -> int:
@@ -54,13 +62,18 @@ def main() -> int:
     io.prepare_folder(Path(args.json).parent)  # before any compute
     with tempfile.TemporaryDirectory(prefix="tune_seeds_") as tmp, cf.ThreadPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(lambda s: one(args.config, s, args.set, Path(tmp)), args.seeds))
-    print(f"{'seed':>4} {'x below paper j1 / j2':>22} {'ok':>8} {'step':>5} {'backtr.':>7} {'wall (s)':>8}")
+    print(f"{'seed':>4} {'x below paper j1 / j2':>22} {'ok':>8} {'step':>5} {'backtr.':>7} {'rollouts':>8} {'wall (s)':>8}")
     for r in rows:
         if r["rc"]:
             print(f"{r['seed']:>4} failed (exit {r['rc']}): {r['error']}")
             continue
         print(f"{r['seed']:>4} {r['ratio'][0]:>10.1f} / {r['ratio'][1]:<9.1f} {r['ok']:>8} {r['selected_step']:>5} "
-              f"{r['backtracked']:>7} {r['wall_s']:>8.0f}")
+              f"{r['backtracked']:>7} {r['rollouts']:>8} {r['wall_s']:>8.0f}")
+    moved = [r for r in rows if not r["rc"]]
+    if moved:
+        print("tuned / start per field (seeds in order):")
+        for k in moved[0]["moved"]:
+            print(f"  {k:22s} " + " ".join(f"{r['moved'][k]:8.3g}" for r in moved))
     io.write_json(args.json, {**provenance(None, None, jobs=args.jobs), "config_file": args.config,
                               "sets": args.set, "rows": rows})
     return 0

@@ -28,10 +28,12 @@ def test_sweep_study(capsys):
 
 
 def test_tune_gains(capsys):
-    res = run_example("tune_gains")
-    assert len(res.history.rows["loss"]) == 2 and np.all(np.isfinite(res.history.rows["loss"]))
-    assert set(res.gains) == set(res.initial_gains)
-    assert "nominal case after" in capsys.readouterr().out
+    res, (before, after) = run_example("tune_gains")
+    loss = res.history.rows["loss"]
+    assert res.method == "lm" and len(loss) == 2 and np.all(np.isfinite(loss)) and loss[-1] <= loss[0]
+    assert set(res.gains) == set(res.initial_gains) and res.rollouts <= 2 * 5 * 2
+    assert np.all(np.isfinite(before)) and np.all(np.isfinite(after))
+    assert "held-out steady MAE" in capsys.readouterr().out
 
 
 def test_research_gradient(capsys):

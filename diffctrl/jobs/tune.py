@@ -39,10 +39,14 @@ def main(args) -> int:
             log.warning("nothing to resume in %s (no %s of this run): starting from step 0",
                                                   out, CHECKPOINT)
         s = problem.settings
-        how = f"gradient, {problem.grad_mode} mode" if s.method != "cmaes" else "CMA-ES"
+        how = {"cmaes": "CMA-ES", "lm": "Levenberg-Marquardt, forward-mode Jacobians",
+               "cmaes_lm": "CMA-ES, then Levenberg-Marquardt"}.get(s.method, f"gradient, {problem.grad_mode} mode")
         log.info(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by tune.method = "
                  f"{s.method!r} ({how}) on {s.batch} scenarios, budget {s.total_budget()} rollouts; output in {out}")
         result = tuning.tune(problem, out=folder, progress=not args.no_progress)
+        if result.selected_step == 0:
+            log.warning("no point the tuner reached beat the starting values on the validation scenarios%s: "
+                        "the result is the starting values", " with the evaluation's loop" if result.final_check else "")
 
         log.info("evaluating initial and tuned gains on the evaluation config (exact observer) ...")
         before, after = tuning.evaluate(problem, [result.initial_gains, result.gains], trajectory=True)
@@ -50,6 +54,7 @@ def main(args) -> int:
         report = {**prov, "method": result.method, "grad_mode": problem.grad_mode, "n_params": problem.n_params,
                   "scales": result.scales, "rollouts": result.rollouts, "skipped_steps": result.skipped,
                   "backtracked_steps": result.backtracked, "selected_step": result.selected_step,
+                  "method_report": result.method_report, "final_check": result.final_check,
                   "initial_gains": result.initial_gains, "tuned_gains": result.gains,
                   "before": tuning.report(problem, before), "after": tuning.report(problem, after)}
         io.write_json(out / "history.json", {**prov, "rows": result.history.rows, "gains": result.history.gains,

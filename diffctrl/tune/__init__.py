@@ -1,5 +1,6 @@
-"""Tuning config fields over batches of closed-loop rollouts: by gradient, by a population of
-gradient descents, or by CMA-ES, all on the same objective, scenarios and budget.
+"""Tuning config fields over batches of closed-loop rollouts: by Levenberg-Marquardt on the
+tracking errors, by gradient descent, by a population of descents, by CMA-ES, or CMA-ES then
+Levenberg-Marquardt, all on the same objective, scenarios and budget.
 
 What is tuned: ``tune.fields``, any numeric non-static field of any section and any plant /
 controller kind (default: the fields declared ``tunable``: the state observer gains l1, l2, l3
@@ -12,9 +13,12 @@ over the longer of the tuning and evaluation horizons, so the BLF feasibility co
 |x_d| < k_a of Eq. (27) holds for every θ.  When the config's output constraint is the default
 (task.constraint = k_a) it follows the tuned k_a, so a breach of the barrier is a breach of the task.
 
-How (``tune.method``, :mod:`~diffctrl.tune.methods`): ``gradient`` (optax, below),
-``population`` (``tune.population.size`` such descents from perturbed starts, one vmapped step)
-or ``cmaes`` (the ``cma`` package, each generation one vmapped batch).  The driver
+How (``tune.method``, :mod:`~diffctrl.tune.methods`): ``lm`` (trust-region
+Levenberg-Marquardt on the residual vector of steady-window tracking errors, Jacobians by
+forward-mode sensitivities through the scan, :mod:`~diffctrl.tune.lm`), ``gradient`` (optax,
+below), ``population`` (``tune.population.size`` such descents from perturbed starts, one
+vmapped step), ``cmaes`` (the ``cma`` package, each generation one vmapped batch) or
+``cmaes_lm`` (CMA-ES for a share of the budget, then ``lm`` from its best point).  The driver
 (:func:`tune`) runs the method until ``tune.budget`` training rollouts are spent, validates its
 candidates every ``val_every`` steps and returns the best by validation.
 
@@ -73,16 +77,17 @@ from diffctrl.tune.evaluate import evaluate, report, tuned_config
 from diffctrl.tune.loss import batch_loss, initial_scales, rollout_loss, smoothing, value_and_grad
 from diffctrl.tune.optim import (BacktrackState, StepInfo, TuneState, backtrack_on_failure, eps_schedule,
                                  init_state, make_optimizer, make_schedule, train_step)
+from diffctrl.tune.lm import CMAESLM, LM
 from diffctrl.tune.methods import Gradient, Method, Population, make_fitness, make_method, method_class
 from diffctrl.tune.params import FieldMap
 from diffctrl.tune.problem import Problem, make_problem
-from diffctrl.tune.settings import (CMAES_SCHEMA, DEFAULT_GAINS, DEFAULT_WEIGHTS, EPS_FLOOR, FORWARD_MAX_PARAMS,
+from diffctrl.tune.settings import (CMAES_SCHEMA, DEFAULT_GAINS, LM_SCHEMA, DEFAULT_WEIGHTS, EPS_FLOOR, FORWARD_MAX_PARAMS,
                                     GRAD_MODES, LOSS_METRICS, METHODS, OPTIMIZERS, POPULATION_SCHEMA, SCALES,
                                     SCHEDULES, SCHEMA, TRANSFORMS, TRUST_GROWTH, LOSS_JUMP, FieldSpec, Settings,
                                     parse_settings)
 
 __all__ = [
-    "CMAES_SCHEMA", "FieldMap", "FieldSpec", "Gradient", "METHODS", "Method", "POPULATION_SCHEMA", "Population",
+    "CMAES_SCHEMA", "CMAESLM", "LM", "LM_SCHEMA", "FieldMap", "FieldSpec", "Gradient", "METHODS", "Method", "POPULATION_SCHEMA", "Population",
     "SCALES", "TIMING_KEYS", "make_fitness", "make_method", "method_class",
     "BacktrackState", "DEFAULT_GAINS", "DEFAULT_WEIGHTS", "EPS_FLOOR", "FORWARD_MAX_PARAMS", "GRAD_MODES",
     "HISTORY_KEYS", "History", "LOSS_METRICS", "OPTIMIZERS", "Problem", "SCHEDULES", "SCHEMA", "Settings",

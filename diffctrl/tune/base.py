@@ -32,6 +32,22 @@ class Method:
         self.problem, self.n_steps = problem, n_steps
         self.scales = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items()}
 
+    def rollouts_done(self, state) -> int:
+        """Training rollouts spent so far (a method whose steps differ in cost overrides it)."""
+        return self.steps_done(state) * self.cost
+
+    def next_cost(self, state) -> int:
+        """Training rollouts the next step will spend."""
+        return self.cost
+
+    def finished(self, state) -> bool:
+        """True when further steps cannot improve (the driver then stops before the budget)."""
+        return False
+
+    def report(self, state) -> dict:
+        """Method-specific counts for the result (e.g. the LM's Jacobians and tangent cost)."""
+        return {}
+
     def to_arrays(self, state) -> dict:
         """The state as plain arrays (its pytree leaves, numbered)."""
         return {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}

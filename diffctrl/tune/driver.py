@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import config as config_lib
-from diffctrl import io
+from diffctrl import core, io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
-from diffctrl.tune.loss import batch_loss, initial_scales
+from diffctrl.tune.loss import _combine, batch_loss, initial_scales
 from diffctrl.tune.methods import Method, make_method, take
 from diffctrl.tune.problem import Problem
 
@@ -34,6 +34,10 @@ class TuneResult(NamedTuple):
     rollouts: int  # training rollouts spent
     skipped: int  # gradient steps skipped (non-finite) / backtracked (0 for CMA-ES)
     backtracked: int
+    method_report: dict  # method-specific counts (Method.report: e.g. the LM's Jacobians and tangent cost)
+    # the validation loss of the start and of the selected point on the evaluation's loop ({}: not run,
+    # the start was selected); the start is returned unless the selected point is lower
+    final_check: dict
 
 
 def gains_report(problem: Problem, theta: dict) -> dict:
@@ -74,6 +78,23 @@ def tune(problem: Problem, *, out: str | Path | io.RunFolder | None = None, resu
         return _tune(problem, folder, progress, callback)
 
 
+def full_validation(problem: Problem, thetas: list[dict], scales: dict) -> list[float]:
+    """The batch loss (tracking and other weighted terms, fail penalty; no limit hinge) of each θ on
+    the validation scenarios, run on the evaluation's loop (its horizon, steady window and dtype)."""
+    sc = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items() if np.ndim(v) == 0}
+    build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes))
+    vals, keys = problem.sets["val"]
+
+    def one(th, v, k):
+        m = core.rollout(problem.loop_eval, build({**v, **problem.gains(th)}), k).metrics
+        m = dict(m, rmse_steady=jnp.sqrt(m["mse_steady"]))
+        loss = sum(w * jnp.mean(m[n]) / sc[n] for n, w in problem.weights.items())
+        return loss, (m["status"] == 0) & jnp.isfinite(loss)
+
+    f = jax.jit(lambda th: _combine(problem, *jax.vmap(one, in_axes=(None, 0, 0))(th, vals, keys)))
+    return [float(f(th)) for th in thetas]
+
+
 def _validator(problem: Problem, scales: dict):
     s = problem.settings
     sc = {k: jax.numpy.asarray(v, problem.dtype) for k, v in scales.items()}
@@ -109,25 +130,30 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
     wall0 = history.rows["wall"][-1] if history.rows["wall"] else 0.0
     val_rollouts = history.rows["val_rollouts"][-1] if history.rows["val_rollouts"] else 0.0
     t_start = time.perf_counter()
+    budget = s.total_budget()
     for k in range(done, n):
+        if method.finished(state) or method.rollouts_done(state) + method.next_cost(state) > budget:
+            break
         t0 = time.perf_counter()
         state, info = method.step(state)
         val, point = math.nan, method.current(state)
-        if s.val_batch and ((k + 1) % s.val_every == 0 or k + 1 == n):
+        final = k + 1 == n or method.finished(state) or method.rollouts_done(state) + method.next_cost(state) > budget
+        if s.val_batch and ((k + 1) % s.val_every == 0 or final):
             cands = method.candidates(state)
             vals = validate(cands)
             val_rollouts += vals.size * s.val_batch
             b = int(np.argmin(np.where(np.isfinite(vals), vals, np.inf)))
             val, point, last_val = float(vals[b]), take(cands, b), float(vals[b])
         step_time = time.perf_counter() - t0
-        row = dict(step=k + 1, rollouts=(k + 1) * method.cost, val_rollouts=val_rollouts,
-                   wall=wall0 + time.perf_counter() - t_start, val_loss=val, step_time=step_time, **info)
+        info = dict(info, rollouts=method.rollouts_done(state))
+        row = dict(step=k + 1, val_rollouts=val_rollouts, wall=wall0 + time.perf_counter() - t_start,
+                   val_loss=val, step_time=step_time, **info)
         history.append(row, jax.device_get(gains_fn(point)))
-        if ckpt is not None and ((k + 1) % s.checkpoint_every == 0 or k + 1 == n):
+        if ckpt is not None and ((k + 1) % s.checkpoint_every == 0 or final):
             save_checkpoint(ckpt, problem, method, state, scales, history)
         if bar is not None:
             bar.set_postfix(loss=f"{info['loss']:.4g}", val=f"{last_val:.4g}", step_s=f"{step_time:.2f}",
-                            rollouts=(k + 1) * method.cost)
+                            rollouts=info["rollouts"])
             bar.update(1)
         if callback is not None:
             callback(k + 1, row)
@@ -140,8 +166,16 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
         theta = problem.theta({p: history.gains[p][chosen - 1] for p in problem.shapes})
     if s.select == "best_val" and math.isfinite(val0) and not (np.isfinite(val).any() and np.nanmin(val) < val0):
         theta, chosen = theta0, 0  # no validated point beat the start
+    final = {}
+    if s.select == "best_val" and s.val_batch and chosen != 0:
+        # the tuning rollouts are shorter than the evaluation's: check the choice against the start
+        # on the validation scenarios with the evaluation's loop, and keep the start unless it is beaten
+        v0, v1 = full_validation(problem, [theta0, theta], scales)
+        final = {"start": v0, "selected": v1}
+        if not v1 < v0:
+            theta, chosen = theta0, 0
     last = {k: int(history.rows[k][-1]) if history.rows[k] else 0 for k in ("skipped", "backtracked", "rollouts")}
     return TuneResult(gains=gains_report(problem, theta), initial_gains=gains_report(problem, theta0),
                       theta=theta, selected_step=chosen, history=history, scales=scales, state=state,
                       method=method.name, rollouts=last["rollouts"], skipped=last["skipped"],
-                      backtracked=last["backtracked"])
+                      backtracked=last["backtracked"], method_report=method.report(state), final_check=final)

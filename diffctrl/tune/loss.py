@@ -68,22 +68,56 @@ def limit_hinge(value, ref, ratio: float):
     return jnp.sum(jnp.where(good, jnp.maximum(value / bound - 1.0, 0.0), 0.0))
 
 
+def _run(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, trajectory: bool = False):
+    build = config_lib.param_builder(problem.cfg_train, _fields(problem))
+    res = core.rollout(loop, build({**scenario, **_values(problem, theta, eps)}), key, trajectory=trajectory)
+    return dict(res.metrics, rmse_steady=jnp.sqrt(res.metrics["mse_steady"])), res.trajectory
+
+
+def _terms(problem: Problem, m: dict, scales: dict, refs: dict | None) -> dict:
+    """The rollout's loss terms {metric: w·metric/scale (per-joint metrics: their mean over joints)}
+    and, with ``refs``, {"limit/<metric>": limit_penalty·hinge}; ℓ is their sum."""
+    out = {name: w * jnp.mean(m[name]) / scales[name] for name, w in problem.weights.items()}
+    if refs is not None:
+        s = problem.settings
+        out.update({f"limit/{name}": s.limit_penalty * limit_hinge(m[name], refs[name], r) for name, r in s.limits})
+    return out
+
+
 def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, scales: dict,
                  refs: dict | None = None):
     """ℓ of one tuning rollout; returns (ℓ, (ℓ, ok, metrics)) (the aux form suits jacfwd too).
 
     ``refs``: {metric: this rollout's reference (joints,)} of ``tune.limits`` (None: no hinge,
     as for the initial scales)."""
-    build = config_lib.param_builder(problem.cfg_train, _fields(problem))
-    m = core.rollout(loop, build({**scenario, **_values(problem, theta, eps)}), key).metrics
-    m = dict(m, rmse_steady=jnp.sqrt(m["mse_steady"]))
-    # per-joint ingredients (tau_cmd_peak_steady) enter as their mean over joints
-    loss = sum(w * jnp.mean(m[name]) / scales[name] for name, w in problem.weights.items())
-    if refs is not None:
-        s = problem.settings
-        loss = loss + s.limit_penalty * sum(limit_hinge(m[name], refs[name], r) for name, r in s.limits)
+    m, _ = _run(problem, loop, theta, eps, scenario, key)
+    loss = sum(_terms(problem, m, scales, refs).values())
     ok = (m["status"] == 0) & jnp.isfinite(loss)
     return loss, (loss, ok, {k: m[k] for k in LOSS_METRICS + REPORTED})
+
+
+# The tracking terms that are sums of squared errors over the steady window (the residual
+# vector of tune.method = "lm", diffctrl.tune.lm); every other term enters as one residual per
+# rollout, its square root.
+TRACKING = ("rmse_steady", "mse_steady")
+
+
+def rollout_residuals(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, scales: dict,
+                      refs: dict | None = None):
+    """The pieces of one rollout's least-squares form (:mod:`diffctrl.tune.lm`), all functions of θ:
+    ``e``, the tracking errors q − x_d of the steady window every ``loop.config.save_every``
+    steps (flat, rad), and ``terms``, the loss terms of :func:`_terms` other than the tracking
+    ones (a vector in a fixed order).  Returns ((e, terms), (ℓ, ok, rmse_steady))."""
+    m, traj = _run(problem, loop, theta, eps, scenario, key, trajectory=True)
+    parts = _terms(problem, m, scales, refs)
+    cfg = loop.config
+    first = -(-cfg.steady_step // cfg.save_every)  # the first record at or after the window's start
+    e = (traj.q - traj.xd)[first:].reshape(-1)
+    others = [v for k, v in parts.items() if k not in TRACKING]
+    terms = jnp.stack(others) if others else jnp.zeros((0,), e.dtype)
+    loss = sum(parts.values())
+    ok = (m["status"] == 0) & jnp.isfinite(loss)
+    return (e, terms), (loss, ok, m["rmse_steady"])
 
 
 def _combine(problem: Problem, losses, ok):

@@ -28,6 +28,7 @@ import numpy as np
 from diffctrl.config import ConfigError
 from diffctrl.tune.base import Method, default_popsize, make_fitness, stack, take  # noqa: F401 (re-exported)
 from diffctrl.tune.cmaes import CMAES
+from diffctrl.tune.lm import LM, CMAESLM
 from diffctrl.tune.optim import TuneState, init_state, make_optimizer, train_step
 from diffctrl.tune.problem import Problem
 
@@ -131,7 +132,7 @@ class Population(Method):
 
 def method_class(name: str) -> type:
     """The class of ``tune.method = name``."""
-    return {"gradient": Gradient, "population": Population, "cmaes": CMAES}[name]
+    return {"gradient": Gradient, "population": Population, "cmaes": CMAES, "lm": LM, "cmaes_lm": CMAESLM}[name]
 
 
 def make_method(problem: Problem, scales: dict) -> Method:

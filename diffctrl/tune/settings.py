@@ -43,7 +43,7 @@ TRANSFORMS = ("log", "softplus")
 # statistic the tune report gives for tau_cmd_peak_steady: its held-out max), or each rollout's own
 # value at the starting values ("rollout").
 LIMIT_REFS = ("batch", "rollout")
-METHODS = ("gradient", "cmaes", "population")
+METHODS = ("gradient", "cmaes", "population", "lm", "cmaes_lm")
 SCALES = ("log", "linear")
 # Forward mode's cost grows with the number of parameters, reverse mode's does not.  First
 # round (explicit observer, float64, batch 8): forward 2.3x a forward batch for 1, 3.9x for 8,
@@ -67,7 +67,8 @@ LOSS_JUMP = 2.0
 
 SCHEMA = {
     "method": Field("str", "gradient", choices=METHODS,
-                    doc="gradient (optax), cmaes (the cma package) or population (vmapped gradient restarts)"),
+                    doc="gradient (optax), cmaes (the cma package), population (vmapped gradient restarts), lm "
+                        "(trust-region Levenberg-Marquardt on the residual vector) or cmaes_lm (CMA-ES, then lm)"),
     "budget": Field("int", 0, nonneg=True,
                     doc="training rollouts of the whole run (0: steps x batch); every method stops within it"),
     "per_joint": Field("bool", True, doc="one gain per joint (else one shared value)"),
@@ -117,6 +118,21 @@ POPULATION_SCHEMA = {
     "spread": Field("float", 0.3, nonneg=True, doc="std of the other members' start around the config, in theta"),
     "seed": Field("int", 1, nonneg=True, lt=2**32, doc="seed of the start perturbations"),
 }
+# [tune.lm]: the Levenberg-Marquardt method (diffctrl.tune.lm) and the hybrid cmaes_lm.
+LM_SCHEMA = {
+    "trials": Field("int", 4, positive=True,
+                    doc="trial steps per Jacobian, damping mu x growth^k (k = 0 .. trials - 1), one batch"),
+    "mu0": Field("float", 0.1, positive=True, doc="initial damping, relative to diag(J'J) (Marquardt scaling)"),
+    "growth": Field("float", 4.0, gt=1.0, doc="factor between the trials' damping values"),
+    "prior": Field("float", 1.0e-4, nonneg=True,
+                   doc="weight of 0.5 prior |theta - theta0|^2 added to the loss (flat directions stay near the start)"),
+    "max_step": Field("float", 1.0, positive=True, doc="largest step of one theta entry per iteration (log-gain: a factor e)"),
+    "stride": Field("int", 4, positive=True, doc="tracking residuals every stride control steps of the steady window"),
+    "memory": Field("int", 3, nonneg=True,
+                    doc="directions of the last cliff-crossing trials, excluded from later steps (0: none)"),
+    "global_budget": Field("float", 0.5, gt=0.0, lt=1.0,
+                           doc="cmaes_lm: the fraction of tune.budget spent by CMA-ES before lm polishes its result"),
+}
 DEFAULT_WEIGHTS = {"rmse_steady": 1.0, "effort": 0.001, "overload": 0.002, "chatter": 0.01}
 REPORTED = ("mae_steady_deg", "tau_peak", "status")
 
@@ -160,7 +176,7 @@ def _field_spec(entry) -> FieldSpec:
 @dataclasses.dataclass(frozen=True)
 class Settings:
     """The validated ``[tune]`` table: the keys of :data:`SCHEMA` (defaults and meaning there)
-    and the sub-tables fields, weights, run, vary, cmaes, population and limits.  Build it with
+    and the sub-tables fields, weights, run, vary, cmaes, population, lm and limits.  Build it with
     :func:`parse_settings`."""
 
     fields: tuple[FieldSpec, ...]
@@ -168,6 +184,7 @@ class Settings:
     run: tuple[tuple[str, Any], ...]  # overrides of [run] for the tuning rollouts
     vary: dict = dataclasses.field(compare=False, hash=False)  # raw scenario spec
     cmaes: tuple[tuple[str, Any], ...]  # [tune.cmaes], validated against CMAES_SCHEMA
+    lm: tuple[tuple[str, Any], ...]  # [tune.lm], against LM_SCHEMA
     population: tuple[tuple[str, Any], ...]  # [tune.population], against POPULATION_SCHEMA
     method: str
     budget: int
@@ -220,7 +237,7 @@ def parse_settings(raw: dict | None) -> Settings:
     if "gains" in raw:
         raise ConfigError(f"tune.gains was renamed tune.fields (same meaning for a list of names), got "
                           f"tune.gains = {raw['gains']!r}")
-    subs = ("fields", "weights", "run", "vary", "cmaes", "population", "init", "limits")
+    subs = ("fields", "weights", "run", "vary", "cmaes", "population", "lm", "init", "limits")
     sec = config_lib.validate_section("tune", raw, SCHEMA, None, allow_sub=subs)
     entries = sec.pop("fields", list(DEFAULT_GAINS))
     if not (isinstance(entries, list) and entries):
@@ -230,7 +247,7 @@ def parse_settings(raw: dict | None) -> Settings:
     if len(set(paths)) != len(paths):
         raise ConfigError(f"tune.fields lists a field twice, got {paths!r}")
     methods = {name: tuple(config_lib.validate_section(f"tune.{name}", sec.pop(name, {}), schema, None).items())
-               for name, schema in (("cmaes", CMAES_SCHEMA), ("population", POPULATION_SCHEMA))}
+               for name, schema in (("cmaes", CMAES_SCHEMA), ("population", POPULATION_SCHEMA), ("lm", LM_SCHEMA))}
     weights = sec.pop("weights", DEFAULT_WEIGHTS)
     if not isinstance(weights, dict) or not weights:
         raise ConfigError(f"tune.weights must be a table of metric = weight, got {weights!r}")
@@ -255,6 +272,9 @@ def parse_settings(raw: dict | None) -> Settings:
         raise ConfigError(f"tune.eps_end = {sec['eps_end']} must be <= tune.eps_start = {sec['eps_start']}")
     if sec["lr_end"] > sec["lr"]:
         raise ConfigError(f"tune.lr_end = {sec['lr_end']} must be <= tune.lr = {sec['lr']}")
+    if sec["method"] in ("lm", "cmaes_lm") and sec["aggregate"] != "mean":
+        raise ConfigError(f"tune.aggregate = {sec['aggregate']!r}: tune.method = {sec['method']!r} minimises a sum of "
+                          f"squares, which needs tune.aggregate = \"mean\"")
     if sec["schedule"] == "warmup_cosine" and sec["warmup"] >= sec["steps"]:
         raise ConfigError(f"tune.warmup = {sec['warmup']} must be below tune.steps = {sec['steps']}")
     return Settings(fields=fields, **methods, weights=tuple((k, float(v)) for k, v in weights.items()),
