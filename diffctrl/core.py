@@ -168,11 +168,22 @@ class Carry(NamedTuple):
     actuator: Any
     observer: Any
     controller: Any
-    y_held: jax.Array
-    tau_model: jax.Array
-    tau_prev: jax.Array
-    qdd_prev: jax.Array
+    y_held: jax.Array  # (n,) last sample (read only when sample_every > 1)
+    tau_model: jax.Array  # (n,) model torque of the previous step (the observer's input)
+    tau_prev: jax.Array  # (n,) previous command (metrics only)
+    qdd_prev: jax.Array  # (n,) previous plant acceleration (metrics only)
     acc: metrics_lib.Accumulator
+
+
+# Carry fields that only the metrics read: not states of the closed-loop dynamics (diffctrl.linear)
+METRICS_ONLY = ("tau_prev", "qdd_prev", "acc")
+
+
+class ExtraInput(NamedTuple):
+    """Exogenous signals added inside one step (for linear analysis; None in a plain rollout)."""
+
+    torque: jax.Array  # (n,) N·m added to the applied torque at the plant input
+    xd: jax.Array  # (n,) rad added to x_d (its derivatives unchanged)
 
 
 class StepRecord(NamedTuple):
@@ -240,7 +251,21 @@ def _init_carry(loop: Loop, params: LoopParams) -> Carry:
     )
 
 
-def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, StepRecord]:
+def init_carry(loop: Loop, params: LoopParams) -> Carry:
+    """The carry a rollout starts from (plant at q0, qd0; observer started at y0 = q0)."""
+    return _init_carry(loop, params)
+
+
+def step(loop: Loop, params: LoopParams, carry: Carry, k, *, key=None,
+         extra: ExtraInput | None = None) -> tuple[Carry, StepRecord]:
+    """One control step k from ``carry`` (the body of :func:`rollout`'s scan, steps 1-5 of the
+    module docstring), with ``extra`` signals added (None: exactly the rollout's step)."""
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    return _step(loop, params, key, carry, k, extra)
+
+
+def _step(loop: Loop, params: LoopParams, key, carry: Carry, k, extra=None) -> tuple[Carry, StepRecord]:
     cfg = loop.config
     dtype = carry.y_held.dtype
     time = timebase.at_step(k + cfg.k0, cfg.dt, dtype)  # exact t_k (integer step count)
@@ -266,6 +291,8 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, 
     # 3. control at t_k
     with jax.named_scope("controller"):
         ref = loop.reference(params.reference, time)
+        if extra is not None:
+            ref = ref._replace(xd=ref.xd + extra.xd)
         ctrl_state, tau_cmd = loop.controller.step(params.controller, carry.controller,
                                                    ControllerInput(t=t, y=y, obs=obs, ref=ref))
     # 4. actuator chain
@@ -273,7 +300,8 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k) -> tuple[Carry, 
         act_state, act = loop.actuator.step(params.actuator, carry.actuator, tau_cmd)
     # 5. plant over [t_k, t_k + dt]
     with jax.named_scope("plant"):
-        plant_state, pout = loop.plant.step(params.plant, carry.plant, PlantInput(tau=act.applied, t=time))
+        tau_plant = act.applied if extra is None else act.applied + extra.torque
+        plant_state, pout = loop.plant.step(params.plant, carry.plant, PlantInput(tau=tau_plant, t=time))
 
     # lumped disturbance actually felt at step k-1 (acceleration level), for the observer error
     d_true = carry.qdd_prev - obs.f

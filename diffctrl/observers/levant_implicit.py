@@ -65,6 +65,8 @@ class ImplicitState(NamedTuple):
     a: jax.Array  # (n,) model input a = f + d̂ of the last step
     tau: jax.Array  # () time since the last sample (s)
 
+    CLOCKS = ("tau",)  # fields that count time: not states of the dynamics (diffctrl.linear)
+
 
 @dataclasses.dataclass(frozen=True)
 class ImplicitConfig:
