@@ -199,3 +199,30 @@ def state_space(eq: Equilibrium):
         raise UserError("this needs the optional dependency control: pip install 'diffctrl[analysis]'") from None
     return control.StateSpace(eq.A, eq.B, eq.C, eq.D, eq.dt, states=list(eq.names), inputs=list(eq.inputs),
                               outputs=[f"e[{j}]" for j in range(eq.C.shape[0])])
+
+
+def input_response(loop: core.Loop, params: core.LoopParams, settle_steps: int, w, *, key=None) -> np.ndarray:
+    """The nonlinear loop's tracking error e_k (m, n) under the input w (m, p) of
+    ``equilibrium``'s inputs ("torque" only: p = n), from the carry settled for ``settle_steps``
+    steps: what the LTI model of :func:`equilibrium` predicts to first order in w."""
+    w = jnp.asarray(w)
+    if w.ndim != 2 or w.shape[1] != loop.config.n_joints:
+        raise ValueError(f"input_response: w must be (steps, {loop.config.n_joints}) torques, got {w.shape}")
+    return np.asarray(_response_jit(loop, settle_steps)(params, w, key))
+
+
+@functools.lru_cache(maxsize=16)
+def _response_jit(loop, settle_steps):
+    def run(params, w, key):
+        carry = linear.run_to(loop, params, settle_steps, key=key)
+        zero = jnp.zeros((loop.config.n_joints,), w.dtype)
+
+        def body(c, kw):
+            k, wk = kw
+            c, rec = core.step(loop, params, c, k, key=key, extra=core.ExtraInput(torque=wk, xd=zero))
+            return c, rec.q - rec.xd
+
+        ks = settle_steps + jnp.arange(w.shape[0], dtype=jnp.int32)
+        return jax.lax.scan(body, carry, (ks, w))[1]
+
+    return jax.jit(run)

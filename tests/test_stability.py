@@ -1,0 +1,121 @@
+"""diffctrl.stability: multipliers of a loop with known poles, the monodromy against the step
+Jacobian's powers, and the LTI model at an equilibrium against the simulated small-signal
+response of the nonlinear loop (float64)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffctrl import config, stability
+from diffctrl.plants import two_link
+
+pytestmark = pytest.mark.usefixtures("x64_module")
+
+Q_STAR = [0.3, 0.2]  # rad: gravity torques of both joints > 0 (off the deadzone's break), unsaturated
+CONSTANT = ["reference.preset='custom'", f"reference.offset={Q_STAR}", "reference.amplitude=[[0.0], [0.0]]",
+            "reference.omega=[[0.0], [0.0]]", "reference.phase=[[0.0], [0.0]]", "disturbance.amplitude=[0.0, 0.0]",
+            f"plant.q0={Q_STAR}"]
+RUN = ["run.dtype=float64", "run.save_every=1"]
+SETTLE = 1500  # steps (3 s) to the equilibrium: the slowest modes are |λ| <= 0.99 per step
+
+
+def pd_sim(Kp, Kd):
+    """PD + gravity on the exact model (delta 0), no deadzone, no saturation, constant reference."""
+    raw = config.load_raw(None, RUN + CONSTANT + [
+        "run.horizon=4.0", "run.steady_start=1.0", "plant.delta=0.0", "actuator.deadzone='none'",
+        "actuator.saturation=false", "observer.ndo_discretization='exact'"])
+    raw["controller"] = {"kind": "pd_gravity", "Kp": Kp, "Kd": Kd}
+    raw["task"] = {"constraint": [100.0, 100.0]}
+    return config.build(config.validate(raw))
+
+
+def pd_closed_form(Kp, Kd, c1, c2, h):
+    """The discretised linear loop by hand.  On the sliding set at rest the implicit observer is
+    an exact finite-difference filter (diffctrl.observers.levant_implicit, (I2)/(I4)): q̂_k = q_k,
+    q̂̇_k = (3 q_k − 4 q_{k−1} + q_{k−2}) / 2h, independent of its gains and of the model input, so
+    the NDO (which the PD law does not read) contributes its own modes e^{h s}, s² + c1 s + c2 = 0
+    (exact step), and the plant δq̈ = M*⁻¹(δτ − G_q δq) under RK4 with the torque held gives
+    x⁺ = T4(hA) x + h S4(hA) B τ (T4, S4 the degree-4 and degree-3 Taylor sums)."""
+    p = two_link.default_params(jnp.float64)
+    q = jnp.asarray(Q_STAR)
+    M = np.asarray(two_link.mass_matrix(p, q))
+    Gq = np.asarray(jax.jacfwd(lambda q_: two_link.gravity(p, q_))(q))
+    I, Z, Mi = np.eye(2), np.zeros((2, 2)), np.linalg.inv(M)
+    hA = h * np.block([[Z, I], [-Mi @ Gq, Z]])
+    P = [np.linalg.matrix_power(hA, i) for i in range(5)]
+    T4 = P[0] + P[1] + P[2] / 2 + P[3] / 6 + P[4] / 24
+    Bd = h * (P[0] + P[1] / 2 + P[2] / 6 + P[3] / 24) @ np.vstack([Z, Mi])
+    Kp, Kd = np.diag(Kp), np.diag(Kd)
+    K0, K1, K2 = -Kp - 1.5 * Kd / h + Gq, 2 * Kd / h, -0.5 * Kd / h  # τ = K0 q_k + K1 q_{k−1} + K2 q_{k−2}
+    Phi = np.zeros((8, 8))  # state (q_k, q̇_k, q_{k−1}, q_{k−2}) − equilibrium
+    Phi[:4, :4] = T4
+    Phi[:4, :2] += Bd @ K0
+    Phi[:4, 4:6], Phi[:4, 6:8] = Bd @ K1, Bd @ K2
+    Phi[4:6, 0:2], Phi[6:8, 4:6] = I, I
+    ndo = np.exp(h * np.repeat(np.roots([1.0, c1, c2]), 2))
+    return np.concatenate([np.linalg.eigvals(Phi), ndo])
+
+
+@pytest.fixture(scope="module")
+def pd_case():
+    Kp, Kd = [400.0, 300.0], [20.0, 10.0]
+    sim = pd_sim(Kp, Kd)
+    return sim, stability.equilibrium(sim.loop, sim.params, SETTLE), pd_closed_form(Kp, Kd, 40.0, 400.0, sim.loop.config.dt)
+
+
+def test_multipliers_of_pd_gravity_match_the_closed_form(pd_case):
+    _, eq, expected = pd_case
+    assert eq.residual < 1e-12
+    lam = list(eq.eigenvalues)
+    for mu in sorted(expected, key=abs, reverse=True):  # each expected mode is a multiplier of the loop
+        j = int(np.argmin([abs(mu - x) for x in lam]))
+        assert abs(lam[j] - mu) <= 1e-6, (mu, lam[j])
+        lam.pop(j)
+    assert max(abs(x) for x in lam) <= 1e-6, lam  # the other states add no mode (a delay line: 0)
+    assert eq.margin == pytest.approx(1 - max(abs(expected)), abs=1e-6)
+
+
+def test_monodromy_over_a_constant_reference_is_the_power_of_the_step(pd_case):
+    """With F time-invariant Φ = A^N: ln|μ_i| = N ln|λ_i| for the largest mode."""
+    sim, eq, _ = pd_case
+    fl = stability.monodromy(sim.loop, sim.params, SETTLE, 20)
+    assert fl.log_abs[0] == pytest.approx(20 * np.log(abs(eq.eigenvalues[0])), abs=1e-6)
+    assert fl.radius_step == pytest.approx(abs(eq.eigenvalues[0]), abs=1e-8)
+    assert fl.margin_step == pytest.approx(eq.margin, abs=1e-8)
+
+
+OMEGA = np.array([1.0, 3.0, 10.0, 30.0, 100.0])  # rad/s
+
+
+def test_lti_model_matches_the_small_signal_response_of_the_paper_loop():
+    """A sine of 0.01 N·m on joint 1's torque at 5 frequencies: the simulated gain and phase of
+    e = q − x_d on both joints match C (zI − A)⁻¹ B + D within 2 % / 2°."""
+    sim = config.load(None, RUN + CONSTANT + ["run.horizon=4.0", "run.steady_start=1.0"])
+    settle = SETTLE
+    eq = stability.equilibrium(sim.loop, sim.params, settle)
+    assert eq.margin > 0 and eq.residual < 1e-10
+    H = eq.frequency_response(OMEGA)[:, :, 0]  # (5, n): e per N·m on joint 1
+    dt, amp = sim.loop.config.dt, 1e-2
+    n_settle, n_fit = 1000, 3200  # 2 s for the transient, then 6.4 s (>= one period of 1 rad/s)
+    t = dt * np.arange(n_settle + n_fit)
+    for i, w in enumerate(OMEGA):
+        u = np.zeros((t.size, 2))
+        u[:, 0] = amp * np.sin(w * t)
+        e = stability.input_response(sim.loop, sim.params, settle, u)[n_settle:] - eq.C @ eq.x
+        tt = t[n_settle:]
+        basis = np.stack([np.sin(w * tt), np.cos(w * tt), np.ones_like(tt)], axis=1)
+        coef = np.linalg.lstsq(basis, e, rcond=None)[0]  # e_j = a sin + b cos + c = |G| sin(ωt + φ)
+        G = (coef[0] + 1j * coef[1]) / amp
+        for j in range(2):
+            assert abs(abs(G[j]) / abs(H[i, j]) - 1) <= 0.02, (w, j, abs(G[j]), abs(H[i, j]))
+            assert abs(np.degrees(np.angle(G[j] / H[i, j]))) <= 2.0, (w, j, np.angle(G[j]), np.angle(H[i, j]))
+
+
+def test_state_space_is_a_python_control_model(pd_case):
+    control = pytest.importorskip("control")
+    _, eq, _ = pd_case
+    ss = stability.state_space(eq)
+    assert isinstance(ss, control.StateSpace) and ss.dt == eq.dt
+    z = np.exp(1j * 7.0 * eq.dt)
+    assert np.allclose(ss(z), eq.frequency_response([7.0])[0], rtol=1e-10, atol=1e-14)
+    assert np.allclose(np.sort_complex(ss.poles()), np.sort_complex(np.linalg.eigvals(eq.A)), atol=1e-8)
