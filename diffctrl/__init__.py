@@ -46,10 +46,11 @@ _ATTRS = {
     "check_grad": ("diffctrl.gradcheck", "check_grad"),
     "GradCheckError": ("diffctrl.gradcheck", "GradCheckError"),
     "GradReport": ("diffctrl.gradcheck", "GradReport"),
+    "linearize": ("diffctrl.linear", "linearize"),
 }
 _MODULES = ("actuators", "config", "controllers", "core", "disturbances", "gradcheck", "metrics",
             "observers", "plants", "references", "scenarios", "sweep", "tune", "compare", "io", "runner",
-            "errors", "spec", "memory", "timebase", "xla_flags")
+            "errors", "spec", "memory", "timebase", "xla_flags", "linear", "stability", "analysis")
 
 _PACKAGES = ("controllers", "observers", "plants")
 _OPTIONAL = {"diffctrl.plants.mjx_arm"}  # needs the `jaka` extra: `from diffctrl.plants import mjx_arm`

@@ -31,6 +31,7 @@ JOBS = {
     "compare": "diffctrl.jobs.compare",
     "sweep": "diffctrl.jobs.sweep",
     "tune": "diffctrl.jobs.tune",
+    "analyze": "diffctrl.jobs.analyze",
 }
 # optional dependencies (top-level module -> the extra that installs it)
 EXTRAS = {"mujoco": "jaka", "mujoco_mjx": "jaka", "cma": "cmaes"}

@@ -68,7 +68,12 @@ class Floquet:
 
 
 def _spectrum(M: np.ndarray, log_scale: float = 0.0):
-    lam = np.linalg.eigvals(np.asarray(M, np.float64))
+    """(ln |λ_i| + log_scale, arg λ_i), largest first; a non-finite M (the run diverged) gives
+    ln |λ| = +inf for every mode: unstable, margin −inf."""
+    M = np.asarray(M, np.float64)
+    if not (np.all(np.isfinite(M)) and np.isfinite(log_scale)):
+        return np.full(M.shape[0], np.inf), np.zeros(M.shape[0])
+    lam = np.linalg.eigvals(M)
     with np.errstate(divide="ignore"):
         log_abs = np.log(np.abs(lam)) + log_scale
     order = np.argsort(-log_abs, kind="stable")
@@ -132,7 +137,9 @@ class Equilibrium:
 
     @property
     def eigenvalues(self) -> np.ndarray:
-        """λ_i of A, sorted from the largest modulus."""
+        """λ_i of A, sorted from the largest modulus (all +inf when the settling run diverged)."""
+        if not np.all(np.isfinite(self.A)):
+            return np.full(self.A.shape[0], np.inf, complex)
         lam = np.linalg.eigvals(self.A)
         return lam[np.argsort(-np.abs(lam), kind="stable")]
 

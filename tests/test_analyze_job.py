@@ -1,0 +1,52 @@
+"""``diffctrl analyze`` and experiments/analysis_cost.py --smoke, in subprocesses (they enable
+float64 at their entry point)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+COARSE = ["--set", "run.dt=5e-3", "--set", "run.steady_start=2.0"]  # N = 2513 steps per period
+
+
+def cli(*args, timeout=900):
+    return subprocess.run([sys.executable, "-m", "diffctrl.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_analyze_writes_the_multipliers_margins_and_plots(tmp_path):
+    out = tmp_path / "an"
+    r = cli("analyze", "--out", str(out), *COARSE)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for name in ("analysis.json", "lti.npz", "eigenvalues.png", "bode.png"):
+        assert (out / name).stat().st_size > 0, name
+    rep = json.loads((out / "analysis.json").read_text())
+    per, eq = rep["periodic"], rep["equilibrium"]
+    assert per["state_dim"] == len(per["states"]) == 22 and per["steps"] == 2513
+    assert abs(per["period_s"] - 4 * np.pi) < 1e-12  # the period of Eq. (51)
+    # the margins are what the multipliers say, and the paper loop is stable at both points
+    assert per["margin_step"] == -np.expm1(per["log_abs_multipliers"][0] / per["steps"])
+    assert 0 < per["margin_step"] < 1 and 0 < eq["margin"] < 1 and eq["residual"] < 1e-10
+    lam = np.abs(np.array(eq["eigenvalues_re"]) + 1j * np.array(eq["eigenvalues_im"]))
+    assert eq["margin"] == 1 - lam.max()
+    lti = np.load(out / "lti.npz")
+    assert lti["A"].shape == (22, 22) and lti["B"].shape == (22, 2) and lti["C"].shape == (2, 22)
+    assert np.max(np.abs(np.linalg.eigvals(lti["A"]))) == lam.max()
+    assert rep["command"].startswith("diffctrl analyze") and rep["config"]["run"]["dt"] == 5e-3
+
+
+def test_analyze_refuses_a_wrong_equilibrium_in_one_line(tmp_path):
+    r = cli("analyze", "--out", str(tmp_path / "x"), "--q-star", "0.1", timeout=300)
+    assert r.returncode == 2
+    assert r.stderr.strip() == "error: analyze: --q-star has 1 values, the arm has 2 joints", r.stderr
+
+
+def test_analysis_cost_smoke():
+    r = subprocess.run([sys.executable, "experiments/analysis_cost.py", "--smoke"], capture_output=True,
+                       text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    row = r.stdout.splitlines()[1].split()
+    assert row[-5:-3] == ["2513", "22"], r.stdout  # steps, state dimension
+    assert float(row[-1]) > 0, r.stdout  # the coarse loop's margin per step
