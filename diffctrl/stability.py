@@ -233,3 +233,32 @@ def _response_jit(loop, settle_steps):
         return jax.lax.scan(body, carry, (ks, w))[1]
 
     return jax.jit(run)
+
+
+def lyapunov_exponent(loop: core.Loop, params: core.LoopParams, start: int, n_steps: int, *,
+                      warmup: int | None = None, key=None) -> jax.Array:
+    """The largest finite-time Lyapunov exponent (1/s) of the loop over steps [start, start + n):
+    (1 / n dt) Σ_k ln ‖A_k v_k‖ with v_{k+1} = A_k v_k / ‖A_k v_k‖ (power iteration along the
+    trajectory, one tangent per step: about 2× a rollout), v aligned first over ``warmup`` steps
+    before ``start`` (default min(start, n / 4)).  Any excitation, periodic or not; on a periodic
+    orbit it tends to the slowest Floquet exponent ln max|μ| / T.  Pure and traceable: jit, vmap
+    and grad apply (a margin the tuner can differentiate; < 0 is stable)."""
+    warmup = min(start, n_steps // 4) if warmup is None else warmup
+    if not (0 <= warmup <= start and n_steps > 0):
+        raise ValueError(f"lyapunov_exponent: warmup = {warmup} must lie in [0, start = {start}], n_steps = {n_steps} > 0")
+    lay = linear.layout(loop, params)
+    carry = linear.run_to(loop, params, start - warmup, key=key)
+    x = lay.pack(carry)
+    v = jnp.ones_like(x) / jnp.sqrt(x.size)
+
+    def body(state, k):
+        c, v, acc = state
+        new, jv = jax.jvp(lambda x_: core.step(loop, params, lay.unpack(x_, c), k, key=key)[0], (lay.pack(c),), (v,))
+        jv = lay.pack(jv)
+        nrm = jnp.linalg.norm(jv)
+        safe = jnp.where(nrm > 0, nrm, 1.0)
+        return (new, jv / safe, acc + jnp.where(k >= start, jnp.log(safe), 0.0)), None
+
+    ks = jnp.arange(start - warmup, start + n_steps, dtype=jnp.int32)
+    (_, _, acc), _ = jax.lax.scan(body, (carry, v, jnp.zeros((), x.dtype)), ks)
+    return acc / (n_steps * loop.config.dt)

@@ -119,3 +119,21 @@ def test_state_space_is_a_python_control_model(pd_case):
     z = np.exp(1j * 7.0 * eq.dt)
     assert np.allclose(ss(z), eq.frequency_response([7.0])[0], rtol=1e-10, atol=1e-14)
     assert np.allclose(np.sort_complex(ss.poles()), np.sort_complex(np.linalg.eigvals(eq.A)), atol=1e-8)
+
+
+def test_lyapunov_exponent_is_the_floquet_exponent_and_differentiable():
+    """On the paper's periodic orbit (reference alone, dt 5e-3 here) the one-tangent estimate
+    equals the monodromy's slowest exponent ln max|μ| / T within 1 %, and its forward-mode
+    derivative in controller.K equals central differences within 1 %."""
+    from diffctrl import analysis
+
+    sim, start, N = analysis.periodic_case(config.load_raw(None, ["run.dt=5e-3", "run.steady_start=2.0"]))
+    fl = stability.monodromy(sim.loop, sim.params, start, N)
+    build = config.param_builder(sim.config, ["controller.K"])
+    lyap = lambda K: stability.lyapunov_exponent(sim.loop, build({"controller.K": K}), start, N)
+    dlyap = jax.jit(lambda K, dK: jax.jvp(lyap, (K,), (dK,)))  # one compile: values and derivative
+    K, h = jnp.asarray(5.0), 1e-4
+    value, slope = dlyap(K, jnp.asarray(1.0))
+    assert abs(float(value) / fl.exponents[0] - 1) <= 0.01, (float(value), fl.exponents[0])
+    fd = (float(dlyap(K + h, 0.0)[0]) - float(dlyap(K - h, 0.0)[0])) / (2 * h)
+    assert abs(float(slope) / fd - 1) <= 0.01, (float(slope), fd)
