@@ -91,8 +91,13 @@ def analyze(raw: dict, *, q_star=None, omega=None, slices: tuple[str, ...] = (),
     gain slices of one raw config (a dict of sections, e.g. ``config.load_raw(path, overrides)``).
     Needs ``jax_enable_x64``.  Returns plain data (NumPy arrays, floats, lists)."""
     _float64()
+    bad = [f for f in factors if not (np.isfinite(f) and f > 0)]
+    if slices and (bad or not factors):
+        raise UserError(f"analyze: --factors must be positive numbers, got {list(factors)}")
     eq_sim, settle = equilibrium_case(raw, q_star)  # first: checks q_star before any compute
     per, start, N = periodic_case(raw)
+    for f in slices:  # an unknown or non-numeric field: its ConfigError before any compute
+        config.param_builder(per.config, [f])
     fl = stability.monodromy(per.loop, per.params, start, N)
     eq = stability.equilibrium(eq_sim.loop, eq_sim.params, settle)
     omega = np.geomspace(0.1, 0.999 * math.pi / eq.dt, 400) if omega is None else np.asarray(omega, float)

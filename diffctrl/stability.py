@@ -242,7 +242,8 @@ def lyapunov_exponent(loop: core.Loop, params: core.LoopParams, start: int, n_st
     trajectory, one tangent per step: about 2× a rollout), v aligned first over ``warmup`` steps
     before ``start`` (default min(start, n / 4)).  Any excitation, periodic or not; on a periodic
     orbit it tends to the slowest Floquet exponent ln max|μ| / T.  Pure and traceable: jit, vmap
-    and grad apply (a margin the tuner can differentiate; < 0 is stable)."""
+    and grad apply (a margin the tuner can differentiate; < 0 is stable).  NaN when the run
+    diverges (a non-finite state): read it beside the rollout's status."""
     warmup = min(start, n_steps // 4) if warmup is None else warmup
     if not (0 <= warmup <= start and n_steps > 0):
         raise ValueError(f"lyapunov_exponent: warmup = {warmup} must lie in [0, start = {start}], n_steps = {n_steps} > 0")
@@ -256,7 +257,7 @@ def lyapunov_exponent(loop: core.Loop, params: core.LoopParams, start: int, n_st
         new, jv = jax.jvp(lambda x_: core.step(loop, params, lay.unpack(x_, c), k, key=key)[0], (lay.pack(c),), (v,))
         jv = lay.pack(jv)
         nrm = jnp.linalg.norm(jv)
-        safe = jnp.where(nrm > 0, nrm, 1.0)
+        safe = jnp.where(nrm == 0, 1.0, nrm)  # a diverged run's NaN propagates (never a silent 0)
         return (new, jv / safe, acc + jnp.where(k >= start, jnp.log(safe), 0.0)), None
 
     ks = jnp.arange(start - warmup, start + n_steps, dtype=jnp.int32)

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 COARSE = ["--set", "run.dt=5e-3", "--set", "run.steady_start=2.0"]  # N = 2513 steps per period
@@ -37,10 +38,14 @@ def test_analyze_writes_the_multipliers_margins_and_plots(tmp_path):
     assert rep["command"].startswith("diffctrl analyze") and rep["config"]["run"]["dt"] == 5e-3
 
 
-def test_analyze_refuses_a_wrong_equilibrium_in_one_line(tmp_path):
-    r = cli("analyze", "--out", str(tmp_path / "x"), "--q-star", "0.1", timeout=300)
-    assert r.returncode == 2
-    assert r.stderr.strip() == "error: analyze: --q-star has 1 values, the arm has 2 joints", r.stderr
+@pytest.mark.parametrize("args, message", [
+    (["--q-star", "0.1"], "error: analyze: --q-star has 1 values, the arm has 2 joints"),
+    (["--slices", "controller.foo"], "error: unknown field 'controller.foo'"),
+    (["--slices", "controller.K", "--factors", "1", "0"], "error: analyze: --factors must be positive numbers, got [1.0, 0.0]"),
+], ids=["q-star", "field", "factor"])
+def test_analyze_refuses_bad_input_in_one_line_before_computing(tmp_path, args, message):
+    r = cli("analyze", "--out", str(tmp_path / "x"), *args, timeout=300)
+    assert r.returncode == 2 and r.stderr.strip() == message, r.stderr[-2000:]
 
 
 def test_analysis_cost_smoke():

@@ -28,6 +28,8 @@ def add_arguments(p):
     p.add_argument("--slices", metavar="FIELD", nargs="*", default=None,
                    help=f"margin along x{{0.25 .. 16}} slices of these gains (no FIELD: {', '.join(GAINS)}; "
                         "about 10 s each per gain value on 2 cores)")
+    p.add_argument("--factors", metavar="X", type=float, nargs="+", default=None,
+                   help="--slices: the gain factors (default 0.25 0.5 1 2 4 8 16)")
 
 
 def main(args) -> int:
@@ -40,7 +42,7 @@ def main(args) -> int:
     raw = config.load_raw_for_cli(args.config, args.overrides)
     slices = () if args.slices is None else tuple(args.slices) or analysis.GAINS
     with io.RunFolder.open(args.out, job="analyze") as folder:
-        r = analysis.analyze(raw, q_star=args.q_star, slices=slices)
+        r = analysis.analyze(raw, q_star=args.q_star, slices=slices, factors=tuple(args.factors or analysis.FACTORS))
         eq = r.pop("lti")
         out = Path(folder.path)
         io.write_npz(out / "lti.npz", A=eq.A, B=eq.B, C=eq.C, D=eq.D, dt=np.asarray(eq.dt))

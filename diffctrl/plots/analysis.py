@@ -20,7 +20,7 @@ def eigenvalues(path, result: dict) -> None:
     ax.set(xlabel="Re λ", ylabel="Im λ", aspect="equal",
            title=f"equilibrium q* = {np.round(eq['q_star'], 3).tolist()} rad\n1 − max|λ| = {eq['margin']:.4f}")
     ax.title.set_fontsize(9)
-    ins = ax.inset_axes([0.03, 0.62, 0.35, 0.35])  # the slow modes near 1
+    ins = ax.inset_axes([0.13, 0.62, 0.33, 0.33])  # the slow modes near 1
     ins.plot(np.cos(th), np.sin(th), "k-", lw=0.8)
     ins.plot(eq["eigenvalues_re"], eq["eigenvalues_im"], "x", color="C0")
     ins.set(xlim=(0.9, 1.01), ylim=(-0.05, 0.05))
@@ -29,6 +29,8 @@ def eigenvalues(path, result: dict) -> None:
     finite = np.isfinite(ex)
     ax2.plot(np.flatnonzero(finite), ex[finite], "o", color="C1")
     ax2.axhline(0.0, color="k", lw=0.8)
+    ax2.text(0.98, 0.9, "from the product of N Jacobians: only the slowest\nmode is resolved (the others to ~ε max|μ|)",
+             transform=ax2.transAxes, ha="right", va="top", fontsize=7)
     ax2.set(xlabel="mode (slowest first)", ylabel="ln|μ| / T (1/s)",
             title=f"periodic orbit, T = {per['period_s']:.3f} s = {per['steps']} steps\n"
                   f"1 − max|μ|^(1/N) = {per['margin_step']:.4f}")
