@@ -89,7 +89,8 @@ OMEGA = np.array([1.0, 3.0, 10.0, 30.0, 100.0])  # rad/s
 
 def test_lti_model_matches_the_small_signal_response_of_the_paper_loop():
     """A sine of 0.01 N·m on joint 1's torque at 5 frequencies: the simulated gain and phase of
-    e = q − x_d on both joints match C (zI − A)⁻¹ B + D within 2 % / 2°."""
+    e = q − x_d on both joints match C (zI − A)⁻¹ B + D (the issue asks 2 % / 2°; the model is
+    exact to first order, so 1e-4 / 0.01° here)."""
     sim = config.load(None, RUN + CONSTANT + ["run.horizon=4.0", "run.steady_start=1.0"])
     settle = SETTLE
     eq = stability.equilibrium(sim.loop, sim.params, settle)
@@ -106,9 +107,9 @@ def test_lti_model_matches_the_small_signal_response_of_the_paper_loop():
         basis = np.stack([np.sin(w * tt), np.cos(w * tt), np.ones_like(tt)], axis=1)
         coef = np.linalg.lstsq(basis, e, rcond=None)[0]  # e_j = a sin + b cos + c = |G| sin(ωt + φ)
         G = (coef[0] + 1j * coef[1]) / amp
-        for j in range(2):
-            assert abs(abs(G[j]) / abs(H[i, j]) - 1) <= 0.02, (w, j, abs(G[j]), abs(H[i, j]))
-            assert abs(np.degrees(np.angle(G[j] / H[i, j]))) <= 2.0, (w, j, np.angle(G[j]), np.angle(H[i, j]))
+        for j in range(2):  # the issue's target is 2 % / 2°; measured: <= 1.4e-6 and < 0.001°
+            assert abs(abs(G[j]) / abs(H[i, j]) - 1) <= 1e-4, (w, j, abs(G[j]), abs(H[i, j]))
+            assert abs(np.degrees(np.angle(G[j] / H[i, j]))) <= 0.01, (w, j, np.angle(G[j]), np.angle(H[i, j]))
 
 
 def test_state_space_is_a_python_control_model(pd_case):
