@@ -43,6 +43,8 @@ _ATTRS = {
     "load_config": ("diffctrl.config", "load"),
     "param_builder": ("diffctrl.config", "param_builder"),
     "validate": ("diffctrl.config", "validate"),
+    "register_controller": ("diffctrl.config.kinds", "register_controller"),
+    "register_plant": ("diffctrl.config.kinds", "register_plant"),
     "check_grad": ("diffctrl.gradcheck", "check_grad"),
     "GradCheckError": ("diffctrl.gradcheck", "GradCheckError"),
     "GradReport": ("diffctrl.gradcheck", "GradReport"),

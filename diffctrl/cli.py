@@ -91,6 +91,9 @@ def main(argv=None) -> int:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more messages (debug)")
     parser.add_argument("-q", "--quiet", action="count", default=0,
                         help="fewer messages: -q warnings and errors only, -qq errors only")
+    parser.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                        help="import a module (a name on sys.path or a .py file) that registers a controller "
+                             "or plant kind of its own (docs/own-controller.md); repeatable")
     sub = parser.add_subparsers(dest="job", metavar="JOB")
     sub.required = True
     modules = {}
@@ -113,6 +116,11 @@ def main(argv=None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
+        if args.plugin:
+            from diffctrl.config import kinds
+
+            for spec in args.plugin:
+                kinds.load_plugin(spec)
         return int(modules[args.job].main(args) or 0)
     except USER_ERRORS as exc:
         log.error("%s", exc)
