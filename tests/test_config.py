@@ -198,3 +198,64 @@ def test_static_config_sizes_the_inverse_not_the_limit():
     c = scenarios.static_config(cfg, spec)
     assert c["actuator"]["inverse_span"] == pytest.approx(120.0) and c["actuator"]["tau_max"] == [50.0, 50.0]
     assert c["noise"] == cfg["noise"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Switching a kind with --set; sections a file leaves out are the paper case's.
+
+
+def test_set_controller_kind_switches_the_section(caplog, monkeypatch):
+    import logging
+
+    monkeypatch.setattr(logging.getLogger("diffctrl"), "propagate", True)  # the CLI, run in-process, turns it off
+    caplog.set_level("INFO", logger="diffctrl")
+    cfg = config.load(overrides=["controller.Kp=900.0", "controller.kind='pd_gravity'"]).config  # any order
+    assert cfg["controller"] == {"kind": "pd_gravity", "Kp": [900.0, 900.0], "Kd": [40.0, 40.0]}
+    # the constraint the BLF's k_a gave the task stays the task's
+    assert cfg["task"]["constraint"] == [100.0, 100.0] and cfg["task"]["follow_k_a"] is False
+    notes = [r.getMessage() for r in caplog.records if r.name == "diffctrl.config.load"]
+    assert len(notes) == 1 and "dropped controller.k_a, controller.k1, controller.K" in notes[0], notes
+    # the rest of the case is the paper's
+    paper = config.load().config
+    assert all(cfg[s] == paper[s] for s in config.SECTIONS if s not in ("controller", "task"))
+
+
+def test_switch_names_every_required_key_of_the_new_kind_in_one_line():
+    import diffctrl
+    from diffctrl.spec import ControllerKind, Field
+
+    base = config.controller_kind("pd_gravity")
+    diffctrl.register_controller("needs_two", ControllerKind(
+        fields={"Kp": Field("vec", None, gt=0), "Kd": Field("vec", None, gt=0)}, make=base.make,
+        params_type=base.params_type, derive=base.derive))
+    with pytest.raises(config.ConfigError) as exc:
+        config.load(overrides=["controller.kind='needs_two'"])
+    assert str(exc.value) == "missing required keys controller.Kp, controller.Kd (for controller.kind = 'needs_two')"
+    cfg = config.load(overrides=["controller.kind='needs_two'", "controller.Kp=1.0", "controller.Kd=2.0"]).config
+    assert cfg["controller"]["Kd"] == [2.0, 2.0]
+
+
+def test_missing_sections_are_the_paper_case(tmp_path):
+    """A file that leaves [observer] out runs the packaged paper case's observer (implicit), not the
+    schema's defaults (explicit); a section it gives is its own."""
+    (tmp_path / "c.toml").write_text('[run]\nhorizon = 1.0\nsteady_start = 0.5\n[controller]\nkind = "pd_gravity"\n'
+                                     '[task]\nconstraint = 100.0\n')
+    cfg = config.load(tmp_path / "c.toml").config
+    paper = config.load().config
+    assert cfg["observer"] == paper["observer"] and cfg["observer"]["discretization"] == "implicit"
+    assert cfg["plant"] == paper["plant"] and cfg["actuator"] == paper["actuator"]
+    assert cfg["run"]["dt"] == config.RUN["dt"].default != paper["run"]["dt"]  # [run] given: its own
+    (tmp_path / "d.toml").write_text('[controller]\nkind = "pd_gravity"\n')
+    with pytest.raises(config.ConfigError) as exc:
+        config.load(tmp_path / "d.toml")
+    assert str(exc.value).startswith("task.constraint is required with controller.kind = 'pd_gravity' (it has no "
+                                     "barrier bound to follow): ") and "task.constraint = [100.0, 100.0]" in str(exc.value)
+
+
+def test_packaged_configs_do_not_rely_on_which_default_fills_a_section():
+    """Each packaged config resolves the same whether the sections it leaves out are the paper
+    case's or the schema's defaults: it states what it relies on (the sweep's explicit observer)."""
+    for path in config.packaged_configs():
+        own = tomllib.loads(path.read_text())
+        extra = tuple(k for k in own if k not in config.SECTIONS)
+        assert config.validate(config.load_raw(path), extra) == config.validate(own, extra), path.name

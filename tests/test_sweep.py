@@ -32,6 +32,9 @@ save_every = 1
 seed = 7
 dtype = "{dtype}"
 
+[observer]
+discretization = "explicit"
+
 [noise]
 enabled = true
 

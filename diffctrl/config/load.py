@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import importlib.resources
+import logging
 import tomllib
 from pathlib import Path
 
@@ -12,6 +13,10 @@ import jax
 from diffctrl.errors import ConfigError
 
 DEFAULT_CONFIG = "two_link_paper.toml"
+_log = logging.getLogger(__name__)
+# Sections a config file may leave out: they are then the packaged paper case's (DEFAULT_CONFIG).
+PAPER_SECTIONS = ("run", "plant", "disturbance", "noise", "actuator", "observer", "controller", "reference",
+                  "task")
 
 
 def packaged_config(name: str) -> Path:
@@ -50,16 +55,67 @@ def parse_value(text: str):
         return text
 
 
+def with_paper_sections(raw: dict) -> dict:
+    """``raw`` with every loop section it leaves out taken from the packaged paper case
+    (``two_link_paper.toml``): a config file that has no ``[observer]`` runs the paper's observer
+    (implicit, at the paper's gains), not the schema's defaults.  A section that is present is
+    the file's alone (its missing keys take the schema's defaults)."""
+    paper = tomllib.loads(default_config_text())
+    return {**{k: copy.deepcopy(paper[k]) for k in PAPER_SECTIONS if k in paper and k not in raw}, **raw}
+
+
+def _switch_kind(raw: dict, section: str, new) -> None:
+    """``--set <section>.kind=NEW``: a fresh section of the new kind (the old kind's keys dropped,
+    with a note); a barrier bound the task followed stays the task's constraint."""
+    from diffctrl.config import kinds
+
+    old_sec = raw.get(section)
+    old_sec = old_sec if isinstance(old_sec, dict) else {}
+    old = old_sec.get("kind", kinds.DEFAULT_KINDS[section])
+    if new == old:
+        return
+    new_kind = (kinds.plant_kind if section == "plant" else kinds.controller_kind)(new)  # one line if unknown
+    dropped = [f"{section}.{k}" for k in old_sec if k != "kind"]
+    notes = [f"--set {section}.kind = {new!r} replaces {old!r}"]
+    if dropped:
+        notes.append(f"dropped {', '.join(dropped)}")
+    if section == "controller":
+        old_kind = kinds.controller_kind(old) if isinstance(old, str) else None
+        bound = getattr(old_kind, "bound", None)
+        task = raw.get("task") if isinstance(raw.get("task"), dict) else {}
+        if bound is not None and new_kind.bound is None and not task.get("constraint") \
+                and task.get("follow_k_a", True) is not False:
+            value = old_sec.get(bound, old_kind.fields[bound].default)
+            if isinstance(value, (int, float, list)) and not isinstance(value, bool):
+                raw["task"] = {**{k: v for k, v in task.items() if k != "follow_k_a"}, "constraint": value}
+                notes.append(f"task.constraint = {value} kept (it followed controller.{bound})")
+    required = [f"{section}.{k}" for k, f in new_kind.fields.items() if f.default is None]
+    if required:
+        notes.append(f"{new!r} requires {', '.join(required)} (no defaults)")
+    raw[section] = {"kind": new}
+    _log.info("%s", "; ".join(notes))
+
+
 def apply_overrides(raw: dict, overrides: list[str] | None) -> dict:
-    """Apply ``key.path=value`` overrides (values parsed as TOML) to a raw config dict."""
+    """Apply ``key.path=value`` overrides (values parsed as TOML) to a raw config dict.
+
+    ``controller.kind=NEW`` / ``plant.kind=NEW`` switch the kind: the section starts afresh (the
+    old kind's keys are dropped, with a logged note naming them and the new kind's required
+    keys); they are applied before the other overrides, so ``--set controller.Kp=...`` works in
+    any order.  Switching from a controller whose barrier bound the task followed (the BLF's k_a)
+    to one without keeps that bound as ``task.constraint``."""
     raw = copy.deepcopy(raw)
-    for item in overrides or []:
+    items = list(overrides or [])
+    is_switch = lambda item: item.split("=", 1)[0].strip() in ("controller.kind", "plant.kind")
+    for item in sorted(items, key=lambda item: not is_switch(item)):  # stable: kind switches first
         if "=" not in item:
             raise ConfigError(f"--set expects key=value, got {item!r}")
         key, text = item.split("=", 1)
         parts = key.strip().split(".")
         if not all(parts):
             raise ConfigError(f"--set has an empty key part, got {item!r}")
+        if is_switch(item):
+            _switch_kind(raw, parts[0], parse_value(text.strip()))
         node = raw
         for p in parts[:-1]:
             node = node.setdefault(p, {})
@@ -70,7 +126,8 @@ def apply_overrides(raw: dict, overrides: list[str] | None) -> dict:
 
 
 def load_raw(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
-    """Read a TOML config (the packaged paper case when ``path`` is None) and apply overrides."""
+    """Read a TOML config (the packaged paper case when ``path`` is None), fill the loop sections
+    it leaves out from the paper case (:func:`with_paper_sections`) and apply overrides."""
     if path is None:
         text, where = default_config_text(), f"<default {DEFAULT_CONFIG}>"
     else:
@@ -86,7 +143,7 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | None = None)
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where}: invalid TOML: {exc}") from None
-    return apply_overrides(raw, overrides)
+    return apply_overrides(with_paper_sections(raw), overrides)
 
 
 def load(path: str | Path | None = None, overrides: list[str] | None = None,

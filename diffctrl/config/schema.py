@@ -84,11 +84,13 @@ def validate_section(name: str, raw: dict, schema: dict[str, Field], n: int | No
     for key in raw:
         if key not in schema and key not in allow_sub:
             raise ConfigError(f"unknown key {name}.{key} (known: {', '.join(sorted(schema))})")
+    missing = [f"{name}.{key}" for key, f in schema.items() if key not in raw and f.default is None]
+    if missing:
+        kind = f" (for {name}.kind = {fmt(raw['kind'])})" if isinstance(raw.get("kind"), str) else ""
+        raise ConfigError(f"missing required key{'s' if len(missing) > 1 else ''} {', '.join(missing)}{kind}")
     for key, f in schema.items():
         if key in raw:
             out[key] = check_value(f"{name}.{key}", f, raw[key], n)
-        elif f.default is None:
-            raise ConfigError(f"missing required key {name}.{key}")
         elif isinstance(f.default, str) and f.default == AUTO:
             out[key] = None
         else:

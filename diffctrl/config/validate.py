@@ -64,8 +64,9 @@ def _task(raw: dict, controller: dict, bound_key: str | None, n: int) -> dict:
                               f"{controller[bound_key]} with task.follow_k_a = true")
         task["constraint"] = list(controller[bound_key])
     elif not given:
-        raise ConfigError(f"task.constraint is required with controller.kind = {ckind!r}"
-                          + ("" if bound_key is None else " and task.follow_k_a = false"))
+        why = " (it has no barrier bound to follow)" if bound_key is None else " and task.follow_k_a = false"
+        raise ConfigError(f"task.constraint is required with controller.kind = {ckind!r}{why}: the output bound "
+                          f"|q_i| < constraint_i in rad, e.g. task.constraint = {[100.0] * n} (the paper case's k_a)")
     return task
 
 
