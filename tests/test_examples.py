@@ -41,7 +41,19 @@ def test_research_gradient(capsys):
     assert "central diff" in out and out.count("steady RMS error") >= 2
 
 
-@pytest.mark.parametrize("name", ["sweep_study", "tune_gains", "research_gradient"])
+def test_own_controller(capsys):
+    """The example's controller, defined in the example file, goes through simulate, sweep, tune
+    and the tuned comparison."""
+    m, res, result, report = run_example("own_controller")
+    assert int(m["status"]) == 0 and len(res.rollouts["index"]) == 4
+    assert {"controller.w", "plant.err_m2"} == set(res.summary["influence"]["by_param"])
+    assert set(result.gains) == {"controller.Kp", "controller.Kd"}
+    assert "PD + DOB feed-forward" in report.markdown
+    out = capsys.readouterr().out
+    assert out.startswith("simulate: steady MAE") and "sweep: 4 rollouts" in out and "tune: controller.Kp" in out
+
+
+@pytest.mark.parametrize("name", ["sweep_study", "tune_gains", "research_gradient", "own_controller"])
 def test_example_documents_its_use(name):
     text = (EXAMPLES / f"{name}.py").read_text()
     assert text.startswith('"""') and "--tiny" in text

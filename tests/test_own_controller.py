@@ -66,6 +66,7 @@ SELF_REGISTERING = PLUGIN + '\ndiffctrl.register_controller("pd_dob", KIND)\n'
 CASE = textwrap.dedent('''
     [run]
     horizon = 0.6
+    dt = 2.0e-3
     steady_start = 0.3
     save_every = 1
     [controller]
