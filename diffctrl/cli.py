@@ -8,7 +8,8 @@ Ctrl-C (temporary files removed).
 
 Messages go through :mod:`logging` (logger ``diffctrl`` and its children, e.g.
 ``logging.getLogger(__name__)`` in a job): INFO and DEBUG to stdout, WARNING and above to
-stderr as ``warning: ...`` / ``error: ...``.  ``-v`` shows DEBUG, ``-q`` only warnings and
+stderr as ``warning: ...`` / ``error: ...``, each once (the command's ``diffctrl`` logger does
+not propagate to the root logger, which other libraries configure).  ``-v`` shows DEBUG, ``-q`` only warnings and
 errors, ``-qq`` only errors.  This module imports no jax at import time: :func:`main` applies
 diffctrl's default XLA flags (:mod:`diffctrl.xla_flags`) before anything imports jax.
 """
@@ -71,6 +72,10 @@ def setup_logging(verbosity: int = 0) -> logging.Logger:
         log.removeHandler(h)
     log.addHandler(_Handler())
     log.setLevel(level)
+    # One line per message: a library that logs at import through the module-level logging.info
+    # (mujoco_mjx does) configures the root logger (logging.basicConfig), which would print every
+    # diffctrl record a second time ("INFO:diffctrl.jobs...:...") if they propagated to it.
+    log.propagate = False
     return log
 
 

@@ -317,8 +317,14 @@ def csv_text(rows: list[dict], n: int) -> str:
 
 
 class Report(NamedTuple):
-    markdown: str  # the table
+    markdown: str  # the table as written to table.md (headed by the warning, if any)
     files: list  # names written in the folder
+    warning: str | None = None  # short_run_warning (logged once by compare(); the table's heading)
+
+    @property
+    def table(self) -> str:
+        """The table without its warning heading (what the CLI prints after logging the warning)."""
+        return self.markdown.removeprefix(f"**Warning: {self.warning}**\n\n") if self.warning else self.markdown
 
 
 def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None) -> Report:
@@ -352,4 +358,5 @@ def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None) 
         labels = {m.name: m.label for m in methods}
         plots.figure7(trajs, labels, steady, out / "fig7_trajectories.png")
         plots.figure8(trajs, labels, steady, out / "fig8_errors.png")
-    return Report(md, ["table.md", "table.csv", "table.json", "fig7_trajectories.png", "fig8_errors.png"])
+    return Report(md, ["table.md", "table.csv", "table.json", "fig7_trajectories.png", "fig8_errors.png"],
+                  short_run_warning(horizon, steady))

@@ -91,6 +91,14 @@ def test_table_values_are_those_of_direct_rollouts(compare_out):
     assert rows["pd_soft"]["sat"][0] < 0.5 * rows["pd_gravity"]["sat"][0]
 
 
+def test_short_run_warning_is_printed_once(compare_out, monkeypatch, capsys):
+    """The warning goes to stderr once; the table printed after it does not repeat it."""
+    assert run_compare(compare_out, monkeypatch, EXTRA) == 0  # every method reused from its run file
+    out, err = capsys.readouterr()
+    assert (out + err).count("this run is 0.5 s long") == 1 and "warning: this run is 0.5 s long" in err
+    assert "| Method |" in out
+
+
 def test_outputs_and_provenance(compare_out):
     data = json.loads((compare_out / "table.json").read_text())
     prov = data["provenance"]

@@ -81,7 +81,10 @@ def test_compare_with_one_diverged_method_writes_table_and_figures(tmp_path, mon
     table = (tmp_path / "table.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| PD + gravity"))
     assert "diverged at t = " in row and "— / —" in row
-    assert "PD + gravity compensation: diverged: the state went non-finite from step" in table and table in out
+    warning = json.loads((tmp_path / "table.json").read_text())["warning"]
+    printed = table.removeprefix(f"**Warning: {warning}**\n\n")  # the warning itself goes to stderr, once
+    assert "PD + gravity compensation: diverged: the state went non-finite from step" in table and printed in out
+    assert warning and printed != table and warning not in out
     assert (tmp_path / "fig7_trajectories.png").stat().st_size > 0 and (tmp_path / "fig8_errors.png").stat().st_size > 0
     rows = json.loads((tmp_path / "table.json").read_text())["rows"]
     assert {r["method"]: r["status"] for r in rows}["pd_gravity"] == "non-finite"

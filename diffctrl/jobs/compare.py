@@ -40,6 +40,6 @@ def main(args) -> int:
     else:
         out = args.out if args.out is not None else "results/compare"
         report = compare.compare(raw, out, fresh=args.fresh, config_file=path)
-    log.info(report.markdown)
+    log.info(getattr(report, "table", report.markdown))  # its warning is logged once, to stderr
     log.info(f"compare: wrote {out}/" + ", ".join(report.files))
     return 0

@@ -1,0 +1,30 @@
+"""One line per message: the CLI's messages are printed once, also after a library configured the
+root logger (mujoco_mjx calls the module-level logging.info at import, which runs basicConfig)."""
+import collections
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = """
+import logging, sys
+logging.info("a library's module-level message")  # configures the root logger, as mujoco_mjx does
+from diffctrl import cli
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_each_message_once_after_the_root_logger_is_configured(tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    args = ["simulate", "--no-plots", "--out", str(tmp_path / "sim"), "--set", "run.horizon=0.3",
+            "--set", "run.steady_start=0.1"]
+    r = subprocess.run([sys.executable, "-c", SCRIPT, *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    lines = [l for l in (r.stdout + r.stderr).splitlines() if l.strip()]
+    assert any(l.startswith("wrote ") for l in lines), lines
+    assert not [l for l in lines if l.startswith(("INFO:diffctrl", "WARNING:diffctrl"))], lines
+    repeated = {l: c for l, c in collections.Counter(lines).items() if c > 1}
+    assert not repeated, repeated
