@@ -28,3 +28,15 @@ def test_each_message_once_after_the_root_logger_is_configured(tmp_path):
     assert not [l for l in lines if l.startswith(("INFO:diffctrl", "WARNING:diffctrl"))], lines
     repeated = {l: c for l, c in collections.Counter(lines).items() if c > 1}
     assert not repeated, repeated
+
+
+def test_importing_the_jaka_plant_prints_nothing():
+    """mujoco.mjx prints "Failed to import warp: ..." when its optional Warp backend is absent;
+    the JAKA plant's import swallows that notice (and only that)."""
+    import pytest
+
+    pytest.importorskip("mujoco.mjx")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, "-c", "import diffctrl.plants.mjx_arm"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout == "" and "warp" not in r.stderr.lower(), (r.stdout, r.stderr)

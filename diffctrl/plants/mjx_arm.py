@@ -26,17 +26,24 @@ evaluated at the start of each physics step.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import functools
 import importlib.resources
+import io
+import sys
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()) as _printed:  # mujoco.mjx prints "Failed to import warp: ..."
+    from mujoco import mjx                                 # when the optional Warp backend is absent
+sys.stdout.write("".join(line for line in _printed.getvalue().splitlines(keepends=True)
+                         if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp"))))
 
 from diffctrl.core import Component, PlantOutput
 from diffctrl.disturbances import DisturbanceParams, external_torque
