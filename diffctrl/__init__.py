@@ -50,7 +50,7 @@ _ATTRS = {
     "GradReport": ("diffctrl.gradcheck", "GradReport"),
 }
 _MODULES = ("actuators", "config", "controllers", "core", "disturbances", "gradcheck", "metrics",
-            "observers", "plants", "references", "scenarios", "sweep", "tune", "compare", "io", "runner",
+            "observers", "optim", "plants", "references", "scenarios", "sweep", "tune", "compare", "io", "runner",
             "errors", "spec", "memory", "timebase", "xla_flags")
 
 _PACKAGES = ("controllers", "observers", "plants")

@@ -53,6 +53,9 @@ class GradReport(NamedTuple):
         The difference step h of each entry (in units of x).
     value : float
         f(x).
+    dtype : str
+        The dtype of x (``"float32"``): an AD entry whose square overflows it
+        (:attr:`overflow`) gets a hint when the report is printed.
     """
 
     names: list
@@ -63,11 +66,31 @@ class GradReport(NamedTuple):
     ok: np.ndarray
     step: np.ndarray
     value: float
+    dtype: str = "float64"
 
     @property
     def passed(self) -> bool:
         """True when every entry agrees."""
         return bool(np.all(self.ok))
+
+    @property
+    def overflow(self) -> np.ndarray:
+        """Per entry: |AD| >= sqrt(finfo(dtype).max), so AD² is inf in the dtype (float32:
+        |AD| >= 1.8e19): Adam's / RMSProp's update from such a gradient is exactly 0 and a
+        naive global norm is inf, even when AD and central differences agree."""
+        lim = float(np.sqrt(np.finfo(np.dtype(self.dtype)).max))
+        return np.abs(self.ad) >= lim
+
+    def hint(self) -> str | None:
+        """A note on what the report shows beyond agreement (a gradient that overflows), or None."""
+        over = self.overflow
+        if not np.any(over):
+            return None
+        big = float(np.max(np.abs(self.ad[over])))
+        return (f"note: |AD| up to {big:.2g}: its square overflows {self.dtype}, so Adam / RMSProp take a zero step "
+                f"and optax.clip_by_global_norm scales it to 0; the loss is ill-conditioned on this loop (saturation, "
+                f"a stiff start-up: README, Gradients). Clip with diffctrl.optim.clip_by_global_norm, tune in log "
+                f"space, or shorten the horizon / move the window past the start-up.")
 
     def __str__(self) -> str:
         width = max([len(n) for n in self.names] + [5])
@@ -77,6 +100,8 @@ class GradReport(NamedTuple):
             flag = "" if self.ok[i] else "  MISMATCH"
             lines.append(f"{name:<{width}}  {self.ad[i]:>13.6e}  {self.fd[i]:>13.6e}  "
                          f"{self.rel_err[i]:>9.2e}  {self.step[i]:>8.1e}{flag}")
+        if (note := self.hint()) is not None:
+            lines.append(note)
         return "\n".join(lines)
 
 
@@ -202,7 +227,7 @@ def check_grad(f: Callable[[Any], jax.Array], x, *, eps: float | None = None, rt
         steps.append(np.tile(np.asarray(span) / 2, n))
     ad, fd, rel, ok = _compare(np.concatenate(ad_all), np.concatenate(fd_all), rtol, atol)
     report = GradReport(names=names, order=np.asarray(orders), ad=ad, fd=fd, rel_err=rel, ok=ok,
-                        step=np.concatenate(steps).astype(np.float64), value=value)
+                        step=np.concatenate(steps).astype(np.float64), value=value, dtype=str(np.dtype(dtype)))
     if raise_on_mismatch and not report.passed:
         raise GradCheckError(report)
     return report
