@@ -44,6 +44,29 @@ def assert_png(path: Path):
 
 
 @pytest.fixture
+def figures(monkeypatch):
+    """The matplotlib Figure objects the plots save, by file name (saved as usual)."""
+    from diffctrl import io
+
+    seen = {}
+
+    def keep(fig, path, **kw):
+        seen[Path(path).name] = fig
+        return io.save_figure(fig, path, **kw)
+
+    for module in (paper, compare_plots, sweep_plots, tune_plots):
+        if hasattr(module, "save_figure"):
+            monkeypatch.setattr(module, "save_figure", keep)
+    return seen
+
+
+def legend_texts(fig) -> list[str]:
+    """Every legend entry of the figure (figure legends and axes legends)."""
+    legends = list(fig.legends) + [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+    return [t.get_text() for lg in legends for t in lg.get_texts()]
+
+
+@pytest.fixture
 def out(tmp_path):
     keep = os.environ.get("DIFFCTRL_FIGURES")
     d = Path(keep) if keep else tmp_path
@@ -57,6 +80,30 @@ def test_paper_figures(out):
     assert len(names) == 5
     for name in names:
         assert_png(out / name)
+
+
+def test_paper_figures_labels_units_and_ranges(out, figures):
+    """Angles in degrees from Figure 5 on (as 6-8), units on every y axis, the legends' entries,
+    and Figure 2's acceleration axis set by the steady signal, not the start-up spike."""
+    tr = trajectory()
+    paper.paper_figures(tr, out, tau_max=[50.0, 50.0], steady_start=1.0,
+                        mass_matrix=lambda q: np.broadcast_to(np.eye(N), (len(q), N, N)))
+    f2, f5, f6 = figures["figure2_state_estimation.png"], figures["figure5_tracking.png"], \
+        figures["figure6_tracking_error.png"]
+    assert [ax.get_ylabel() for ax in f5.axes] == ["q1 (deg)", "q2 (deg)"]
+    np.testing.assert_allclose(f5.axes[0].lines[0].get_ydata(), np.degrees(tr.xd[:, 0]))
+    assert legend_texts(f5) == ["desired x_d", "actual q"]
+    assert all(ax.get_ylabel().endswith("(deg)") for ax in f6.axes)
+    for fig in figures.values():
+        assert all(ax.get_ylabel() and ax.get_ylabel().endswith(")") for ax in fig.axes), fig.texts
+    acc = [ax for ax in f2.axes if ax.get_ylabel() == "q̈1 (rad/s²)"][0]
+    lo, hi = acc.get_ylim()
+    late = tr.t >= 1.0
+    steady = np.concatenate([tr.qdd[late, 0], tr.qdd_hat[late, 0]])
+    assert lo <= steady.min() and hi >= steady.max()  # the steady signal fits
+    assert hi - lo < 0.5 * (np.abs(tr.qdd_hat[:, 0]).max())  # the start-up spike does not set the scale
+    assert acc.get_title().startswith("axis clipped: start-up peak")
+    assert legend_texts(f2) == ["true", "estimate", "steady window t ≥ 1 s"]
 
 
 def test_nominal_mass_matrix_of_the_paper_case_is_m0():

@@ -3,7 +3,8 @@
 Legends sit below the panels (never over a curve); the observer errors of Figure 2 are drawn
 as |error| on a log axis (the start-up transient and the steady level both readable); Figure 3
 shows the disturbance as a torque (N·m, M0(q̂) d, Eq. (49)) when given the nominal mass matrix;
-Figure 4's torque axis is set by the steady window, the start-up spike clipped with a note.
+Figure 4's torque axis and Figure 2's acceleration axes are set by the steady window, the
+start-up spike clipped with a note.  Joint angles and errors are in degrees (Figures 5–8).
 """
 from __future__ import annotations
 
@@ -49,9 +50,31 @@ def _steady_line(ax, steady_start):
         ax.axvline(steady_start, color="0.4", lw=0.7, ls=":", label=f"steady window t ≥ {steady_start:g} s")
 
 
+def _steady_ylim(ax, t, late, *series, unit=""):
+    """The y-range of ``series`` over the steady samples ``late`` (x 1.25), with a note giving the
+    clipped start-up peak when it lies outside (as Figure 4's torque axis)."""
+    vals = np.concatenate([np.asarray(x)[late] for x in series])
+    vals = vals[np.isfinite(vals)]
+    if not vals.size:
+        return
+    lo, hi = float(vals.min()), float(vals.max())
+    pad = 0.125 * max(hi - lo, 1e-12)
+    ax.set_ylim(lo - pad, hi + pad)
+    full = np.asarray(series[0])
+    finite = np.where(np.isfinite(full), np.abs(full), 0.0)
+    k = int(finite.argmax())
+    if full[k] < lo - pad or full[k] > hi + pad:
+        ax.set_title(f"axis clipped: start-up peak {full[k]:.3g} {unit} at t = {t[k]:.2g} s", fontsize=8, color="0.3")
+
+
 def figure_2(traj, path, steady_start=None):
-    """State estimation: x2 = q̇ and x3 = q̈, estimates, and |estimation error| on a log axis."""
+    """State estimation: x2 = q̇ and x3 = q̈, estimates, and |estimation error| on a log axis.
+    The acceleration rows' y-range is the steady signal's (t ≥ steady_start, default the second
+    half), the start-up spike clipped with a note; the velocity rows show the whole run."""
     t = np.asarray(traj.t)
+    late = t >= (steady_start if steady_start is not None else t[-1] / 2)
+    if not late.any():
+        late = np.ones_like(t, bool)
     fig = plt.figure(figsize=(10, 9.5))
 
     def draw(ax, j):
@@ -63,6 +86,7 @@ def figure_2(traj, path, steady_start=None):
         ax[2].plot(t, traj.qdd[:, j], label="true")
         ax[2].plot(t, traj.qdd_hat[:, j], "--", label="estimate")
         ax[2].set_ylabel(f"q̈{j + 1} (rad/s²)")
+        _steady_ylim(ax[2], t, late, traj.qdd[:, j], traj.qdd_hat[:, j], unit="rad/s²")
         ax[3].semilogy(t, np.maximum(np.abs(traj.qdd_hat[:, j] - traj.qdd[:, j]), FLOOR), lw=0.7)
         ax[3].set_ylabel(f"|x̂3 − x3| joint {j + 1} (rad/s²)")
         for a in ax[[1, 3]]:
@@ -141,14 +165,14 @@ def figure_4(traj, path, tau_max=None, steady_start=None):
 
 
 def figure_5(traj, path):
-    """Tracking: desired and actual joint trajectories (rad)."""
+    """Tracking: desired and actual joint trajectories, in degrees (as Figures 6–8)."""
     t = np.asarray(traj.t)
     fig = plt.figure(figsize=(10, 4))
 
     def draw(ax, j):
-        ax[0].plot(t, traj.xd[:, j], lw=2.0, color="0.6", label="desired x_d")
-        ax[0].plot(t, traj.q[:, j], "--", lw=1.0, color="C0", label="actual q")
-        ax[0].set_ylabel(f"q{j + 1} (rad)")
+        ax[0].plot(t, RAD2DEG * np.asarray(traj.xd[:, j]), lw=2.0, color="0.6", label="desired x_d")
+        ax[0].plot(t, RAD2DEG * np.asarray(traj.q[:, j]), "--", lw=1.0, color="C0", label="actual q")
+        ax[0].set_ylabel(f"q{j + 1} (deg)")
         ax[0].grid(alpha=0.3)
 
     _joints(traj, fig, 1, draw, "Figure 5: tracking performance")
