@@ -9,6 +9,7 @@ import pytest
 
 from diffctrl import core, metrics
 from diffctrl.plots import compare as compare_plots
+from diffctrl.plots import jaka as jaka_plots
 from diffctrl.plots import paper
 from diffctrl.plots import sweep as sweep_plots
 from diffctrl.plots import tune as tune_plots
@@ -54,7 +55,7 @@ def figures(monkeypatch):
         seen[Path(path).name] = fig
         return io.save_figure(fig, path, **kw)
 
-    for module in (paper, compare_plots, sweep_plots, tune_plots):
+    for module in (paper, compare_plots, sweep_plots, tune_plots, jaka_plots):
         if hasattr(module, "save_figure"):
             monkeypatch.setattr(module, "save_figure", keep)
     return seen
@@ -151,6 +152,58 @@ def test_sweep_figures(out):
     sweep_plots.all_figures(out, rollouts, {"plant.m1": m1}, mae.max(1), by_param, traj, "mae_steady_deg")
     for name in ("metrics_hist.png", "metrics_cdf.png", "influence.png", "worst_cases.png"):
         assert_png(out / name)
+
+
+def test_sweep_figures_labels_colours_and_axes(out, figures):
+    """A scalar metric is not drawn in joint 1's colour under the per-joint legend; the influence
+    panels carry the fields' labels with units, a log axis for a log-uniform draw, and a title."""
+    rng = np.random.default_rng(1)
+    n = 100
+    lip = np.exp(rng.uniform(np.log(30.0), np.log(300.0), n))
+    mae = np.abs(rng.normal(0.005, 0.001, (n, N))) * (lip[:, None] / 100)
+    rollouts = {"metric/mae_steady_deg": mae, "metric/effort": mae.sum(1), "metric/status": np.zeros(n, np.int32)}
+    sweep_plots.all_figures(out, rollouts, {"observer.lipschitz": lip}, mae.max(1),
+                            {"observer.lipschitz": {"eta2": 0.9, "spearman": 1.0}}, {}, "mae_steady_deg",
+                            param_labels={"observer.lipschitz": "observer.lipschitz (1/s)"},
+                            log_params={"observer.lipschitz"})
+    hist = figures["metrics_hist.png"]
+    assert legend_texts(hist) == ["joint 1", "joint 2"]
+    joint_ax, scalar_ax = hist.axes[:2]
+    assert joint_ax.get_title() == "mae_steady_deg (deg)" and scalar_ax.get_title().startswith("effort (")
+    import matplotlib.colors as mcolors
+
+    joint1 = mcolors.to_rgb(joint_ax.patches[0].get_edgecolor())
+    assert all(mcolors.to_rgb(p.get_edgecolor()) != joint1 for p in scalar_ax.patches)
+    infl = figures["influence.png"]
+    ax = infl.axes[0]
+    assert ax.get_xlabel() == "observer.lipschitz (1/s)" and ax.get_xscale() == "log"
+    assert ax.get_ylabel() == "max_j mae_steady_deg (deg)" and infl.get_suptitle().startswith("The worst joint's")
+
+
+def test_tune_loss_plots_eps_only_when_the_observer_uses_it(out, figures):
+    rows = {"step": list(range(5)), "loss": [1.0, 0.8, 0.7, 0.6, 0.5], "val_loss": [1.0] + [np.nan] * 4,
+            "eps": [1e-2] * 5, "lr": [0.1] * 5}
+    tune_plots.loss_curves(out / "loss.png", rows, smoothing=False)
+    assert "observer eps (s)" not in legend_texts(figures["loss.png"])
+    tune_plots.loss_curves(out / "loss_smooth.png", rows, smoothing=True)
+    assert "observer eps (s)" in legend_texts(figures["loss_smooth.png"])
+
+
+def test_figure_9_shows_the_claim_band_the_window_and_the_bound(out, figures):
+    t = np.linspace(0.0, 10.0, 500)
+    xd = np.deg2rad(7.0) * np.sin(np.outer(t, np.ones(6)))
+    q = xd + np.deg2rad(0.005) * np.cos(3 * t)[:, None] + np.deg2rad(2.0) * np.exp(-10 * t)[:, None]
+    jaka_plots.figure_9(core.StepRecord(**{**{f: None for f in core.StepRecord._fields}, "t": t, "q": q, "xd": xd}),
+                        out / "fig9.png", k_a=0.2, steady_start=5.0)
+    fig = figures["fig9.png"]
+    assert legend_texts(fig) == ["reference x_d", "actual q", "barrier bound ±k_a", "±0.01° (the paper's claim)",
+                                 "error q − x_d", "steady window t ≥ 5 s"]
+    err_ax = [a for a in fig.axes if a.get_ylabel() == "error q1 (deg)"][0]
+    lo, hi = err_ax.get_ylim()
+    assert -0.02 < lo < -0.01 and 0.01 < hi < 0.02  # scaled to the steady error and the band, not the start-up
+    assert "start-up peak" in err_ax.get_title(loc="right")
+    track = [a for a in fig.axes if a.get_ylabel() == "q1 (deg)"][0]
+    assert sorted(round(l.get_ydata()[0], 3) for l in track.lines[2:]) == [-11.459, 11.459]  # ±0.2 rad
 
 
 def test_every_metric_key_has_a_unit():

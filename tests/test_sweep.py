@@ -337,3 +337,15 @@ def assert_one_line_error(tmp_path, capsys, sweep_section: str, message: str):
     assert cli.main(["sweep", "--config", str(path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and message in err, err
+
+
+def test_worst_case_trajectories_are_recorded_at_full_resolution():
+    """Every control step up to TRAJECTORY_POINTS samples, else the smallest divisor of the steps
+    that stays below (the loop needs save_every | n_steps); not run.save_every."""
+    from diffctrl.sweep.rollouts import TRAJECTORY_POINTS, trajectory_every
+
+    assert trajectory_every(500) == 1 and trajectory_every(TRAJECTORY_POINTS) == 1
+    assert trajectory_every(50_000) == 4  # 3 does not divide 50,000: 12,500 samples
+    for n in (20_001, 50_000, 200_000, 7 * 11 * 13 * 17):
+        s = trajectory_every(n)
+        assert n % s == 0 and n // s <= TRAJECTORY_POINTS and (s == 1 or n // (s - 1) > TRAJECTORY_POINTS or n % (s - 1))

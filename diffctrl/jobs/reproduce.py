@@ -68,7 +68,10 @@ def main(args) -> int:
     else:
         from diffctrl.plots import jaka
 
-        p = sim_job.simulate(sim, out, figures=lambda traj, d: [jaka.figure_9(traj, Path(d) / "figure9_jaka.png").name])
+        k_a = sim.config["controller"].get("k_a")
+        steady = sim.config["run"]["steady_start"]
+        p = sim_job.simulate(sim, out, figures=lambda traj, d: [jaka.figure_9(
+            traj, Path(d) / "figure9_jaka.png", k_a=k_a, steady_start=steady).name])
     sim_job.print_metrics(p)
     if args.case == "two_link":
         print_table3(p)

@@ -59,7 +59,7 @@ def main(args) -> int:
                   f"{result.rollouts} training rollouts); "
                   f"run it with `diffctrl simulate --config tuned.toml`.")
         io.write_text(out / "tuned.toml", config.to_toml(tuning.tuned_config(problem, result.gains), header))
-        plots.loss_curves(out / "loss.png", result.history.rows)
+        plots.loss_curves(out / "loss.png", result.history.rows, smoothing=problem.cfg_train["observer"]["smooth"])
         act = problem.cfg["actuator"]
         plots.tracking(out / "tracking.png", before["trajectory"], after["trajectory"],
                        problem.cfg["run"]["steady_start"], tau_max=act["tau_max"] if act["saturation"] else None)

@@ -15,6 +15,7 @@ from diffctrl import metrics as metrics_lib
 from diffctrl.io import save_figure
 
 MAX_POINTS = 20000  # scatter / CDF points drawn (a deterministic subsample beyond that)
+SCALAR = "0.25"  # a metric with one value per rollout: not a joint's colour (C0 is joint 1's)
 
 
 def _save(fig: Figure, path: Path):
@@ -74,7 +75,7 @@ def histograms(panels: dict, path: Path, bins: int = 60):
         log = _log_scale(allv)
         edges = np.geomspace(allv.min(), allv.max(), bins) if log else np.linspace(allv.min(), allv.max(), bins)
         for (label, _), v in zip(series, finite):
-            ax.hist(v, bins=edges, histtype="step", label=label or None)
+            ax.hist(v, bins=edges, histtype="step", label=label or None, color=None if label else SCALAR)
         if log:
             ax.set_xscale("log")
         ax.set_title(metrics_lib.label(name), fontsize=9)
@@ -92,7 +93,7 @@ def cdfs(panels: dict, path: Path):
             if v.size == 0:
                 continue
             keep = _thin(v.size)
-            ax.step(v[keep], (keep + 1) / v.size, where="post", label=label or None)
+            ax.step(v[keep], (keep + 1) / v.size, where="post", label=label or None, color=None if label else SCALAR)
             log = log or _log_scale(v)
         if log:
             ax.set_xscale("log")
@@ -105,9 +106,12 @@ def cdfs(panels: dict, path: Path):
 
 
 def influence(params: dict[str, np.ndarray], y: np.ndarray, by_param: dict, ylabel: str, status: np.ndarray,
-              path: Path, top: int = 4):
+              path: Path, top: int = 4, *, labels: dict | None = None, log_x=(), title: str | None = None):
     """The ranking metric against the ``top`` parameters of ``by_param`` (ordered, most
-    influential first; see :func:`diffctrl.sweep.summary.influence`)."""
+    influential first; see :func:`diffctrl.sweep.summary.influence`).  ``labels``: axis labels
+    of the parameter columns (default the column names); ``log_x``: columns drawn on a log axis
+    (a log-uniform draw); ``title``: the figure's title."""
+    labels = labels or {}
     names = [k for k, r in by_param.items() if r["eta2"] is not None][:top]
     if not names:
         return
@@ -128,10 +132,14 @@ def influence(params: dict[str, np.ndarray], y: np.ndarray, by_param: dict, ylab
                        label="non-finite (drawn at top)")
         if finite.size and np.all(finite > 0):
             ax.set_yscale("log")
-        ax.set_xlabel(name)
+        if name in log_x:
+            ax.set_xscale("log")
+        ax.set_xlabel(labels.get(name, name))
         ax.set_ylabel(ylabel)
         ax.set_title(f"eta2 = {by_param[name]['eta2']:.2f}, Spearman rho = {by_param[name]['spearman']:+.2f}",
                      fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
     _outside_legend(fig, axes[0], markerscale=3)
     _save(fig, path)
 
@@ -157,16 +165,17 @@ def worst_cases(traj: dict, path: Path, rank_by: str | None = None):
 
 
 def all_figures(out: Path, rollouts: dict, params: dict[str, np.ndarray], rank: np.ndarray, by_param: dict,
-                traj: dict, rank_by: str):
+                traj: dict, rank_by: str, *, param_labels: dict | None = None, log_params=()):
     """metrics_hist.png, metrics_cdf.png, influence.png and (if any) worst_cases.png, from the
     rows (``metric/<name>`` arrays), the parameter columns, the ranking value per rollout (+inf:
-    failed) and the summary's influence table."""
+    failed) and the summary's influence table.  ``param_labels``: the columns' axis labels (with
+    units); ``log_params``: the columns of log-uniform draws (log axes)."""
     out = Path(out)
     panels = _series(rollouts, "metric/")
     histograms(panels, out / "metrics_hist.png")
     cdfs(panels, out / "metrics_cdf.png")
-    influence(params, np.where(np.isinf(rank), np.nan, rank), by_param,
-              f"max over joints of {metrics_lib.label(rank_by)}",
-              rollouts["metric/status"], out / "influence.png")
+    influence(params, np.where(np.isinf(rank), np.nan, rank), by_param, f"max_j {metrics_lib.label(rank_by)}",
+              rollouts["metric/status"], out / "influence.png", labels=param_labels, log_x=set(log_params),
+              title=f"The worst joint's {metrics_lib.label(rank_by)} against the most influential drawn fields")
     if traj:
         worst_cases(traj, out / "worst_cases.png", rank_by)

@@ -12,9 +12,10 @@ def _save(fig: Figure, path) -> None:
     save_figure(fig, path, dpi=120)
 
 
-def loss_curves(path, rows: dict) -> None:
-    """Training and validation loss against training rollouts spent, and the annealed eps /
-    learning rate (CMA-ES: its step size sigma) against step."""
+def loss_curves(path, rows: dict, *, smoothing: bool = True) -> None:
+    """Training and validation loss against training rollouts spent, and the learning rate
+    (CMA-ES: its step size sigma) against step, with the annealed observer eps when the tuning
+    loop smooths the observer (``smoothing``: the explicit observer; the implicit one uses no eps)."""
     fig = Figure(figsize=(9, 3.6), layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
     step = np.asarray(rows["step"])
@@ -26,9 +27,11 @@ def loss_curves(path, rows: dict) -> None:
         ax.semilogy(spent[has], val[has], "o-", label="validation (held out)")
     ax.set(xlabel="training rollouts" if "rollouts" in rows else "step", ylabel="loss", title="loss (1.0 per weight at the initial gains)")
     ax.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
-    ax2.semilogy(step, rows["eps"], label="observer eps (s)")
+    if smoothing:
+        ax2.semilogy(step, rows["eps"], label="observer eps (s)")
     ax2.semilogy(step, rows["lr"], label="learning rate (CMA-ES: sigma)")
-    ax2.set(xlabel="step", title="schedules")
+    ax2.set(xlabel="step", ylabel="eps (s), learning rate" if smoothing else "learning rate (log-gain per step)",
+            title="schedules" if smoothing else "schedule (the implicit observer uses no eps)")
     ax2.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
     _save(fig, path)
 

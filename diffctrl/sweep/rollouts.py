@@ -7,6 +7,7 @@ device, its batch axis sharded over the mesh (axis ``"batch"``).
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -38,15 +39,32 @@ def scenario_fn(sw: Sweep):
     return scenario
 
 
+TRAJECTORY_POINTS = 20000  # a worst case's trajectory: every control step up to this many samples
+
+
+def trajectory_every(n_steps: int, points: int = TRAJECTORY_POINTS) -> int:
+    """The decimation of a worst case's recorded trajectory: 1 (every control step) when the run
+    has at most ``points`` steps, else the smallest divisor of ``n_steps`` that keeps it below."""
+    s = max(1, -(-n_steps // points))
+    while n_steps % s:
+        s += 1
+    return s
+
+
 def rollout_fn(sw: Sweep, *, trajectory: bool = False):
-    """``one(index) -> (drawn values, RolloutResult)``: rollout ``index`` of the sweep, pure."""
+    """``one(index) -> (drawn values, RolloutResult)``: rollout ``index`` of the sweep, pure.
+    With ``trajectory`` the run is recorded at :func:`trajectory_every` (full resolution up to
+    :data:`TRAJECTORY_POINTS` samples), not at ``run.save_every`` (the plots' decimation)."""
     scenario = scenario_fn(sw)
     _, k_noise = _keys(sw.sim.seed)
+    loop = sw.sim.loop
+    if trajectory:
+        every = trajectory_every(loop.config.n_steps)
+        loop = loop._replace(config=dataclasses.replace(loop.config, save_every=every))
 
     def one(index):
         values, params = scenario(index)
-        return values, core.rollout(sw.sim.loop, params, jax.random.fold_in(k_noise, index),
-                                    trajectory=trajectory)
+        return values, core.rollout(loop, params, jax.random.fold_in(k_noise, index), trajectory=trajectory)
 
     return one
 
@@ -83,7 +101,7 @@ def rerun(sw: Sweep, index: int, *, devices: int = 1, trajectory: bool = False) 
 
 
 def trajectory_fn(sw: Sweep):
-    """jitted ``index -> (values, RolloutResult with trajectory)`` (sampled every run.save_every)."""
+    """jitted ``index -> (values, RolloutResult with trajectory)`` (at :func:`trajectory_every`)."""
     return jax.jit(rollout_fn(sw, trajectory=True))
 
 

@@ -118,12 +118,32 @@ def _sweep(sw, store, resume, fresh, devices, progress, plots, on_chunk):
         from diffctrl.plots import sweep as sweep_plots
 
         rank_by = sw.options["rank_by"]
-        sweep_plots.all_figures(store.out, rollouts, stats.columns(rollouts, "param/"),
-                                stats.rank_values(rollouts, rank_by), summary["influence"]["by_param"],
-                                traj, rank_by)
+        columns = stats.columns(rollouts, "param/")
+        labels, log_cols = param_labels(sw, columns)
+        sweep_plots.all_figures(store.out, rollouts, columns, stats.rank_values(rollouts, rank_by),
+                                summary["influence"]["by_param"], traj, rank_by, param_labels=labels,
+                                log_params=log_cols)
     if store:
         store.finish(summary, traj, timing)
     return SweepResult(rollouts, summary, traj, timing)
+
+
+def param_labels(sw: Sweep, columns) -> tuple[dict, set]:
+    """Axis labels of the drawn parameter columns (``plant.q0[1]`` -> "plant.q0, joint 1 (rad)",
+    the unit from the field's declaration) and the columns of log-uniform draws."""
+    from diffctrl import config as config_lib
+
+    dists = {f.path: f.dist for f in sw.spec.fields}
+    labels, log_cols = {}, set()
+    for col in columns:
+        base, _, idx = col.partition("[")
+        field = config_lib.field_schema(sw.sim.config, base)
+        unit = getattr(field, "unit", "") or ""
+        name = f"{base}, joint {idx.rstrip(']')}" if idx else base
+        labels[col] = f"{name} ({unit})" if unit else name
+        if dists.get(base) == "log_uniform":
+            log_cols.add(col)
+    return labels, log_cols
 
 
 def worst_trajectories(sw: Sweep, data: dict, summary: dict) -> dict:
