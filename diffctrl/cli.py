@@ -10,7 +10,9 @@ Messages go through :mod:`logging` (logger ``diffctrl`` and its children, e.g.
 ``logging.getLogger(__name__)`` in a job): INFO and DEBUG to stdout, WARNING and above to
 stderr as ``warning: ...`` / ``error: ...``, each once (the command's ``diffctrl`` logger does
 not propagate to the root logger, which other libraries configure).  ``-v`` shows DEBUG, ``-q`` only warnings and
-errors, ``-qq`` only errors.  This module imports no jax at import time: :func:`main` applies
+errors, ``-qq`` only errors.  A job that finishes ends with the end-to-end time (:mod:`diffctrl.walltime`: since the
+process started, imports and compiles included), unless its stdout is data (a job sets
+``args.stdout_is_data``: ``sweep --rerun``'s JSON).  This module imports no jax at import time: :func:`main` applies
 diffctrl's default XLA flags (:mod:`diffctrl.xla_flags`) before anything imports jax.
 """
 from __future__ import annotations
@@ -22,6 +24,7 @@ import signal
 import sys
 import threading
 
+from diffctrl import walltime  # noqa: I001  (first: the clock of the end-to-end time)
 import diffctrl
 from diffctrl import xla_flags
 from diffctrl.errors import ConfigError, UserError
@@ -126,7 +129,10 @@ def main(argv=None) -> int:
 
             for spec in args.plugin:
                 kinds.load_plugin(spec)
-        return int(modules[args.job].main(args) or 0)
+        rc = int(modules[args.job].main(args) or 0)
+        if not getattr(args, "stdout_is_data", False):  # a job that printed data (sweep --rerun's JSON) sets it
+            log.info("%s", walltime.end_to_end())  # the whole wait, not only the rollouts'
+        return rc
     except USER_ERRORS as exc:
         log.error("%s", exc)
         return 2

@@ -26,7 +26,7 @@ import argparse
 import tempfile
 from typing import Any, NamedTuple
 
-from diffctrl import xla_flags
+from diffctrl import walltime, xla_flags
 
 xla_flags.apply_defaults()  # the CLI's XLA flags, before jax is imported
 
@@ -128,3 +128,4 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    print(walltime.end_to_end())  # the whole wait: imports, compiles, runs

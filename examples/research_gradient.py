@@ -7,12 +7,12 @@ observer and reference, wraps the controller, wires its own loop with ``diffctrl
 differentiates the steady RMS error with respect to k_d (per joint) and compares the gradient
 with central differences (``diffctrl.check_grad``), then takes a few gradient steps on k_d.
 
-    python examples/research_gradient.py          # 2 s at dt = 1e-4, float64 (31 s CPU time, measured on a loaded machine)
+    python examples/research_gradient.py          # 2 s at dt = 1e-4, float64
     python examples/research_gradient.py --tiny   # 0.3 s at dt = 1e-3 (the test)
 """
 import argparse
 
-from diffctrl import xla_flags
+from diffctrl import walltime, xla_flags
 
 xla_flags.apply_defaults()  # the CLI's XLA flags, before jax is imported
 
@@ -81,3 +81,4 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    print(walltime.end_to_end())  # the whole wait: imports, compiles, runs

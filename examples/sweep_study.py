@@ -6,12 +6,12 @@ short horizon and a coarse step, in memory, and prints the status counts, the sp
 steady-state error and which drawn field explains most of it.  The same sweep at full size,
 resumable and with figures: ``diffctrl sweep --config configs/sweep_two_link.toml``.
 
-    python examples/sweep_study.py            # 64 rollouts of 2 s at dt = 5e-4 (8 s CPU time, measured on a loaded machine)
+    python examples/sweep_study.py            # 64 rollouts of 2 s at dt = 5e-4
     python examples/sweep_study.py --tiny     # 8 rollouts of 0.3 s (the test)
 """
 import argparse
 
-from diffctrl import xla_flags
+from diffctrl import walltime, xla_flags
 
 xla_flags.apply_defaults()  # the CLI's XLA flags, before jax is imported
 
@@ -50,3 +50,4 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    print(walltime.end_to_end())  # the whole wait: imports, compiles, runs

@@ -6,12 +6,12 @@ Adam on log-gains, the exact implicit loop) as one descent with a short horizon,
 and few steps.  The same at full size, checkpointed and resumable:
 ``diffctrl tune --config configs/tune_two_link.toml`` (see docs/tuning.md).
 
-    python examples/tune_gains.py            # 10 steps x 4 scenarios of 1 s (23 s CPU time, measured on a loaded machine)
+    python examples/tune_gains.py            # 10 steps x 4 scenarios of 1 s
     python examples/tune_gains.py --tiny     # 2 steps x 2 scenarios of 0.3 s (the test)
 """
 import argparse
 
-from diffctrl import xla_flags
+from diffctrl import walltime, xla_flags
 
 xla_flags.apply_defaults()  # the CLI's XLA flags, before jax is imported
 
@@ -56,3 +56,4 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    print(walltime.end_to_end())  # the whole wait: imports, compiles, runs

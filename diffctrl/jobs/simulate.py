@@ -74,7 +74,7 @@ def print_metrics(p: dict):
                        ("k_a", "bound k_a (rad)"), ("tau_peak", "peak |tau| (N.m)")]:
         log.info(f"{label:28s}" + "".join(f"{io.fmt(v, '14.6g', '—'):>14s}" for v in p[key]))
     log.info(f"status: {p['status']}   constraint violated: {p['constraint_violated']}   "
-          f"wall time: {p['wall_time_s']:.1f} s")
+             f"rollout: {p['wall_time_s']:.1f} s (compile + run; the whole wait is the last line)")
     note = io.divergence_note(p)
     if note:
         log.info(note)

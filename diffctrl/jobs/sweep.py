@@ -52,6 +52,7 @@ def main(args) -> int:
     out = Path(args.out) if args.out else Path("results") / Path(args.config).stem
 
     if args.rerun is not None:
+        args.stdout_is_data = True  # the JSON alone on stdout (no end-to-end line after it)
         return _rerun(sw, args.rerun, out, args.devices)
 
     res = sweeps.sweep(sw, out, resume=args.resume, fresh=args.fresh, devices=args.devices,
