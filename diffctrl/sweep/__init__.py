@@ -57,7 +57,8 @@ first: a damaged one is removed with a warning and recomputed.
 The package: :mod:`~diffctrl.sweep.spec` (validation), :mod:`~diffctrl.sweep.rollouts` (rollouts
 by index, the device mesh), :mod:`~diffctrl.sweep.store` (the chunk store, via
 :class:`diffctrl.io.RunFolder`), :mod:`~diffctrl.sweep.summary` (NumPy statistics) and
-:mod:`~diffctrl.sweep.run` (the driver).
+:mod:`~diffctrl.sweep.run` (the driver) and :mod:`~diffctrl.sweep.results` (a finished sweep's rows as
+labelled arrays: ``load_results(out)``, also ``load(out)`` on a folder).
 """
 from __future__ import annotations
 
@@ -67,10 +68,11 @@ from diffctrl.sweep.spec import (ALWAYS_KEPT, DEFAULT_METRICS, FORMAT, QUANTILES
                                  SWEEP, Sweep, fingerprint, from_raw, identity, load, results_config)
 from diffctrl.sweep.summary import (columns, influence, rank_values, stats, summarize, worst_indices)
 from diffctrl.sweep.store import Store, rerun_report, stored_rollout
+from diffctrl.sweep.results import SweepData, load_results
 
 __all__ = [
     "ALWAYS_KEPT", "DEFAULT_METRICS", "FORMAT", "QUANTILES", "RUNTIME_KEYS", "Rerun", "SATURATION_LEVELS", "SWEEP",
-    "Store", "Sweep", "SweepResult", "chunk_fn", "columns", "device_mesh", "fingerprint", "from_raw", "identity",
-    "influence", "load", "rank_values", "rerun", "rerun_report", "results_config", "rollout_fn", "scenario_fn", "spans", "stats",
+    "Store", "Sweep", "SweepData", "SweepResult", "chunk_fn", "columns", "device_mesh", "fingerprint", "from_raw", "identity",
+    "influence", "load", "load_results", "rank_values", "rerun", "rerun_report", "results_config", "rollout_fn", "scenario_fn", "spans", "stats",
     "stored_rollout", "summarize", "sweep", "trajectory_fn", "worst_indices", "worst_trajectories",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -51,8 +52,17 @@ class SweepResult(NamedTuple):
 
 
 
-def load(path=None, overrides: list[str] | None = None) -> Sweep:
-    """Read a sweep config (TOML with a [sweep] section) and validate it."""
+def load(path=None, overrides: list[str] | None = None):
+    """Read a sweep config (TOML with a [sweep] section) and validate it -> :class:`Sweep`.
+    ``path`` a folder (a finished sweep's ``--out``): its results instead, as labelled arrays
+    (:func:`diffctrl.sweep.results.load_results` -> ``SweepData``)."""
+    if path is not None and Path(path).is_dir():
+        from diffctrl.errors import UserError
+        from diffctrl.sweep.results import load_results
+
+        if overrides:
+            raise UserError(f"diffctrl.sweep.load({str(path)!r}): a results folder takes no overrides")
+        return load_results(path)
     return from_raw(config_lib.load_raw(path, overrides))
 
 

@@ -40,31 +40,27 @@ def stats(x: np.ndarray) -> dict:
     return out
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks 0..n-1, ties sharing their mean rank."""
-    order = np.argsort(x, kind="stable")
-    _, first, counts = np.unique(x[order], return_index=True, return_counts=True)
-    r = np.empty(len(x))
-    r[order] = np.repeat(first + (counts - 1) / 2.0, counts)
-    return r
-
-
 def influence(x: np.ndarray, y: np.ndarray, bins: int = 10) -> dict:
     """How much parameter column ``x`` drives ``y`` (+inf allowed: a failure ranks worst).
 
-    ``spearman``: rank correlation (monotone effects, with their sign).  ``eta2``: correlation
-    ratio of the ranks of y over the ``bins`` quantile bins of x, Var(E[rank y | bin]) /
-    Var(rank y), which also catches non-monotone effects (bias ~ (bins - 1) / n).  None where
-    undefined (fewer than 3 rows, or a constant column).
+    ``spearman``: rank correlation (monotone effects, with their sign), ``scipy.stats.spearmanr``
+    (ties share their mean rank).  ``eta2``: correlation ratio of the ranks of y over the
+    ``bins`` quantile bins of x, Var(E[rank y | bin]) / Var(rank y) = SS_between / SS_total of a
+    one-way ANOVA of the ranks (``scipy.stats.rankdata``), which also catches non-monotone effects
+    (bias ~ (bins - 1) / n); computed from the sums directly, as ``scipy.stats.f_oneway``'s F is
+    undefined for bins of one row.  None where undefined (fewer than 3 rows, or a constant column).
     """
+    from scipy import stats as sps
+
     ok = ~np.isnan(x) & ~np.isnan(y)
     if ok.sum() < 3:
         return {"spearman": None, "eta2": None}
-    rx, ry = _ranks(x[ok]), _ranks(y[ok])
-    if rx.std() == 0 or ry.std() == 0:
+    xo, yo = x[ok], y[ok]
+    if np.all(xo == xo[0]) or np.all(yo == yo[0]):
         return {"spearman": None, "eta2": None}
+    rho = sps.spearmanr(xo, yo).statistic
+    rx, ry = sps.rankdata(xo) - 1.0, sps.rankdata(yo) - 1.0  # ranks 0..n-1
     dy = ry - ry.mean()
-    rho = np.mean((rx - rx.mean()) * dy) / (rx.std() * ry.std())
     b = np.minimum((rx * bins / len(rx)).astype(int), bins - 1)
     counts = np.bincount(b, minlength=bins)
     means = np.bincount(b, weights=dy, minlength=bins) / np.maximum(counts, 1)
