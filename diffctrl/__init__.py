@@ -45,6 +45,7 @@ _ATTRS = {
     "validate": ("diffctrl.config", "validate"),
     "register_controller": ("diffctrl.config.kinds", "register_controller"),
     "register_plant": ("diffctrl.config.kinds", "register_plant"),
+    "extend_controller": ("diffctrl.config.kinds", "extend_controller"),
     "check_grad": ("diffctrl.gradcheck", "check_grad"),
     "GradCheckError": ("diffctrl.gradcheck", "GradCheckError"),
     "GradReport": ("diffctrl.gradcheck", "GradReport"),

@@ -213,3 +213,32 @@ def test_sweep_tune_and_compare_tuned(plugin, tmp_path):
     rows = {r["method"]: r for r in json.loads((tmp_path / "cmp" / "table.json").read_text())["rows"]}
     assert set(rows["mine"]["tuned_gains"]) == set(rows["mine"]["fields"])
     assert "controller.Kp" in rows["mine"]["fields"]
+
+
+def with_damping(controller):
+    """examples/research_gradient.py's idea: the BLF's torque minus k_d (q̂̇ − ẋ_d)."""
+    def step(params, state, inputs):
+        state, tau = controller.step(params.inner, state, inputs)
+        return state, tau - params.k_d * (inputs.obs.qd_hat - inputs.ref.xd_dot)
+    return diffctrl.Component(lambda params: controller.init(params.inner), step)
+
+
+def test_a_wrapped_component_becomes_a_kind_every_tool_takes():
+    """diffctrl.extend_controller turns research_gradient's hand-wired loop into a kind: k_d = 0
+    is the BLF exactly, k_d is a traceable (sweepable, tunable) field, k_a stays the bound."""
+    from diffctrl.spec import Field
+
+    kind = diffctrl.extend_controller("blf_damped", "blf", {"k_d": Field("vec", 0.0, ge=0, unit="N·m·s/rad")},
+                                      with_damping)
+    assert kind.bound == "k_a" and set(kind.fields) == {"kind", "k_a", "k1", "K", "compensate_disturbance", "k_d"}
+    short = ["run.horizon=0.4", "run.steady_start=0.2", "run.save_every=1"]
+    damped = diffctrl.load_config(None, short + ["controller.kind='blf_damped'"])
+    plain = diffctrl.load_config(None, short)
+    assert damped.config["task"] == plain.config["task"]  # the task still follows k_a
+    build = diffctrl.param_builder(damped.config, ["controller.k_d", "controller.k1"])
+    f = jax.jit(lambda k_d: diffctrl.rollout(damped.loop, build({"controller.k_d": k_d, "controller.k1": 100.0})).metrics)
+    a = jax.jit(lambda p: diffctrl.rollout(plain.loop, p).metrics)(plain.params)
+    np.testing.assert_allclose(np.asarray(f(0.0)["mae_deg"]), np.asarray(a["mae_deg"]), rtol=1e-5)  # another program
+    assert not np.allclose(np.asarray(f(5.0)["mae_deg"]), np.asarray(a["mae_deg"]))
+    with pytest.raises(UserError, match="field 'k1' is already one of 'blf''s"):
+        diffctrl.extend_controller("blf_bad", "blf", {"k1": Field("vec", 1.0)}, with_damping)

@@ -102,6 +102,48 @@ def register_plant(name: str, kind) -> PlantKind:
     return register("plant", name, kind)
 
 
+def _moved(f: Field, paths: tuple) -> Field:
+    """``f`` with its params-pytree paths replaced (a copy: Field is immutable)."""
+    kw = dict(choices=f.choices, unit=f.unit, doc=f.doc, static=f.static, tunable=f.tunable,
+              param=(paths[0] if len(paths) == 1 else paths) if paths else None)
+    if f.lo is not None:
+        kw["gt" if f.lo_open else "ge"] = f.lo
+    if f.hi is not None:
+        kw["lt" if f.hi_open else "le"] = f.hi
+    return Field(f.kind, f.default, **kw)
+
+
+def extend_controller(name: str, base: str, fields: dict, wrap) -> ControllerKind:
+    """Register controller kind ``name``: the kind ``base`` (e.g. "blf") wrapped by research code
+    of your own, with extra config fields, so that a loop you would otherwise wire by hand
+    (``make_loop`` with a wrapped component) runs in every tool (simulate, sweep, tune, compare).
+
+    ``fields``: the extra fields (key -> :class:`~diffctrl.spec.Field`, each filling the params
+    leaf of its key).  ``wrap(component) -> component``: the wrapped controller; its ``step``
+    gets params with ``.inner`` (the base kind's params) and one attribute per extra field.  The
+    base's fields, bound (k_a), checks and nominal model are kept.  Raises UserError (one line).
+    """
+    from typing import Any, NamedTuple  # noqa: F401  (NamedTuple's functional form below)
+
+    inner = controller_kind(base)
+    clash = sorted(set(fields) & set(inner.fields))
+    if clash:
+        raise UserError(f"extend_controller({name!r}, {base!r}, ...): field {clash[0]!r} is already one of {base!r}'s")
+    if inner.params_type is None:
+        raise UserError(f"extend_controller({name!r}, {base!r}, ...): {base!r} declares no params_type")
+    params_type = NamedTuple(f"{name.title().replace('_', '')}Params",
+                             [("inner", inner.params_type), *[(k, Any) for k in fields]])
+    moved = {k: _moved(f, tuple(f"inner.{p}" for p in f.paths(k))) if k != "kind" else f
+             for k, f in inner.fields.items()}
+
+    def derive(v, ctx):
+        return {f"inner.{p}": x for p, x in (inner.derive(v, ctx) if inner.derive else {}).items()}
+
+    kind = ControllerKind(fields={**moved, **fields}, params_type=params_type, derive=derive,
+                          make=lambda sec, ctx: wrap(inner.make(sec, ctx)), finish=inner.finish, bound=inner.bound)
+    return register("controller", name, kind)
+
+
 def registered(section: str) -> dict[str, object]:
     """The kinds of ``section`` registered from outside the package (name -> kind)."""
     return dict(_registered[section])
