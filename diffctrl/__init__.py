@@ -43,13 +43,16 @@ _ATTRS = {
     "load_config": ("diffctrl.config", "load"),
     "param_builder": ("diffctrl.config", "param_builder"),
     "validate": ("diffctrl.config", "validate"),
+    "register_controller": ("diffctrl.config.kinds", "register_controller"),
+    "register_plant": ("diffctrl.config.kinds", "register_plant"),
+    "extend_controller": ("diffctrl.config.kinds", "extend_controller"),
     "check_grad": ("diffctrl.gradcheck", "check_grad"),
     "GradCheckError": ("diffctrl.gradcheck", "GradCheckError"),
     "GradReport": ("diffctrl.gradcheck", "GradReport"),
     "linearize": ("diffctrl.linear", "linearize"),
 }
 _MODULES = ("actuators", "config", "controllers", "core", "disturbances", "gradcheck", "metrics",
-            "observers", "plants", "references", "scenarios", "sweep", "tune", "compare", "io", "runner",
+            "observers", "optim", "plants", "references", "scenarios", "sweep", "tune", "compare", "io", "runner",
             "errors", "spec", "memory", "timebase", "xla_flags", "linear", "stability", "analysis")
 
 _PACKAGES = ("controllers", "observers", "plants")

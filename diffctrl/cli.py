@@ -8,8 +8,11 @@ Ctrl-C (temporary files removed).
 
 Messages go through :mod:`logging` (logger ``diffctrl`` and its children, e.g.
 ``logging.getLogger(__name__)`` in a job): INFO and DEBUG to stdout, WARNING and above to
-stderr as ``warning: ...`` / ``error: ...``.  ``-v`` shows DEBUG, ``-q`` only warnings and
-errors, ``-qq`` only errors.  This module imports no jax at import time: :func:`main` applies
+stderr as ``warning: ...`` / ``error: ...``, each once (the command's ``diffctrl`` logger does
+not propagate to the root logger, which other libraries configure).  ``-v`` shows DEBUG, ``-q`` only warnings and
+errors, ``-qq`` only errors.  A job that finishes ends with the end-to-end time (:mod:`diffctrl.walltime`: since the
+process started, imports and compiles included), unless its stdout is data (a job sets
+``args.stdout_is_data``: ``sweep --rerun``'s JSON).  This module imports no jax at import time: :func:`main` applies
 diffctrl's default XLA flags (:mod:`diffctrl.xla_flags`) before anything imports jax.
 """
 from __future__ import annotations
@@ -21,6 +24,7 @@ import signal
 import sys
 import threading
 
+from diffctrl import walltime  # noqa: I001  (first: the clock of the end-to-end time)
 import diffctrl
 from diffctrl import xla_flags
 from diffctrl.errors import ConfigError, UserError
@@ -72,6 +76,10 @@ def setup_logging(verbosity: int = 0) -> logging.Logger:
         log.removeHandler(h)
     log.addHandler(_Handler())
     log.setLevel(level)
+    # One line per message: a library that logs at import through the module-level logging.info
+    # (mujoco_mjx does) configures the root logger (logging.basicConfig), which would print every
+    # diffctrl record a second time ("INFO:diffctrl.jobs...:...") if they propagated to it.
+    log.propagate = False
     return log
 
 
@@ -92,6 +100,9 @@ def main(argv=None) -> int:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more messages (debug)")
     parser.add_argument("-q", "--quiet", action="count", default=0,
                         help="fewer messages: -q warnings and errors only, -qq errors only")
+    parser.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                        help="import a module (a name on sys.path or a .py file) that registers a controller "
+                             "or plant kind of its own (docs/own-controller.md); repeatable")
     sub = parser.add_subparsers(dest="job", metavar="JOB")
     sub.required = True
     modules = {}
@@ -114,7 +125,15 @@ def main(argv=None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
-        return int(modules[args.job].main(args) or 0)
+        if args.plugin:
+            from diffctrl.config import kinds
+
+            for spec in args.plugin:
+                kinds.load_plugin(spec)
+        rc = int(modules[args.job].main(args) or 0)
+        if not getattr(args, "stdout_is_data", False):  # a job that printed data (sweep --rerun's JSON) sets it
+            log.info("%s", walltime.end_to_end())  # the whole wait, not only the rollouts'
+        return rc
     except USER_ERRORS as exc:
         log.error("%s", exc)
         return 2

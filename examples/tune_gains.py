@@ -12,7 +12,7 @@ same at full size, checkpointed and resumable: ``diffctrl tune --config tune_two
 """
 import argparse
 
-from diffctrl import xla_flags
+from diffctrl import walltime, xla_flags
 
 xla_flags.apply_defaults()  # the CLI's XLA flags, before jax is imported
 
@@ -54,3 +54,4 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    print(walltime.end_to_end())  # the whole wait: imports, compiles, runs
