@@ -35,6 +35,7 @@ from diffctrl.provenance import provenance  # noqa: E402
 from diffctrl.tune import loss as loss_lib  # noqa: E402
 from diffctrl.tune.lm import LM  # noqa: E402
 
+WINDOW = 2.0  # s of start-up recorded and drawn
 SMOKE = ["tune.batch=2", "tune.val_batch=0", "tune.eval_batch=0", "tune.run.horizon=0.4", "tune.run.steady_start=0.2",
          "run.horizon=0.4", "run.steady_start=0.2"]
 
@@ -101,7 +102,7 @@ def main() -> int:
     for name, t in (("before", t_ok), ("after", t_bad)):
         mt, tr = jax.device_get(run(jnp.asarray(x0 + t * d, p.dtype), jax.tree.map(lambda a: a[i], vals), keys[i]))
         tt = np.asarray(tr.t)
-        early = tt < 0.6
+        early = tt < WINDOW
         sides[name] = {
             "t_along": float(t), "status": int(mt["status"]), "first_nonfinite_t": float(mt["first_nonfinite_t"]),
             "max_obs_qd_err_start": float(np.nanmax(np.abs(np.asarray(tr.qd_hat) - np.asarray(tr.qd))[early])),
@@ -113,7 +114,7 @@ def main() -> int:
         }
         s = sides[name]
         print(f"\n{name} the cliff (t = {t:.3f} along the LM step), training scenario {i}: status {s['status']}, "
-              f"max |qd_hat - qd| over t < 0.6 s {s['max_obs_qd_err_start']:.3g} rad/s, max |q_hat - q| "
+              f"max |qd_hat - qd| over t < {WINDOW} s {s['max_obs_qd_err_start']:.3g} rad/s, max |q_hat - q| "
               f"{s['max_obs_q_err_start']:.3g} rad, saturated {100 * s['saturated_frac_first_0.3s']:.0f} % of t < 0.3 s, "
               f"first non-finite t {s['first_nonfinite_t']:.3f} s")
     result = {**provenance(cfg, cfg["run"]["seed"], smoke=args.smoke), "fields_order": names,
@@ -130,7 +131,7 @@ def _figure(path, r):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    fig, ax = plt.subplots(2, 3, figsize=(15, 7))
     a = ax[0, 0]
     a.plot(r["lm_slice"]["t"], r["lm_slice"]["loss"], "o-", label="training loss")
     a2 = a.twinx()
@@ -139,23 +140,27 @@ def _figure(path, r):
     a.set_ylabel("training loss (1 = starting gains)")
     a2.set_ylabel("ok rollouts", color="tab:red")
     a.set_title("along the first LM step")
-    a = ax[0, 1]
-    for k in r["fields_order"]:
-        a.plot(r["field_slices"]["offset"], np.minimum(r["field_slices"][k]["loss"], 10.0), label=k)
-    a.set_xlabel("log-gain offset from the start (one field)")
-    a.set_ylabel("training loss")
-    a.set_yscale("log")
-    a.set_title("one field at a time")
-    a.legend(fontsize=7)
-    for col, (key, lab) in enumerate((("e", "tracking error q - x_d (deg)"), ("qd_err", "observer velocity error (rad/s)"))):
+    for a, group in ((ax[0, 1], ("controller.K", "controller.k1", "observer.ndo_c1", "observer.ndo_c2")),
+                     (ax[0, 2], ("observer.l1", "observer.l2", "observer.l3", "observer.lipschitz"))):
+        for k in group:
+            a.plot(r["field_slices"]["offset"], r["field_slices"][k]["loss"], label=k)
+        a.set_xlabel("log-gain offset from the start (one field)")
+        a.set_ylabel("training loss (10 = every rollout failed)")
+        a.set_yscale("log")
+        a.set_title("one field at a time")
+        a.legend(fontsize=7)
+    for col, (key, lab, scale) in enumerate((("e", "tracking error q1 - x_d1 (deg)", 180 / np.pi),
+                                             ("qd_err", "observer velocity error, joint 1 (rad/s)", 1.0),
+                                             ("tau_cmd", "commanded torque, joint 1 (N·m)", 1.0))):
         a = ax[1, col]
         for side, style in (("before", "-"), ("after", "--")):
             tr = r["sides"][side]["trajectory"]
-            y = np.asarray(tr[key], np.float64) * (180 / np.pi if key == "e" else 1.0)
-            a.plot(tr["t"], y[:, 0], style, label=f"{side} the cliff, joint 1")
+            y = np.asarray(tr[key], np.float64) * scale
+            a.plot(tr["t"], np.clip(y[:, 0], -1e3, 1e3), style, label=f"{side} the cliff (t = {r['sides'][side]['t_along']:.3f})")
         a.set_xlabel("t (s)")
         a.set_ylabel(lab)
-        a.set_yscale("symlog", linthresh=1.0)
+        if key != "tau_cmd":
+            a.set_yscale("symlog", linthresh=1e-2)
         a.legend(fontsize=7)
     fig.suptitle("The start-up cliff of tune_two_link.toml (training scenario %d)" % r["scenario"])
     fig.tight_layout()
