@@ -123,13 +123,12 @@ class LM(Method):
         """The smallest step (trials only, Jacobian reused): what ``tune.budget`` is checked against."""
         return dict(problem.settings.lm)["trials"] * problem.settings.batch
 
-    def __init__(self, problem: Problem, scales: dict, n_steps: int, budget: int | None = None):
+    def __init__(self, problem: Problem, scales: dict, n_steps: int):
         super().__init__(problem, scales, n_steps)
         o = dict(problem.settings.lm)
         self.opts = o
         self.batch = problem.settings.batch
         self.cost = self.step_cost(problem)
-        self.budget = problem.settings.total_budget() if budget is None else budget
         self.normal = make_normal_equations(problem, self.scales, o["stride"])
         self.fitness, self.unravel = make_fitness(problem, self.scales)
         self.x0 = np.asarray(ravel_pytree(problem.initial_theta())[0], np.float64)
@@ -144,7 +143,8 @@ class LM(Method):
         self._template = {
             "x": x, "loss": np.asarray(np.inf), "L": np.asarray(np.inf), "n_ok": np.asarray(-1, np.int64),
             "H": np.zeros((d, d)), "g": np.zeros(d), "have_J": np.asarray(False),
-            "mu": np.asarray(float(self.opts["mu0"])), "radius": np.asarray(float(self.opts["max_step"])), "dirs": np.zeros((m, d)), "n_dirs": np.asarray(0, np.int64),
+            "mu": np.asarray(float(self.opts["mu0"])), "radius": np.asarray(float(self.opts["max_step"])),
+            "dirs": np.zeros((m, d)), "n_dirs": np.asarray(0, np.int64),
             "steps": np.asarray(0, np.int64), "rollouts": np.asarray(0, np.int64),
             "jacobians": np.asarray(0, np.int64), "accepted": np.asarray(0, np.int64),
             "rejected": np.asarray(0, np.int64), "cliffs": np.asarray(0, np.int64),
@@ -288,7 +288,7 @@ class CMAESLM(Method):
         es_cost = CMAES.step_cost(problem)
         self.es = CMAES(problem, scales, max(int(share * budget) // es_cost, 1))
         rest = budget - self.es.n_steps * es_cost
-        self.lm = LM(problem, scales, max(rest // LM.step_cost(problem), 1), budget=rest)
+        self.lm = LM(problem, scales, max(rest // LM.step_cost(problem), 1))
         if rest < self.lm.cost + self.lm.batch:
             raise ConfigError(f"tune.budget = {budget} leaves {rest} rollouts after CMA-ES's share "
                               f"(tune.lm.global_budget = {share}): below one LM step ({self.lm.cost + self.lm.batch})")
