@@ -26,7 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffctrl import references  # noqa: E402
-from diffctrl.jobs.common import write_bytes  # noqa: E402
+from diffctrl.io import write_bytes  # noqa: E402
 from diffctrl.observers import levant, levant_implicit as li  # noqa: E402
 
 GAINS = (10.0, 15.0, 15.0)  # the paper's l1, l2, l3 (Eq. (52))
