@@ -50,3 +50,17 @@ def x64_module():
 def short_sim(*overrides, base=SHORT, path=None):
     """The paper case on a short horizon / coarse step (small compiles), plus overrides."""
     return config.load(path, list(base) + list(overrides))
+
+
+@pytest.fixture(autouse=True)
+def _diffctrl_logger_restored():
+    """Each test sees the ``diffctrl`` logger as it found it: a CLI test's ``setup_logging``
+    (a stdout handler, INFO) must not make a later in-process library call print its notes."""
+    import logging
+
+    log = logging.getLogger("diffctrl")
+    handlers, level, propagate = list(log.handlers), log.level, log.propagate
+    yield
+    log.handlers[:] = handlers
+    log.setLevel(level)
+    log.propagate = propagate
