@@ -138,6 +138,16 @@ def test_tune_figures(out):
     assert_png(out / "tracking.png")
 
 
+def test_tune_tracking_figure_has_a_column_per_joint(out):
+    """A six-joint arm (the JAKA tune job) gets six columns, each joint its own limit line."""
+    six = lambda s: trajectory(s)._replace(**{k: np.tile(v, (1, 3)) for k, v in trajectory(s)._asdict().items()
+                                             if np.ndim(v) == 2})
+    tune_plots.tracking(out / "tracking6.png", six(1.0), six(0.3), 1.0, tau_max=[150.0] * 3 + [28.0] * 3)
+    tune_plots.tracking(out / "tracking2.png", trajectory(), trajectory(0.3), 1.0)
+    assert_png(out / "tracking6.png")
+    assert mpimg.imread(out / "tracking6.png").shape[1] > 2.5 * mpimg.imread(out / "tracking2.png").shape[1]
+
+
 def test_sweep_figures(out):
     rng = np.random.default_rng(0)
     n = 200

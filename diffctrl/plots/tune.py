@@ -60,8 +60,9 @@ def tracking(path, before, after, steady_start: float, labels=("paper gains", "t
     """Tracking error (deg) and commanded torque (N·m) of two trajectories (core.StepRecord).
     Both axes are scaled to the steady-state window so the start-up transient does not hide it;
     a note in the panel gives the clipped start-up peak.  ``tau_max``: dotted ±limit lines."""
-    fig = Figure(figsize=(10, 6.4), layout="constrained")
-    axes = fig.subplots(2, 2, sharex=True)
+    n = np.asarray(before.q).shape[1]  # one column per joint (2 for the 2-DOF arm, 6 for the JAKA)
+    fig = Figure(figsize=(5 * n, 6.4), layout="constrained")
+    axes = fig.subplots(2, n, sharex=True, squeeze=False)
     t = np.asarray(before.t)
     errs, taus = [], []
     for traj, label, ls in zip((before, after), labels, ("-", "--")):
