@@ -1,4 +1,5 @@
 import atexit
+import logging
 import os
 import shutil
 import tempfile
@@ -52,15 +53,15 @@ def short_sim(*overrides, base=SHORT, path=None):
     return config.load(path, list(base) + list(overrides))
 
 
-@pytest.fixture(autouse=True)
-def _diffctrl_logger_restored():
-    """Each test sees the ``diffctrl`` logger as it found it: a CLI test's ``setup_logging``
-    (a stdout handler, INFO) must not make a later in-process library call print its notes."""
-    import logging
+_LOG = logging.getLogger("diffctrl")
+_LOG_PRISTINE = (list(_LOG.handlers), _LOG.level, _LOG.propagate)  # before any test ran the CLI
 
-    log = logging.getLogger("diffctrl")
-    handlers, level, propagate = list(log.handlers), log.level, log.propagate
+
+@pytest.fixture(autouse=True)
+def _diffctrl_logger_pristine():
+    """Each test starts with the ``diffctrl`` logger as a library user has it: a CLI run of an
+    earlier test or of a module fixture (``setup_logging``: a stdout handler, INFO) must not make
+    a later in-process library call print its notes."""
+    _LOG.handlers[:], level, _LOG.propagate = list(_LOG_PRISTINE[0]), _LOG_PRISTINE[1], _LOG_PRISTINE[2]
+    _LOG.setLevel(level)
     yield
-    log.handlers[:] = handlers
-    log.setLevel(level)
-    log.propagate = propagate
