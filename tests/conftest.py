@@ -1,4 +1,5 @@
 import atexit
+import logging
 import os
 import shutil
 import tempfile
@@ -50,3 +51,17 @@ def x64_module():
 def short_sim(*overrides, base=SHORT, path=None):
     """The paper case on a short horizon / coarse step (small compiles), plus overrides."""
     return config.load(path, list(base) + list(overrides))
+
+
+_LOG = logging.getLogger("diffctrl")
+_LOG_PRISTINE = (list(_LOG.handlers), _LOG.level, _LOG.propagate)  # before any test ran the CLI
+
+
+@pytest.fixture(autouse=True)
+def _diffctrl_logger_pristine():
+    """Each test starts with the ``diffctrl`` logger as a library user has it: a CLI run of an
+    earlier test or of a module fixture (``setup_logging``: a stdout handler, INFO) must not make
+    a later in-process library call print its notes."""
+    _LOG.handlers[:], level, _LOG.propagate = list(_LOG_PRISTINE[0]), _LOG_PRISTINE[1], _LOG_PRISTINE[2]
+    _LOG.setLevel(level)
+    yield
