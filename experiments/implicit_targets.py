@@ -32,7 +32,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffctrl import config, core  # noqa: E402
-from diffctrl.jobs import common  # noqa: E402
+from diffctrl import runner as common  # noqa: E402
 
 GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.ndo_c1", "observer.ndo_c2",
          "controller.k1", "controller.K"]

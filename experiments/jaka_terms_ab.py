@@ -5,6 +5,7 @@ time per call, all cases interleaved, best of 7.
 
     python experiments/jaka_terms_ab.py [BATCH]
 """
+import argparse
 import sys
 from pathlib import Path
 
@@ -35,7 +36,9 @@ def g_apart(p, q, qd, v):
 
 
 def main():
-    B = int(sys.argv[1]) if len(sys.argv) > 1 else 256
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("batch", nargs="?", type=int, default=256, help="rollouts per call (default 256)")
+    B = ap.parse_args().batch
     rng = np.random.default_rng(0)
     q, qd, v = (jnp.asarray(rng.uniform(-1, 1, (B, 6)), jnp.float32) for _ in range(3))
     P = pj.bcast(mjx_arm.scaled_inertia(22.0, jnp.float32), B)

@@ -37,7 +37,7 @@ from diffctrl.tune.lm import LM  # noqa: E402
 
 WINDOW = 2.0  # s of start-up recorded and drawn
 SMOKE = ["tune.batch=2", "tune.val_batch=0", "tune.eval_batch=0", "tune.run.horizon=0.4", "tune.run.steady_start=0.2",
-         "run.horizon=0.4", "run.steady_start=0.2"]
+         "run.horizon=0.4", "run.steady_start=0.2", "task.track_tol_deg=360.0"]  # the window holds start-up
 
 
 def main() -> int:

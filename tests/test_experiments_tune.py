@@ -1,6 +1,6 @@
 """The tuner's experiment scripts run: experiments/tune_cliff.py in its smoke mode (tiny rollouts:
 its slices start at the starting gains' loss, 1.0 by normalisation, and its JSON carries
-provenance), the others' --help (they take minutes at full size)."""
+provenance); every script's --help: tests/test_experiments.py."""
 import json
 import subprocess
 import sys
@@ -25,8 +25,3 @@ def test_tune_cliff_smoke(tmp_path):
     assert d["fields_order"] == sorted(d["fields_order"]) and {"git", "versions", "config", "seed"} <= set(d)
     assert (tmp_path / "tune_cliff.png").stat().st_size > 0
 
-
-@pytest.mark.parametrize("script", ["tune_seeds.py", "lm_optimistix.py"])
-def test_help(script):
-    r = run(f"experiments/{script}", "--help")
-    assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]

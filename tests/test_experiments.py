@@ -1,0 +1,42 @@
+"""Every script under experiments/ runs: each one's ``--help`` in one child process (the
+measurements take minutes to hours at full size; their smoke modes are tested next to the code
+they measure).  The modules the scripts import (a case list, a part of the GPU suite, the NumPy
+reference loop) are named here and must not be scripts."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULES = {"bad_inputs_cases.py", "gpu_cli_parts.py", "gpu_parts.py", "numpy_loop.py"}  # imported, not run
+DRIVER = r'''
+import contextlib, io, json, runpy, sys, traceback
+out = {}
+for path in sys.argv[1:]:
+    sys.argv, buf = [path, "--help"], io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            runpy.run_path(path, run_name="__main__")
+        out[path] = "ran without exiting"
+    except SystemExit as e:
+        out[path] = "ok" if e.code in (0, None) and "usage:" in buf.getvalue() else f"exit {e.code}"
+    except BaseException:
+        out[path] = traceback.format_exc()[-600:]
+print(json.dumps(out))
+'''
+
+
+def test_every_experiment_script_has_a_working_help():
+    scripts = sorted(p for p in (ROOT / "experiments").glob("*.py") if p.name not in MODULES)
+    assert len(scripts) > 20 and all((ROOT / "experiments" / m).exists() for m in MODULES)
+    r = subprocess.run([sys.executable, "-c", DRIVER, *map(str, scripts)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert {Path(k).name: v for k, v in got.items() if v != "ok"} == {}
+
+
+def test_shell_scripts_parse():
+    for path in sorted((ROOT / "experiments").glob("*.sh")):
+        r = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True)
+        assert r.returncode == 0, (path.name, r.stderr)
