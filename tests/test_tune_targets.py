@@ -133,3 +133,15 @@ def test_rollout_clip_scales_each_rollout_gradient_to_the_norm():
     assert norm > 1e-3  # the clip is active
     for k in g0:
         np.testing.assert_allclose(np.asarray(g1[k]), np.asarray(g0[k]) * 1e-3 / norm, rtol=1e-10)
+
+
+def test_rollout_clip_survives_a_gradient_whose_square_overflows_float32():
+    """A float32 rollout gradient of ~1e22 (its sum of squares is inf) is clipped to the norm,
+    not zeroed by c / inf (diffctrl.optim.global_norm scales before squaring)."""
+    f32 = ['run.dtype="float32"', 'tune.run.dtype="float32"']
+    p = make("tune.batch=1", *f32, "tune.rollout_clip=1.0", 'tune.fields=["controller.k1", "controller.K"]')
+    sc = {k: jnp.asarray(1e-25 if k == "rmse_steady" else 1.0, p.dtype) for k in p.weights}  # loss ~1e22
+    _, g, _ = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc, "forward"))(p.initial_theta())
+    flat = np.concatenate([np.ravel(np.asarray(v, np.float64)) for v in g.values()])
+    assert np.asarray(g["controller.k1"]).dtype == np.float32 and np.all(np.isfinite(flat))
+    np.testing.assert_allclose(np.linalg.norm(flat), 1.0, rtol=1e-4)

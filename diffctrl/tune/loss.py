@@ -205,7 +205,9 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     grads = jax.tree.map(lambda g: jnp.where(col(ok, g), g, 0.0), grads)  # mask first: 0 * NaN is NaN
     c = problem.settings.rollout_clip
     if c > 0:  # each rollout's gradient to global norm <= c (a rollout near divergence has ~1e27)
-        norm = jnp.sqrt(sum(jnp.sum(jnp.square(g.reshape(g.shape[0], -1)), axis=1) for g in jax.tree.leaves(grads)))
+        from diffctrl.optim import global_norm  # here: diffctrl.optim imports the tuner's package
+
+        norm = global_norm(grads, axis0=True)  # scaled first: sum(g^2) is inf in float32 above ~1e19
         grads = jax.tree.map(lambda g: g * col(jnp.minimum(1.0, c / jnp.maximum(norm, 1e-30)), g), grads)
     grad = jax.tree.map(lambda g: jnp.sum(col(w, g) * g, axis=0), grads)
     return value, grad, (ok, m)
