@@ -17,7 +17,7 @@ from diffctrl import config as config_lib
 from diffctrl import core, io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
-from diffctrl.tune.loss import _combine, batch_loss, initial_scales
+from diffctrl.tune.loss import batch_loss, combine, initial_scales
 from diffctrl.tune.methods import Method, make_method, take
 from diffctrl.tune.problem import Problem
 
@@ -91,7 +91,7 @@ def full_validation(problem: Problem, thetas: list[dict], scales: dict) -> list[
         loss = sum(w * jnp.mean(m[n]) / sc[n] for n, w in problem.weights.items())
         return loss, (m["status"] == 0) & jnp.isfinite(loss)
 
-    f = jax.jit(lambda th: _combine(problem, *jax.vmap(one, in_axes=(None, 0, 0))(th, vals, keys)))
+    f = jax.jit(lambda th: combine(problem, *jax.vmap(one, in_axes=(None, 0, 0))(th, vals, keys)))
     return [float(f(th)) for th in thetas]
 
 

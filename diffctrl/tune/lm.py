@@ -49,7 +49,7 @@ from jax.flatten_util import ravel_pytree
 
 from diffctrl.config import ConfigError
 from diffctrl.tune.base import Method, make_fitness
-from diffctrl.tune.loss import TRACKING, _combine, _refs, rollout_residuals
+from diffctrl.tune.loss import TRACKING, combine, limit_refs, rollout_residuals
 from diffctrl.tune.problem import Problem
 from diffctrl.tune.settings import LOSS_JUMP
 
@@ -76,7 +76,7 @@ def make_normal_equations(problem: Problem, scales: dict, stride: int):
     loop = _stride_loop(problem, stride)
     eps = problem.settings.eps_end
     vals, keys = problem.sets["train"]
-    refs = _refs(problem, scales, "train")
+    refs = limit_refs(problem, scales, "train")
     w = dict(problem.weights)
     w_r, w_m = w.get("rmse_steady", 0.0), w.get("mse_steady", 0.0)
     s_r, s_m = (scales[k] if k in scales else 1.0 for k in TRACKING)
@@ -108,7 +108,7 @@ def make_normal_equations(problem: Problem, scales: dict, stride: int):
             J_t = jnp.where(okt[..., None] & (t > 0)[..., None], J_t, 0.0)
             H = H + jnp.einsum("bm,bmd,bme->de", 1.0 / (2.0 * B * tpos), J_t, J_t)
             g = g + jnp.einsum("bmd->d", J_t) / B
-        return H, g, _combine(problem, loss, ok), n_ok
+        return H, g, combine(problem, loss, ok), n_ok
 
     return jax.jit(normal)
 

@@ -120,7 +120,7 @@ def rollout_residuals(problem: Problem, loop: core.Loop, theta: dict, eps, scena
     return (e, terms), (loss, ok, m["rmse_steady"])
 
 
-def _combine(problem: Problem, losses, ok):
+def combine(problem: Problem, losses, ok):
     """The batch loss of per-rollout losses (failed ones carry no value): ``tune.aggregate``."""
     s = problem.settings
     if s.aggregate == "cvar":
@@ -153,11 +153,11 @@ def cvar(losses, ok, alpha: float, fail_penalty: float):
 
 def aggregate(problem: Problem, losses, ok):
     """(batch loss, weights ∂loss/∂ℓ_i): 0 for failed rollouts, so their gradients are never read."""
-    value, w = jax.value_and_grad(lambda l: _combine(problem, l, ok))(losses)
+    value, w = jax.value_and_grad(lambda l: combine(problem, l, ok))(losses)
     return value, jnp.where(ok, w, 0.0)
 
 
-def _refs(problem: Problem, scales: dict, which: str):
+def limit_refs(problem: Problem, scales: dict, which: str):
     """{metric: reference (B, joints)} of ``tune.limits`` on a set, or None (no limits, or the
     scales of :func:`initial_scales`' own pass, which has none yet)."""
     names = [name for name, _ in problem.settings.limits]
@@ -169,10 +169,10 @@ def _refs(problem: Problem, scales: dict, which: str):
 def batch_loss(problem: Problem, theta: dict, eps, scales: dict, which: str = "train"):
     """Batch loss of a scenario set (forward only); returns (loss, (ok, metrics))."""
     vals, keys = problem.sets[which]
-    refs = _refs(problem, scales, which)
+    refs = limit_refs(problem, scales, which)
     f = lambda v, k, r: rollout_loss(problem, problem.loop_forward, theta, eps, v, k, scales, r)[1]
     losses, ok, m = jax.vmap(f)(vals, keys, refs)
-    return _combine(problem, losses, ok), (ok, m)
+    return combine(problem, losses, ok), (ok, m)
 
 
 def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str | None = None):
@@ -185,7 +185,7 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     """
     mode = mode or problem.grad_mode
     vals, keys = problem.sets["train"]
-    refs = _refs(problem, scales, "train")
+    refs = limit_refs(problem, scales, "train")
     if mode == "reverse":
         def one(v, k, r):
             f = lambda th: rollout_loss(problem, problem.loop_reverse, th, eps, v, k, scales, r)
