@@ -58,10 +58,12 @@ _LOG_PRISTINE = (list(_LOG.handlers), _LOG.level, _LOG.propagate)  # before any 
 
 
 @pytest.fixture(autouse=True)
-def _diffctrl_logger_pristine():
-    """Each test starts with the ``diffctrl`` logger as a library user has it: a CLI run of an
-    earlier test or of a module fixture (``setup_logging``: a stdout handler, INFO) must not make
-    a later in-process library call print its notes."""
+def _global_state_restored():
+    """Each test starts with the ``diffctrl`` logger as a library user has it (a CLI run of an
+    earlier test or of a module fixture, ``setup_logging``: a stdout handler, INFO, must not make
+    a later in-process library call print its notes) and leaves float64 as it found it."""
     _LOG.handlers[:], level, _LOG.propagate = list(_LOG_PRISTINE[0]), _LOG_PRISTINE[1], _LOG_PRISTINE[2]
     _LOG.setLevel(level)
+    x64 = jax.config.jax_enable_x64
     yield
+    jax.config.update("jax_enable_x64", x64)  # a CLI run in process turns float64 on for a float64 config
