@@ -38,21 +38,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from diffctrl.numerics import global_norm
 from diffctrl.tune.optim import BacktrackState, backtrack_on_failure
 
 __all__ = ["BacktrackState", "OverflowState", "backtrack_on_failure", "clip_by_global_norm", "global_norm",
            "overflows", "overflow_guard", "per_rollout"]
-
-
-def global_norm(tree, axis0: bool = False) -> jax.Array:
-    """sqrt(sum of squares) of every leaf, computed without overflow: scaled by the largest
-    |entry| first.  ``axis0``: one norm per index of the leading axis (per rollout), shape (B,)."""
-    leaves = [jnp.reshape(g, (g.shape[0], -1)) if axis0 else jnp.reshape(g, (1, -1)) for g in jax.tree.leaves(tree)]
-    flat = jnp.concatenate(leaves, axis=1)
-    big = jnp.max(jnp.abs(flat), axis=1)
-    safe = jnp.where(big > 0, big, 1.0)
-    norm = big * jnp.sqrt(jnp.sum(jnp.square(flat / safe[:, None]), axis=1))
-    return norm if axis0 else norm[0]
 
 
 def overflows(tree) -> jax.Array:

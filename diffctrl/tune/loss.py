@@ -33,6 +33,7 @@ import numpy as np
 
 from diffctrl import config as config_lib
 from diffctrl import core
+from diffctrl.numerics import global_norm
 from diffctrl.tune.problem import Problem
 from diffctrl.tune.settings import EPS_FLOOR, LOSS_METRICS, REPORTED
 
@@ -205,8 +206,6 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     grads = jax.tree.map(lambda g: jnp.where(col(ok, g), g, 0.0), grads)  # mask first: 0 * NaN is NaN
     c = problem.settings.rollout_clip
     if c > 0:  # each rollout's gradient to global norm <= c (a rollout near divergence has ~1e27)
-        from diffctrl.optim import global_norm  # here: diffctrl.optim imports the tuner's package
-
         norm = global_norm(grads, axis0=True)  # scaled first: sum(g^2) is inf in float32 above ~1e19
         grads = jax.tree.map(lambda g: g * col(jnp.minimum(1.0, c / jnp.maximum(norm, 1e-30)), g), grads)
     grad = jax.tree.map(lambda g: jnp.sum(col(w, g) * g, axis=0), grads)
