@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from diffctrl import metrics as metrics_lib, timebase
-from diffctrl.errors import ConfigError
+from diffctrl.loopcheck import check_rollout_args
 from diffctrl.memory import RECORD_FIELDS, check_rollout_memory
 
 MAX_STEPS = 2 ** 31  # k0 + n_steps of one run stay below this: the step counter is int32
@@ -214,26 +214,17 @@ def make_loop(config: LoopConfig, *, plant: Component, actuator: Component, obse
               controller: Component, reference: Callable[[Any, jax.Array], Reference]) -> Loop:
     """Wire components into a closed loop (reference -> observer -> controller -> actuator -> plant).
 
-    Parameters
-    ----------
-    config : LoopConfig
-        Static run settings: joints, control period ``dt`` (s), ``n_steps``, sampling, the
-        steady window start (s), trajectory decimation, noise, unroll, remat.
-    plant, actuator, observer, controller : Component
-        ``(init, step)`` pairs; the plant state must have ``.q`` (rad) and ``.qd`` (rad/s).
-        Torques are N·m, angles rad; see the signal NamedTuples of this module.
-    reference : callable
-        ``reference(params, t) -> Reference`` (x_d in rad and its first two time derivatives).
-
-    Returns
-    -------
-    Loop
-        Pass it with a :class:`LoopParams` to :func:`rollout`.
+    ``config``: the static run settings (joints, control period ``dt`` in s, ``n_steps``, sampling,
+    steady window, decimation, noise, unroll, remat).  ``plant``, ``actuator``, ``observer``,
+    ``controller``: ``(init, step)`` pairs, the plant state with ``.q`` (rad) and ``.qd`` (rad/s);
+    torques in N·m, angles in rad (the signal NamedTuples above).  ``reference(params, t) ->
+    Reference``.  Pass the returned :class:`Loop` with a :class:`LoopParams` to :func:`rollout`.
     """
     return Loop(config, plant, actuator, observer, controller, reference)
 
 
-def _init_carry(loop: Loop, params: LoopParams) -> Carry:
+def init_carry(loop: Loop, params: LoopParams) -> Carry:
+    """The carry a rollout starts from (plant at q0, qd0; observer started at y0 = q0)."""
     n = loop.config.n_joints
     plant_state = loop.plant.init(params.plant)
     y0 = plant_state.q
@@ -250,11 +241,6 @@ def _init_carry(loop: Loop, params: LoopParams) -> Carry:
         qdd_prev=zeros,
         acc=metrics_lib.init(n, dtype),
     )
-
-
-def init_carry(loop: Loop, params: LoopParams) -> Carry:
-    """The carry a rollout starts from (plant at q0, qd0; observer started at y0 = q0)."""
-    return _init_carry(loop, params)
 
 
 def step(loop: Loop, params: LoopParams, carry: Carry, k, *, key=None,
@@ -339,16 +325,15 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
     Returns
     -------
     RolloutResult
-        ``metrics``: a dict of arrays, per joint (n,) or scalar, units in docs/metrics.md
-        (e.g. ``mae_steady_deg`` in deg, ``mse_steady`` in rad², ``status`` 0 ok / 1 non-finite
-        / 2 barrier breached); ``trajectory``: a :class:`StepRecord` of arrays (n_steps /
+        ``metrics``: a dict of arrays, per joint (n,) or scalar, units and the ``status`` codes
+        (0 ok) in docs/metrics.md; ``trajectory``: a :class:`StepRecord` of arrays (n_steps /
         save_every, ...) with t in s, angles in rad, torques in N·m, or None.
 
     Raises
     ------
     ConfigError / ValueError: params that do not fit the loop / ``loop.config.noise`` without a ``key``.
     """
-    _check_rollout_args(loop, params)
+    check_rollout_args(loop, params, Loop, LoopParams, init_carry, _step)
     cfg = loop.config
     if trajectory:  # refuse a recording that cannot fit, at trace time: before compiling or allocating
         check_rollout_memory(cfg, jax.tree.leaves(params)[0].dtype)
@@ -356,7 +341,7 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
         if cfg.noise:
             raise ValueError("rollout: config.noise=True needs a PRNG key")
         key = jax.random.PRNGKey(0)
-    carry = _init_carry(loop, params)
+    carry = init_carry(loop, params)
 
     def body(c, k):
         return _step(loop, params, key, c, k)
@@ -396,33 +381,6 @@ def rollout(loop: Loop, params: LoopParams, key: jax.Array | None = None, *,
                              constraint=params.constraint, track_fail_deg=cfg.track_fail_deg,
                              track_tol_deg=cfg.track_tol_deg)
     return RolloutResult(metrics=m, trajectory=traj)
-
-
-def _check_rollout_args(loop, params) -> None:
-    """A one-line ConfigError unless ``params`` is a LoopParams that fits ``loop`` (see _params_misfit)."""
-    for name, x, want, how in (("loop", loop, Loop, "load_config().loop, make_loop"),
-                               ("params", params, LoopParams, "load_config().params, param_builder")):
-        if not isinstance(x, want):
-            raise ConfigError(f"rollout: {name} must be a {want.__name__} ({how}), got {type(x).__name__}")
-    spec = tuple((tuple(jnp.shape(x)), jnp.result_type(x).name) for x in jax.tree.leaves(params))
-    if problem := _params_misfit(loop, jax.tree.structure(params), spec):
-        raise ConfigError(f"rollout: params do not fit this loop: {problem} (param_builder checks its values)")
-
-
-@functools.lru_cache(maxsize=64)
-def _params_misfit(loop, treedef, spec: tuple) -> str | None:
-    """What goes wrong (None: nothing) in one step of ``loop``, traced abstractly for params of these
-    shapes and dtypes: a failure, or a carry leaf whose shape or dtype the step changes."""
-    params = jax.tree.unflatten(treedef, [jax.ShapeDtypeStruct(s, d) for s, d in spec])
-    try:
-        c0 = jax.eval_shape(lambda p: _init_carry(loop, p), params)
-        c1 = jax.eval_shape(lambda p, c: _step(loop, p, jax.random.PRNGKey(0), c, jnp.int32(0))[0], params, c0)
-    except (TypeError, ValueError) as exc:
-        return " ".join(str(exc).split())[:200]
-    bad = [f"state{jax.tree_util.keystr(path)} from {a.dtype}{list(a.shape)} into {b.dtype}{list(b.shape)}" for
-           (path, a), b in zip(jax.tree_util.tree_flatten_with_path(c0)[0], jax.tree.leaves(c1))
-           if (a.shape, a.dtype) != (b.shape, b.dtype)]
-    return f"one step turns {bad[0]}" if bad else None
 
 
 assert len(StepRecord._fields) == RECORD_FIELDS, "update diffctrl.memory.RECORD_FIELDS"

@@ -266,7 +266,7 @@ def bandwidth(n_bytes):
 def step_costs(sim, B=1024):
     """XLA's cost analysis of one loop step: single scenario, and a batch of B (per scenario)."""
     loop, params = sim.loop, sim.params
-    carry = core._init_carry(loop, params)
+    carry = core.init_carry(loop, params)
     key, k = jax.random.PRNGKey(0), jnp.int32(7)
     one = cost(jax.jit(lambda c: core._step(loop, params, key, c, k)[0]).lower(carry).compile())
     stepB = jax.vmap(lambda p, c: core._step(loop, p, key, c, k)[0])

@@ -134,7 +134,7 @@ def profile(config_path, batch, *, iters=25, steps=50, legacy=False, repeat=3, d
     # where every stage is then timed.
     key = jax.random.PRNGKey(0)
     fn = jax.jit(jax.vmap(lambda p_: jax.lax.scan(lambda c_, k: (core._step(loop, p_, key, c_, k)[0], None),
-                                                  core._init_carry(loop, p_), jnp.arange(steps, dtype=jnp.int32))[0]))
+                                                  core.init_carry(loop, p_), jnp.arange(steps, dtype=jnp.int32))[0]))
     pb = bcast(params, B)
     t0 = time.perf_counter()
     carry_b = jax.block_until_ready(fn(pb))

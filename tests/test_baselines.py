@@ -176,7 +176,7 @@ def test_projection_onto_the_ball():
 
 def _final_state_and_metrics(loop, params, key):
     """A rollout that also returns the final controller state (``core.rollout`` keeps only metrics)."""
-    carry = core._init_carry(loop, params)
+    carry = core.init_carry(loop, params)
     carry, _ = jax.lax.scan(lambda c, k: (core._step(loop, params, key, c, k)[0], None), carry,
                             jnp.arange(loop.config.n_steps))
     cfg = loop.config
