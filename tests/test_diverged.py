@@ -60,6 +60,9 @@ def test_simulate_reports_a_diverged_run_and_still_writes_figures(tmp_path, monk
 
 
 def test_reproduce_and_tune_printers_take_a_diverged_report(capsys):
+    from diffctrl import cli
+
+    cli.setup_logging(0)  # the jobs' printers write through the command's logger (reset after the test)
     p = {"steady_window": [5.0, 20.0], "mae_steady_deg": [None, None], "mae_deg": [None, 0.5]}
     reproduce.print_table3(p)
     reproduce.print_jaka_claim(p)

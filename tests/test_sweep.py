@@ -163,7 +163,7 @@ def test_resume_refuses_another_config(swept, capsys):
     assert rc == 2 and "not a sweep folder" in err and (other / "notes.txt").read_text() == "mine"
 
 
-def test_stopped_sweep_resumes_and_recomputes_a_damaged_chunk(swept, capsys):
+def test_stopped_sweep_resumes_and_recomputes_a_damaged_chunk(swept, caplog):
     """on_chunk stops after two chunks; one of them is then truncated: the resume names it,
     recomputes it and ends with the uninterrupted sweep's rows, bit for bit."""
     spec, sw, res, out = swept
@@ -177,9 +177,10 @@ def test_stopped_sweep_resumes_and_recomputes_a_damaged_chunk(swept, capsys):
     chunks[0].write_bytes(data[: len(data) // 3])
     with pytest.raises(RunFolderError, match="already holds this sweep run: pass --resume"):
         sweeps.sweep(sw, cut, progress=False)
-    capsys.readouterr()
-    again = sweeps.sweep(sw, cut, resume=True, progress=False, plots=False)
-    err = capsys.readouterr().err
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="diffctrl"):  # the library's warning (the CLI prints it as one line)
+        again = sweeps.sweep(sw, cut, resume=True, progress=False, plots=False)
+    err = "\n".join(r.getMessage() for r in caplog.records if r.levelname == "WARNING")
     assert f"{chunks[0]} is damaged" in err and "recomputed" in err
     for k, v in res.rollouts.items():
         assert np.array_equal(again.rollouts[k], v, equal_nan=True), k

@@ -63,7 +63,8 @@ def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep_results")
     sw = sweeps.load("sweep_two_link.toml", [
         "sweep.n=6", "sweep.batch=6", "sweep.worst=1", "sweep.trajectories=0", 'sweep.metrics=["mae_steady_deg", "effort"]',
-        "run.horizon=0.2", "run.dt=2e-3", "run.steady_start=0.1", "run.save_every=1", "observer.discretization='implicit'"])
+        "run.horizon=0.2", "run.dt=2e-3", "run.steady_start=0.1", "run.save_every=1", "observer.discretization='implicit'",
+        "task.track_tol_deg=360.0"])  # a smoke case: its 0.1 s window holds the start-up
     res = sweeps.sweep(sw, out, progress=False, plots=False)
     return out, res
 

@@ -310,7 +310,7 @@ def test_a_retreat_within_an_ulp_of_the_reference_lands_on_it():
     ('tune.fields=["observer.eps"]', "tune.fields: 'observer.eps' is reserved"),
     ('tune.gains=["controller.k1"]', "tune.gains was renamed tune.fields"),
     ("tune.weights.torque=1.0", "tune.weights.torque: unknown metric"),
-    ("tune.steps=0", "tune.steps must be > 0"),
+    ("tune.steps=0", "tune.steps must be in (0, 2147483648), got 0"),
     ('tune.optimizer="lbfgs"', "tune.optimizer must be one of"),
     ("tune.eps_end=0.5", "tune.eps_end = 0.5 must be <="),
     ("tune.run.dt=7e-4", "tune.run: run.horizon"),
