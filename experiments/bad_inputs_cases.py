@@ -33,6 +33,7 @@ class Case(NamedTuple):
 SHORT = ["--set", "run.horizon=0.2", "--set", "run.dt=1e-3", "--set", "run.steady_start=0.1",
          "--set", "run.save_every=1", "--set", "task.track_tol_deg=360"]
 SIM = ["simulate", "--no-plots", *SHORT]
+TRACK = ["run.horizon=3.0", "run.steady_start=2.0", "task.track_tol_deg=1.0"]  # later --set wins over SHORT
 
 
 def sim(*sets, out="out"):
@@ -470,7 +471,9 @@ CASES += [
     Case("observer_negative_ndo_c1", sim("observer.ndo_c1=-1.0")),
     Case("observer_discretization_choice", sim("observer.discretization='rk4'")),
     Case("observer_ndo_discretization_choice", sim("observer.ndo_discretization='magic'")),
-    Case("controller_kind_nn_adaptive_with_the_blf_keys", sim("controller.kind='nn_adaptive'")),
+    # --set controller.kind switches the kind (issue 26): the BLF's keys are dropped, with a note
+    Case("valid_controller_kind_switch_drops_the_blf_keys", sim("controller.kind='nn_adaptive'"), expect="ok",
+         check=lambda tmp, o, e: ("dropped controller.k_a" in o + e, "no note naming the dropped BLF keys")),
     Case("controller_pd_gravity_without_constraint", **cfg_file("[controller]\nkind = 'pd_gravity'\n")),
     Case("controller_pd_gravity_follow_k_a", **cfg_file("[controller]\nkind = 'pd_gravity'\n[task]\nfollow_k_a = true\n")),
     Case("controller_nn_adaptive_zero_centers", **cfg_file("[controller]\nkind = 'nn_adaptive'\ncenters = 0\n")),
@@ -566,9 +569,12 @@ CASES += [
     # ---- valid inputs whose result is checked (defects 7, 10)
     Case("valid_window_inside_the_transient_is_not_tracking",
          SIM[:-2] + ["--set", "run.save_every=1", "--out", "out"], expect="ok", check=status_is("not tracking")),
-    Case("valid_fallen_arm_is_a_failure", sim("actuator.tau_max=1e-30"), expect="ok",
+    # a window past the start-up, at the default threshold (SHORT's smoke threshold would pass anything):
+    # the paper case is ok there, the broken loops are not
+    Case("valid_paper_case_tracks_past_the_start_up", sim(*TRACK), expect="ok", check=status_is("ok")),
+    Case("valid_fallen_arm_is_a_failure", sim("actuator.tau_max=1e-30", *TRACK), expect="ok",
          check=status_is("not tracking", "barrier breached", "tracking lost")),
-    Case("valid_observer_that_never_converges_is_a_failure", sim("observer.lipschitz=1e-9"), expect="ok",
+    Case("valid_observer_that_never_converges_is_a_failure", sim("observer.lipschitz=1e-9", *TRACK), expect="ok",
          check=status_is("not tracking", "barrier breached", "tracking lost")),
     Case("valid_simulate_leaves_no_lock_file", sim(), expect="ok", check=no_lock_left()),
     Case("valid_stale_lock_file_is_taken_over", sim(), expect="ok", setup=write("out/.diffctrl.lock", "99999\n"),
