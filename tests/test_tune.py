@@ -330,6 +330,8 @@ def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, capsys):
     sets = [a for s in TINY + ["tune.steps=2", 'tune.fields=["controller.k1", "controller.K"]']
             for a in ("--set", s)]
     assert cli.main(args + sets) == 0
+    out = capsys.readouterr().out  # the held-out failure rates with their exact interval
+    assert "held-out failures (any status but ok), initial / tuned gains: " in out and " at 95 %" in out
     for name in ("tuned.toml", "history.json", "result.json", "loss.png", "tracking.png", "checkpoint.npz"):
         assert (tmp_path / name).stat().st_size > 0, name
     result = json.loads((tmp_path / "result.json").read_text())

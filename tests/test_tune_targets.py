@@ -121,6 +121,9 @@ def test_packaged_robust_config_validates_and_runs_one_tiny_step(tmp_path):
     assert res.history.rows["step"] == [1] and np.isfinite(res.history.rows["loss"][0])
     rep = tuning.report(p, tuning.evaluate(p, [res.gains], trajectory=True)[0])
     assert rep["held_out"]["n"] == 2 and len(rep["held_out"]["tau_cmd_peak_steady_max"] or [0, 0]) == 2
+    from diffctrl import metrics
+
+    assert rep["held_out"]["failed"] == metrics.failure_rate(2 - rep["held_out"]["n_ok"], 2)
 
 
 def test_rollout_clip_scales_each_rollout_gradient_to_the_norm():

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 
-from diffctrl import config, io
+from diffctrl import config, io, metrics
 from diffctrl import tune as tuning
 from diffctrl.plots import tune as plots
 from diffctrl.tune.checkpoint import CHECKPOINT
@@ -101,6 +101,9 @@ def print_report(report: dict) -> None:
     fmt = lambda v: " ".join(io.fmt(x, ".3g") for x in v) if isinstance(v, list) else io.fmt(v, "") if v is None else str(v)
     for name, get in rows:
         log.info(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")
+    if "held_out" in report["after"] and "failed" in report["after"]["held_out"]:
+        rate = lambda which: metrics.rate_text(report[which]["held_out"]["failed"])
+        log.info(f"held-out failures (any status but ok), initial / tuned gains: {rate('before')} / {rate('after')}")
     for which in ("before", "after"):
         note = io.divergence_note(report[which]["nominal"])
         if note:

@@ -74,5 +74,7 @@ def report(problem: Problem, res: dict) -> dict:
             "tau_cmd_peak_steady_max": h["tau_cmd_peak_steady"][ok].max(axis=0) if ok.any() else None,
             "constraint_ratio_max": h["constraint_ratio"].max(axis=0),
             "breached": int(np.sum(h["status"] == metrics_lib.STATUS_BREACHED)),
+            # any status but ok, with its exact 95 % interval (the sweep's and compare --tuned's function)
+            "failed": metrics_lib.failure_rate(int(ok.size - ok.sum()), int(ok.size)),
         }
     return io.to_jsonable(out)
