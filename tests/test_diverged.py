@@ -75,6 +75,23 @@ def test_reproduce_and_tune_printers_take_a_diverged_report(capsys):
     assert "tuned gains, nominal case: diverged: the state went non-finite from step 7 (t = 0.014 s)" in out
 
 
+def test_tune_report_keeps_the_two_gain_sets_apart_for_six_joints(capsys):
+    """A 6-joint report's per-joint lists are longer than the 2-joint column: each row must still
+    read as six initial and six tuned numbers (they ran together, 2026-12-21 on the GPU)."""
+    from diffctrl import cli
+
+    cli.setup_logging(0)
+    side = lambda e: {"nominal": {"mae_steady_deg": [e * 1e-4] * 6, "tau_peak": [36.0, 77.3, 21.2, 0.366, 0.0563, 0.0017],
+                                  "status": "ok"},
+                      "held_out": {"mae_steady_deg_mean": [e * 1.1e-4] * 6, "n_ok": 16, "n": 16,
+                                   "tau_cmd_peak_steady_max": [10.1, 74.1, 19.2, 0.396, 0.0463, 0.000814]}}
+    tune_job.print_report({"before": side(8.65), "after": side(0.888)})
+    lines = capsys.readouterr().out.splitlines()
+    for name in ("nominal mae_steady", "nominal tau_peak", "held-out mean mae_steady", "held-out max steady"):
+        row = next(line for line in lines if line.startswith(name))
+        assert len([float(x) for x in row[28:].split()]) == 12, row
+
+
 def test_compare_with_one_diverged_method_writes_table_and_figures(tmp_path, monkeypatch, capsys):
     sets = ["run.horizon=0.2", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=10",
             "actuator.saturation=false", "compare.pd_gravity.controller.Kp=1e12", "compare.pd_gravity.controller.Kd=1e8"]

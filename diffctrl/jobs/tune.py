@@ -90,7 +90,6 @@ def _refused(text: str) -> str | None:
 
 
 def print_report(report: dict) -> None:
-    log.info(f"{'':28s}{'initial':>22s}{'tuned':>22s}")
     rows = [("nominal mae_steady (deg)", lambda r: r["nominal"]["mae_steady_deg"]),
             ("nominal tau_peak (N·m)", lambda r: r["nominal"]["tau_peak"]),
             ("nominal status", lambda r: r["nominal"]["status"])]
@@ -99,8 +98,11 @@ def print_report(report: dict) -> None:
                  ("held-out ok / n", lambda r: f"{r['held_out']['n_ok']} / {r['held_out']['n']}"),
                  ("held-out max steady tau_cmd", lambda r: r["held_out"]["tau_cmd_peak_steady_max"])]
     fmt = lambda v: " ".join(io.fmt(x, ".3g") for x in v) if isinstance(v, list) else io.fmt(v, "") if v is None else str(v)
-    for name, get in rows:
-        log.info(f"{name:28s}{fmt(get(report['before'])):>22s}{fmt(get(report['after'])):>22s}")
+    cells = [(name, fmt(get(report["before"])), fmt(get(report["after"]))) for name, get in rows]
+    w = max(22, 2 + max(len(c) for _, *pair in cells for c in pair))  # a column per gain set, however many joints
+    log.info(f"{'':28s}{'initial':>{w}s}{'tuned':>{w}s}")
+    for name, before, after in cells:
+        log.info(f"{name:28s}{before:>{w}s}{after:>{w}s}")
     if "held_out" in report["after"] and "failed" in report["after"]["held_out"]:
         rate = lambda which: metrics.rate_text(report[which]["held_out"]["failed"])
         log.info(f"held-out failures (any status but ok), initial / tuned gains: {rate('before')} / {rate('after')}")
