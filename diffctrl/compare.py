@@ -26,7 +26,10 @@ as one vmapped batch (floats are parameters; ints, bools and strings change the 
 Each method's rollout is stored in ``OUT/runs/<name>.npz`` with a fingerprint of its config: a
 rerun reuses finished methods (a damaged file is recomputed), and refuses a file written by a
 different config (``--fresh`` recomputes).  The folder is a :class:`diffctrl.io.RunFolder` whose
-identity is the shared case (everything but the methods' controllers and observers).  The tables and figures are always rebuilt from those files.
+identity is the shared case (everything but the methods' controllers and observers).  The tables
+are always rebuilt from those files.  :func:`compare` draws nothing: its :class:`Report` carries
+the trajectories Figures 7-8 need, and ``diffctrl compare`` draws them
+(:func:`diffctrl.jobs.compare.figures`).
 """
 from __future__ import annotations
 
@@ -318,8 +321,11 @@ def csv_text(rows: list[dict], n: int) -> str:
 
 class Report(NamedTuple):
     markdown: str  # the table as written to table.md (headed by the warning, if any)
-    files: list  # names written in the folder
-    warning: str | None = None  # short_run_warning (logged once by compare(); the table's heading)
+    files: list  # names compare() wrote in the folder
+    warning: str | None  # short_run_warning (logged once by compare(); the table's heading)
+    labels: dict  # method name -> label, in config order
+    trajectories: dict  # method name -> its stored trajectory (core.StepRecord field -> array)
+    steady_start: float  # s: the start of the steady window
 
     @property
     def table(self) -> str:
@@ -329,9 +335,7 @@ class Report(NamedTuple):
 
 def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None) -> Report:
     """Validate a raw compare config, run (or reuse) every method in ``out``, and write
-    table.md, table.csv, table.json (with provenance) and Figures 7-8 there."""
-    from diffctrl.plots import compare as plots
-
+    table.md, table.csv and table.json (with provenance) there."""
     base, methods = load_methods(raw)
     with open_folder(out, base, fresh=fresh) as folder:
         out = folder.path
@@ -355,8 +359,4 @@ def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None) 
             "provenance": io.provenance(base.config, base.seed, config_file=None if config_file is None else str(config_file),
                                         methods={m.name: m.sim.config for m in methods}),
         })
-        labels = {m.name: m.label for m in methods}
-        plots.figure7(trajs, labels, steady, out / "fig7_trajectories.png")
-        plots.figure8(trajs, labels, steady, out / "fig8_errors.png")
-    return Report(md, ["table.md", "table.csv", "table.json", "fig7_trajectories.png", "fig8_errors.png"],
-                  short_run_warning(horizon, steady))
+    return Report(md, ["table.md", "table.csv", "table.json"], warn, {m.name: m.label for m in methods}, trajs, steady)

@@ -97,6 +97,7 @@ def test_short_run_warning_is_printed_once(compare_out, monkeypatch, capsys):
     out, err = capsys.readouterr()
     assert (out + err).count("this run is 0.5 s long") == 1 and "warning: this run is 0.5 s long" in err
     assert "| Method |" in out
+    assert "table.md, table.csv, table.json, fig7_trajectories.png, fig8_errors.png" in out  # what the job wrote
 
 
 def test_outputs_and_provenance(compare_out):
@@ -115,6 +116,20 @@ def test_outputs_and_provenance(compare_out):
         assert (compare_out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with np.load(compare_out / "runs" / "proposed.npz", allow_pickle=False) as z:
         assert z["q"].shape == (500, 2)
+
+
+def test_the_library_draws_nothing_the_job_draws_from_its_report(compare_out, tmp_path):
+    """compare.compare() writes the tables, which its report lists; the job draws Figures 7-8
+    from the report's trajectories."""
+    from diffctrl.jobs import compare as compare_job
+
+    figures = {p.name: p.stat().st_mtime_ns for p in compare_out.glob("*.png")}
+    raw = config.load_raw(compare.default_config_path(), [*SHORT, *EXTRA])
+    report = compare.compare(raw, compare_out, config_file=compare.default_config_path())  # every method reused
+    assert {p.name: p.stat().st_mtime_ns for p in compare_out.glob("*.png")} == figures
+    assert report.files == ["table.md", "table.csv", "table.json"] and report.steady_start == 0.1
+    assert list(report.labels) == list(report.trajectories) == [m.name for m in compare.load_methods(raw)[1]]
+    assert compare_job.figures(report, tmp_path) == sorted(p.name for p in tmp_path.iterdir()) == sorted(figures)
 
 
 def test_rerun_reuses_results_and_refuses_another_config(compare_out, monkeypatch, capsys):

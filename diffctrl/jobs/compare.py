@@ -4,6 +4,7 @@ tuned by the same tuner at the same budget first (library: :mod:`diffctrl.compar
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 from diffctrl import compare, config
 
@@ -37,9 +38,22 @@ def main(args) -> int:
         out = args.out if args.out is not None else compare_tuned.DEFAULT_OUT
         report = compare_tuned.compare_tuned(raw, out, fresh=args.fresh, config_file=path,
                                              progress=not args.no_progress)
+        files = report.files
     else:
         out = args.out if args.out is not None else "results/compare"
         report = compare.compare(raw, out, fresh=args.fresh, config_file=path)
+        files = report.files + figures(report, out)
     log.info(getattr(report, "table", report.markdown))  # its warning is logged once, to stderr
-    log.info(f"compare: wrote {out}/" + ", ".join(report.files))
+    log.info(f"compare: wrote {out}/" + ", ".join(files))
     return 0
+
+
+def figures(report: compare.Report, out) -> list[str]:
+    """Draw Figures 7-8 of a comparison (:func:`diffctrl.compare.compare`'s report) into ``out``;
+    returns the names written."""
+    from diffctrl.plots import compare as plots
+
+    names = {"fig7_trajectories.png": plots.figure7, "fig8_errors.png": plots.figure8}
+    for name, draw in names.items():
+        draw(report.trajectories, report.labels, report.steady_start, Path(out) / name)
+    return list(names)
