@@ -97,7 +97,7 @@ def main(argv=None):
     raw["sweep"] = {"n": n_sweep, "batch": n_sweep, "metrics": ["mae_steady_deg"], "worst": 1, "trajectories": 0,
                     "vary": {"controller.w": {"dist": "uniform", "low": 0.0, "high": 1.0},
                              "plant.err_m2": {"dist": "uniform", "low": -0.3, "high": 0.5}}}
-    res = diffctrl.sweep.sweep(diffctrl.sweep.from_raw(raw), progress=False, plots=False)
+    res = diffctrl.sweep.sweep(diffctrl.sweep.from_raw(raw), progress=False)
     infl = res.summary["influence"]["by_param"]
     print(f"sweep: {res.summary['n']} rollouts, status {res.summary['status']}; Spearman rank correlation "
           f"with the worst joint's steady MAE: " + ", ".join(f"{k} {v['spearman']:+.2f}" for k, v in infl.items()))

@@ -33,7 +33,7 @@ def main(argv=None):
     sw = sweeps.load(CONFIG, smoke + [f"sweep.n={n}", f"sweep.batch={batch}", "sweep.trajectories=0", "sweep.worst=3",
                               f"run.horizon={horizon}", f"run.steady_start={horizon / 2}", "run.dt=5e-4",
                               "run.save_every=1"])
-    res = sweeps.sweep(sw, progress=False, plots=False)  # no `out`: in memory
+    res = sweeps.sweep(sw, progress=False)  # no `out`: in memory
     s = res.summary
     print(f"{s['n']} rollouts of {horizon} s: status {s['status']}")
     mae = np.asarray(res.rollouts["metric/mae_steady_deg"])  # (n, joints), deg

@@ -6,7 +6,8 @@
 
 Each device count runs in its own process (XLA_FLAGS=--xla_force_host_platform_device_count
 must be set before jax is imported), through the whole job: sweeps.sweep into a fresh output
-folder, with checkpoint chunks, summary, worst-case trajectories and figures.  Reported:
+folder, with checkpoint chunks, summary and worst-case trajectories, then the job's figures
+(diffctrl.jobs.sweep.figures; --no-plots skips them).  Reported:
 compile time, run time of the chunks, rollouts/s and rollout steps/s over the chunks, the
 total wall time, the process's peak resident memory, and the load average of the machine
 (numbers taken on a shared machine are only as good as its load: ``--repeat R`` interleaves R
@@ -35,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def child(args) -> dict:
     from diffctrl import sweep as sweeps
     from diffctrl import io
+    from diffctrl.jobs import sweep as sweep_job
 
     overrides = [f"sweep.n={args.n}", f"sweep.batch={args.batch}", f"run.dt={args.dt}",
                  f"run.horizon={args.horizon}", f"run.steady_start={min(2.0, args.horizon / 2)}", *args.set]
@@ -42,8 +44,10 @@ def child(args) -> dict:
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        res = sweeps.sweep(sw, Path(args.out or tmp) / f"devices_{args.child}", devices=args.child,
-                           progress=args.progress, plots=not args.no_plots)
+        out = Path(args.out or tmp) / f"devices_{args.child}"
+        res = sweeps.sweep(sw, out, devices=args.child, progress=args.progress)
+        if not args.no_plots:
+            sweep_job.figures(sw, res, out)
     total = time.perf_counter() - t0
     t = res.timing
     steps = round(args.horizon / args.dt)

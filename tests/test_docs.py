@@ -17,7 +17,7 @@ def test_documented_summary_keys_are_in_a_real_summary(tmp_path):
                 "run.dt=2e-3", "run.steady_start=0.1", "run.save_every=1", "observer.discretization='implicit'",
                 'sweep.metrics=["mae_steady_deg"]']
     sw = sweeps.load("sweep_two_link.toml", raw_sets)
-    sweeps.sweep(sw, tmp_path / "s", progress=False, plots=False)
+    sweeps.sweep(sw, tmp_path / "s", progress=False)
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     with np.load(tmp_path / "s" / "rollouts.npz") as z:
         rollouts = {k: z[k] for k in z.files}

@@ -20,6 +20,7 @@ import pytest
 from diffctrl import cli, config, io, metrics as metrics_lib, runner, xla_flags
 from diffctrl import sweep as sweeps
 from diffctrl.errors import RunFolderError
+from diffctrl.jobs import sweep as sweep_job
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,6 +82,8 @@ def swept(tmp_path_factory):
     spec = write_spec(tmp / "spec.toml")
     sw = sweeps.load(spec)
     res = sweeps.sweep(sw, tmp / "out", progress=False)
+    assert not list((tmp / "out").glob("*.png"))  # the library draws nothing; the job does:
+    sweep_job.figures(sw, res, tmp / "out")
     return spec, sw, res, tmp / "out"
 
 
@@ -179,7 +182,7 @@ def test_stopped_sweep_resumes_and_recomputes_a_damaged_chunk(swept, caplog):
         sweeps.sweep(sw, cut, progress=False)
     caplog.clear()
     with caplog.at_level("WARNING", logger="diffctrl"):  # the library's warning (the CLI prints it as one line)
-        again = sweeps.sweep(sw, cut, resume=True, progress=False, plots=False)
+        again = sweeps.sweep(sw, cut, resume=True, progress=False)
     err = "\n".join(r.getMessage() for r in caplog.records if r.levelname == "WARNING")
     assert f"{chunks[0]} is damaged" in err and "recomputed" in err
     for k, v in res.rollouts.items():
@@ -236,7 +239,7 @@ import os, signal, sys
 from diffctrl import sweep
 sw = sweep.load(sys.argv[1])
 kill = lambda done, n: os.kill(os.getpid(), signal.SIGKILL) if done >= 3 * sw.options["batch"] else True
-sweep.sweep(sw, sys.argv[2], progress=False, plots=False, on_chunk=kill)
+sweep.sweep(sw, sys.argv[2], progress=False, on_chunk=kill)
 """
 
 

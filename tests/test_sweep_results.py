@@ -65,7 +65,7 @@ def finished(tmp_path_factory):
         "sweep.n=6", "sweep.batch=6", "sweep.worst=1", "sweep.trajectories=0", 'sweep.metrics=["mae_steady_deg", "effort"]',
         "run.horizon=0.2", "run.dt=2e-3", "run.steady_start=0.1", "run.save_every=1", "observer.discretization='implicit'",
         "task.track_tol_deg=360.0"])  # a smoke case: its 0.1 s window holds the start-up
-    res = sweeps.sweep(sw, out, progress=False, plots=False)
+    res = sweeps.sweep(sw, out, progress=False)
     return out, res
 
 

@@ -56,9 +56,11 @@ def main(args) -> int:
         return _rerun(sw, args.rerun, out, args.devices)
 
     res = sweeps.sweep(sw, out, resume=args.resume, fresh=args.fresh, devices=args.devices,
-                       progress=not args.no_progress, plots=not args.no_plots)
+                       progress=not args.no_progress)
     if res is None:  # not process 0
         return 0
+    if not args.no_plots:
+        figures(sw, res, out)
     s, rank = res.summary, sw.options["rank_by"]
     t = res.timing
     if "run_s" in t:
@@ -79,6 +81,21 @@ def main(args) -> int:
             log.info(f"{metrics.label(key)}: median {m['q50']:.4g}, p99 {m['q99']:.4g}, max {m['max']:.4g} (rollout {m['argmax']})")
     log.info(f"results in {out}")
     return 0
+
+
+def figures(sw, res, out) -> None:
+    """Draw a sweep's figures (:func:`diffctrl.sweep.sweep`'s result) into ``out``:
+    metrics_hist.png, metrics_cdf.png, influence.png and (if it kept any) worst_cases.png."""
+    from diffctrl.plots import sweep as sweep_plots
+    from diffctrl.sweep import summary as stats
+    from diffctrl.sweep.run import param_labels
+
+    rank_by = sw.options["rank_by"]
+    columns = stats.columns(res.rollouts, "param/")
+    labels, log_cols = param_labels(sw, columns)
+    sweep_plots.all_figures(out, res.rollouts, columns, stats.rank_values(res.rollouts, rank_by),
+                            res.summary["influence"]["by_param"], res.trajectories, rank_by,
+                            param_labels=labels, log_params=log_cols)
 
 
 def _rerun(sw, index, out: Path, devices) -> int:

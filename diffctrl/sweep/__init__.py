@@ -48,7 +48,9 @@ Files in the output folder::
     rollouts.npz           index, devices, param/<field>, metric/<name>: one row per rollout
     summary.json           statistics, status counts, influence, worst cases
     trajectories.npz       the worst cases re-run alone, full trajectories
-    *.png                  histograms, CDFs, MAE against the most influential parameters
+    *.png                  histograms, CDFs, MAE against the most influential parameters, the
+                           worst cases: drawn by ``diffctrl sweep`` (:func:`diffctrl.jobs.sweep.figures`
+                           from the result), not by :func:`~diffctrl.sweep.run.sweep`
 
 ``sweep(..., on_chunk=f)`` calls ``f(done, n)`` after every stored chunk; returning False stops
 the sweep there (what a kill would leave, without one).  A resume reads every stored chunk

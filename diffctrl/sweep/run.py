@@ -1,4 +1,5 @@
-"""The sweep driver: chunks over the device mesh, the store, the summary and the figures."""
+"""The sweep driver: chunks over the device mesh, the store and the summary (it draws nothing:
+``diffctrl sweep`` draws the figures from the result, :func:`diffctrl.jobs.sweep.figures`)."""
 from __future__ import annotations
 
 import logging
@@ -32,7 +33,7 @@ def spans(done: np.ndarray) -> list[tuple[int, int]]:
 
 
 def sweep(sw: Sweep, out=None, *, resume: bool = False, fresh: bool = False, devices=None,
-          progress: bool = True, plots: bool = True,
+          progress: bool = True,
           on_chunk: Callable[[int, int], bool | None] | None = None) -> SweepResult | None:
     """Run (or, with ``resume``, finish) the sweep; results in memory and, with ``out``, on disk.
 
@@ -44,13 +45,13 @@ def sweep(sw: Sweep, out=None, *, resume: bool = False, fresh: bool = False, dev
     """
     store = Store(out, sw) if out is not None else None
     try:
-        return _sweep(sw, store, resume, fresh, devices, progress, plots, on_chunk)
+        return _sweep(sw, store, resume, fresh, devices, progress, on_chunk)
     finally:
         if store is not None:
             store.close()
 
 
-def _sweep(sw, store, resume, fresh, devices, progress, plots, on_chunk):
+def _sweep(sw, store, resume, fresh, devices, progress, on_chunk):
     from tqdm import tqdm
 
     n = sw.options["n"]
@@ -114,15 +115,6 @@ def _sweep(sw, store, resume, fresh, devices, progress, plots, on_chunk):
     rollouts = store.merge() if store else {k: np.concatenate([r[k] for r in memory]) for k in memory[0]}
     summary = stats.summarize(sw, rollouts)
     traj = worst_trajectories(sw, rollouts, summary)
-    if store and plots:
-        from diffctrl.plots import sweep as sweep_plots
-
-        rank_by = sw.options["rank_by"]
-        columns = stats.columns(rollouts, "param/")
-        labels, log_cols = param_labels(sw, columns)
-        sweep_plots.all_figures(store.out, rollouts, columns, stats.rank_values(rollouts, rank_by),
-                                summary["influence"]["by_param"], traj, rank_by, param_labels=labels,
-                                log_params=log_cols)
     if store:
         store.finish(summary, traj, timing)
     return SweepResult(rollouts, summary, traj, timing)
