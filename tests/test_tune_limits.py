@@ -74,6 +74,29 @@ def test_the_start_is_within_its_limits_and_validation_has_its_own_references(ho
         assert np.ptp(ref, axis=0).max() == 0.0
 
 
+def test_slow_time_limit_is_free_at_the_start_and_fences_a_slower_loop():
+    """``slow_time_steady`` = 1 / (−λ), λ the steady window's finite-time Lyapunov exponent: a
+    positive time constant at the stable start (NaN, never read, when nothing names it); the
+    limit's hinge is zero at the start and positive for a loop made slower (K × 0.5)."""
+    lim = make("tune.limits={slow_time_steady = 1.0}", "tune.limit_penalty=10.0")
+    free = make()
+    sc = tuning.initial_scales(lim)
+    th = lim.initial_theta()
+    loss_l, (ok, m) = tuning.batch_loss(lim, th, 0.05, sc, "train")
+    loss_f, (_, m_free) = tuning.batch_loss(free, th, 0.05, sc, "train")
+    t = np.asarray(m["slow_time_steady"])
+    assert np.all(np.asarray(ok)) and np.all((t > 0) & (t < 1.0 / loss_lib.SLOW_RATE_FLOOR)), t
+    assert np.all(np.isnan(np.asarray(m_free["slow_time_steady"])))
+    assert float(loss_l) == pytest.approx(float(loss_f), rel=1e-9)
+    g = lim.gains(th)
+    slow = lim.theta(dict(g, **{"controller.K": np.asarray(g["controller.K"]) * 0.5}))
+    loss_ls, (ok_s, ms) = tuning.batch_loss(lim, slow, 0.05, sc, "train")
+    loss_fs = tuning.batch_loss(free, slow, 0.05, sc, "train")[0]
+    assert np.all(np.asarray(ok_s))  # still tracking: the hinge, not the failure penalty, separates them
+    assert np.all(np.asarray(ms["slow_time_steady"]) > t.max())  # weaker feedback, slower decay
+    assert float(loss_ls) > float(loss_fs) + 1e-3  # the hinge
+
+
 def test_hinge_gradient_through_the_rollouts_matches_central_differences():
     """With the limit at half the start's peak the hinge is active in every rollout: the tuner's
     loss and forward-mode gradient against central differences of the forward batch loss."""

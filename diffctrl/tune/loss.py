@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import config as config_lib
-from diffctrl import core
+from diffctrl import core, stability
 from diffctrl.numerics import global_norm
 from diffctrl.tune.problem import Problem
 from diffctrl.tune.settings import EPS_FLOOR, LOSS_METRICS, REPORTED
@@ -69,10 +69,31 @@ def limit_hinge(value, ref, ratio: float):
     return jnp.sum(jnp.where(good, jnp.maximum(value / bound - 1.0, 0.0), 0.0))
 
 
+SLOW_RATE_FLOOR = 1e-3  # 1/s: slow_time_steady's ceiling (1000 s) where the loop is neutral or unstable
+
+
+def slow_time_steady(loop: core.Loop, params: core.LoopParams, key):
+    """1 / max(−λ, SLOW_RATE_FLOOR) (s), λ the largest finite-time Lyapunov exponent of the
+    steady window (:func:`diffctrl.stability.lyapunov_exponent`): the slowest mode's time
+    constant along the trajectory.  NaN when the run diverges."""
+    start = loop.config.steady_step
+    lam = stability.lyapunov_exponent(loop, params, start, loop.config.n_steps - start, key=key)
+    return 1.0 / jnp.maximum(-lam, SLOW_RATE_FLOOR)
+
+
+def _wants(problem: Problem, metric: str) -> bool:
+    return metric in problem.weights or metric in dict(problem.settings.limits)
+
+
 def _run(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, trajectory: bool = False):
     build = config_lib.param_builder(problem.cfg_train, _fields(problem))
-    res = core.rollout(loop, build({**scenario, **_values(problem, theta, eps)}), key, trajectory=trajectory)
-    return dict(res.metrics, rmse_steady=jnp.sqrt(res.metrics["mse_steady"])), res.trajectory
+    params = build({**scenario, **_values(problem, theta, eps)})
+    res = core.rollout(loop, params, key, trajectory=trajectory)
+    m = dict(res.metrics, rmse_steady=jnp.sqrt(res.metrics["mse_steady"]))
+    # the margin costs a second scan: only when the loss reads it (else NaN, never read)
+    m["slow_time_steady"] = (slow_time_steady(loop, params, key) if _wants(problem, "slow_time_steady")
+                             else jnp.full((), jnp.nan, m["mse_steady"].dtype))
+    return m, res.trajectory
 
 
 def _terms(problem: Problem, m: dict, scales: dict, refs: dict | None) -> dict:

@@ -26,8 +26,12 @@ DEFAULT_GAINS = config_lib.tunable_fields()  # declared by the components (tunab
 # change per step over the steady window only (there the noise the loop amplifies, where chatter
 # is dominated by the saturated start); tau_cmd_peak_steady (N·m, per joint, its mean over
 # joints in the loss) is the peak commanded torque of the steady window.
+# slow_time_steady (s) = 1 / max(-lambda, 1e-3 /s), lambda the largest finite-time Lyapunov exponent
+# over the steady window (diffctrl.stability.lyapunov_exponent): the time constant of the loop's
+# slowest mode along its trajectory, 1000 s where it is neutral or unstable; computed (a second
+# scan with one tangent, about 1.5x a rollout) only when a weight or a limit names it.
 LOSS_METRICS = ("rmse_steady", "mse_steady", "mse", "effort", "overload", "chatter", "chatter_steady",
-                "breach", "tau_cmd_peak_steady")
+                "breach", "tau_cmd_peak_steady", "slow_time_steady")
 OPTIMIZERS = {
     "adam": optax.adam,
     "adamw": optax.adamw,
