@@ -40,7 +40,7 @@ jax.config.update("jax_enable_x64", True)  # the robust config tunes in float64 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffctrl import config, core, metrics  # noqa: E402
+from diffctrl import config, core, io, metrics  # noqa: E402
 from diffctrl import tune as tuning  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -180,8 +180,8 @@ def main(argv=None) -> int:
 
     # what the rollouts that still fail at 1 deg have in common
     vals, _ = problem.sets["eval"]
-    out = {"rows": rows, "n": args.n, "config": args.config, "set": args.set, "gains": gains,
-           "wall_s": wall}
+    out = {**io.provenance(problem.cfg, problem.cfg["run"]["seed"], config_file=args.config),
+           "rows": rows, "n": args.n, "set": args.set, "gains": gains, "wall_s": wall}
     tau_max = np.max(np.asarray(problem.cfg["actuator"]["tau_max"], np.float64))
     print(f"\nrollouts failing at 1 deg against all draws (per-scenario value: max over joints; tau_max = {tau_max:g})")
     inside = None
