@@ -52,15 +52,9 @@ SMOKE = ["tune.batch=2", "tune.eval_batch=2", "tune.val_batch=0", "tune.run.hori
 
 
 def score(problem, gains_list):
-    """Held-out score (max over joints of the mean steady MAE, deg; inf unless all ok) of each gain set."""
-    out = []
-    for e in tuning.evaluate(problem, gains_list):
-        h = {k: np.asarray(v) for k, v in e["held_out"].items()}
-        ok = h["status"] == 0
-        mae = h["mae_steady_deg"][ok].mean(axis=0) if ok.any() else np.full(h["mae_steady_deg"].shape[1], np.nan)
-        out.append(dict(mae_steady_deg_mean=mae.tolist(), n_ok=int(ok.sum()), n=int(ok.size),
-                        score=float(mae.max()) if ok.all() else float("inf")))
-    return out
+    """Held-out summary of each gain set (:func:`diffctrl.tune.held_out_summary`; its score: the
+    larger joint's mean steady MAE, deg, inf unless all ok)."""
+    return [tuning.held_out_summary(e["held_out"]) for e in tuning.evaluate(problem, gains_list)]
 
 
 def run_cma(problem, scales, generations, seed):

@@ -50,17 +50,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def held_out(problem, gains_list):
-    """Held-out (evaluation batch) metrics of each set of gains: per joint mean steady MAE over
-    ok rollouts, n ok, the score (max over joints; inf unless all ok) and the peak torque."""
-    out = []
-    for e in tuning.evaluate(problem, gains_list):
-        h = {k: np.asarray(v) for k, v in e["held_out"].items()}
-        ok = h["status"] == 0
-        mae = h["mae_steady_deg"][ok].mean(axis=0) if ok.any() else np.full(h["mae_steady_deg"].shape[1], np.nan)
-        out.append(dict(mae_steady_deg_mean=mae.tolist(), n_ok=int(ok.sum()), n=int(ok.size),
-                        score=float(mae.max()) if ok.all() else float("inf"),
-                        tau_peak_max=h["tau_peak"].max(axis=0).tolist()))
-    return out
+    """Held-out (evaluation batch) summary of each set of gains (:func:`diffctrl.tune.held_out_summary`:
+    per joint mean steady MAE over ok rollouts, n ok, the score and the peak torque)."""
+    return [tuning.held_out_summary(e["held_out"]) for e in tuning.evaluate(problem, gains_list)]
 
 
 def selected_points(problem, res):

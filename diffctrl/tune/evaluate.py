@@ -52,6 +52,18 @@ def tuned_config(problem: Problem, gains: dict) -> dict:
     return cfg
 
 
+def held_out_summary(held: dict) -> dict:
+    """A held-out batch's metrics (:func:`evaluate`'s ``held_out``) in a few plain numbers: n, n
+    ok, the per-joint mean steady MAE (deg) over the ok rollouts (NaN where none is ok), the
+    score (the larger joint's mean; inf unless every rollout is ok: what the tuning experiments
+    rank gain sets by) and the per-joint peak |τ|."""
+    h = {k: np.asarray(v) for k, v in held.items()}
+    ok = h["status"] == 0
+    mae = h["mae_steady_deg"][ok].mean(axis=0) if ok.any() else np.full(h["mae_steady_deg"].shape[1], np.nan)
+    return {"n": int(ok.size), "n_ok": int(ok.sum()), "mae_steady_deg_mean": mae.tolist(),
+            "score": float(mae.max()) if ok.all() else float("inf"), "tau_peak_max": h["tau_peak"].max(axis=0).tolist()}
+
+
 def report(problem: Problem, res: dict) -> dict:
     """Plain-data report of one :func:`evaluate` result: the nominal case and the held-out batch."""
     steady = problem.cfg["run"]["steady_start"]
@@ -63,13 +75,14 @@ def report(problem: Problem, res: dict) -> dict:
     if "held_out" in res:
         h = {k: np.asarray(v) for k, v in res["held_out"].items()}
         ok = h["status"] == 0
+        s = held_out_summary(h)
         out["held_out"] = {
-            "n": int(ok.size), "n_ok": int(ok.sum()),
+            "n": s["n"], "n_ok": s["n_ok"],
             "status": h["status"].tolist(),
-            "mae_steady_deg_mean": h["mae_steady_deg"][ok].mean(axis=0) if ok.any() else None,
+            "mae_steady_deg_mean": s["mae_steady_deg_mean"] if ok.any() else None,
             "mae_steady_deg_max": h["mae_steady_deg"][ok].max(axis=0) if ok.any() else None,
             "mae_steady_deg": h["mae_steady_deg"],
-            "tau_peak_max": h["tau_peak"].max(axis=0),
+            "tau_peak_max": s["tau_peak_max"],
             # peak commanded torque in the steady window, every step (metrics.tau_cmd_peak_steady)
             "tau_cmd_peak_steady_max": h["tau_cmd_peak_steady"][ok].max(axis=0) if ok.any() else None,
             "constraint_ratio_max": h["constraint_ratio"].max(axis=0),
