@@ -76,8 +76,9 @@ def test_resume_after_a_kill_equals_the_uninterrupted_run(run, tmp_path):
         tuning.tune(problem(other, 32), out=tmp_path, resume=True, progress=False)
 
 
-def test_cmaes_evaluates_each_generation_as_one_batch_and_replays_deterministically():
-    p = problem("cmaes", 32)
+@pytest.mark.parametrize("library", ["cma", "evosax"])
+def test_cmaes_evaluates_each_generation_as_one_batch_and_replays_deterministically(library):
+    p = problem("cmaes", 32, f'tune.cmaes.library="{library}"')
     scales = {k: 1.0 for k in p.weights}
     m = tuning.make_method(p, scales)
     assert (m.popsize, m.cost, m.n_steps) == (4, 8, 4)
@@ -91,6 +92,7 @@ def test_cmaes_evaluates_each_generation_as_one_batch_and_replays_deterministica
     b, _ = m2.step(s2)
     np.testing.assert_array_equal(a["X"], b["X"])
     np.testing.assert_array_equal(a["f"], b["f"])
+    assert len({tuple(x) for x in a["X"].reshape(-1, a["X"].shape[-1])}) == a["X"].shape[0] * m.popsize  # all differ
     # the fitness of a generation equals the batch loss of each candidate alone
     from jax.flatten_util import ravel_pytree
     x = a["X"][-1]
@@ -105,12 +107,13 @@ def test_cmaes_evaluates_each_generation_as_one_batch_and_replays_deterministica
         m2.step(m2.from_arrays(bad))
 
 
-def test_missing_cma_package_is_a_one_line_error(monkeypatch):
-    monkeypatch.setitem(sys.modules, "cma", None)  # import cma raises ImportError
-    p = problem("cmaes", 32)
+@pytest.mark.parametrize("library, module", [("cma", "cma"), ("evosax", "evosax.algorithms")])
+def test_missing_cma_package_is_a_one_line_error(monkeypatch, library, module):
+    monkeypatch.setitem(sys.modules, module, None)  # the import raises ImportError
+    p = problem("cmaes", 32, f'tune.cmaes.library="{library}"')
     with pytest.raises(config.ConfigError) as exc:
         tuning.make_method(p, {k: 1.0 for k in p.weights})
-    assert 'pip install cma' in str(exc.value) and "\n" not in str(exc.value)
+    assert f"pip install {library}" in str(exc.value) and "\n" not in str(exc.value)
 
 
 def test_baseline_controller_gain_is_tuned_end_to_end(tmp_path):

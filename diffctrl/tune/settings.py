@@ -118,6 +118,8 @@ SCHEMA = {
 CONTROLLER_SIDE = ("controller.", "observer.", "actuator.nominal_b_r", "actuator.nominal_b_l")
 # [tune.cmaes] and [tune.population]: the methods' own keys.
 CMAES_SCHEMA = {
+    "library": Field("str", "cma", choices=("cma", "evosax"),
+                     doc="the CMA-ES implementation: the cma package (ask / tell on the host) or evosax's CMA_ES (jitted)"),
     "popsize": Field("int", 0, ge=0, lt=2 ** 31, doc="candidates per generation, 0 or >= 2 (0: CMA-ES's 4 + 3 ln(dim))"),
     "sigma0": Field("float", 0.3, positive=True, doc="initial step size in theta (log-gain: a factor e^0.3)"),
     "seed": Field("int", 1, ge=1, lt=2**32, doc="the search's random seed (replayed on --resume)"),
