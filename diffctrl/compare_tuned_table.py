@@ -80,6 +80,14 @@ def _cell(v, spec: str) -> str:
     return io.fmt(v, spec) if spec else str(v)
 
 
+def tuner_text(s) -> str:
+    """The tuner that ran, from its settings (method and rollout budget)."""
+    n = s.total_budget()
+    if s.method == "gradient":
+        return f"{n // s.batch} gradient steps x {s.batch} training scenarios = {n} training rollouts"
+    return f"tune.method = {s.method}, {n} training rollouts on {s.batch} training scenarios"
+
+
 def markdown(plan, rows: list[dict]) -> str:
     head = ["Method"] + [h for _, h, _ in COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -96,8 +104,7 @@ def markdown(plan, rows: list[dict]) -> str:
     lines.append("")
     lines.append(f"Loop (every method, paper and tuned gains): {obs['discretization']} observer, NDO "
                  f"{obs['ndo_discretization']}, dt = {run['dt']:g} s, {run['horizon']:g} s, steady window "
-                 f"t >= {run['steady_start']:g} s, {run['dtype']}. Tuner: {s.steps} gradient steps x "
-                 f"{s.batch} training scenarios = {s.steps * s.batch} training rollouts per method "
+                 f"t >= {run['steady_start']:g} s, {run['dtype']}. Tuner: {tuner_text(s)} per method "
                  f"({train.get('horizon', run['horizon']):g} s at dt = {train.get('dt', run['dt']):g} s, "
                  f"{train.get('dtype', run['dtype'])}), selected by the loss on {s.val_batch} validation "
                  f"scenarios; the same {s.eval_batch} held-out scenarios (never seen by the tuner) for every "

@@ -58,6 +58,7 @@ def test_table_has_every_column_and_the_tuned_gains(tuned_out):
     for _, head, _ in table_lib.COLUMNS:
         assert head in header
     assert "0.0114 / 0.0087" in md  # the paper's Table 3 row beside ours
+    assert "Tuner: 3 gradient steps x 2 training scenarios = 6 training rollouts per method" in md
     csv_head = (tuned_out / "table.csv").read_text().splitlines()[0].split(",")
     for key in table_lib.PER_JOINT:
         assert f"{key}_q1" in csv_head and f"{key}_q2" in csv_head
