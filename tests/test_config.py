@@ -349,6 +349,26 @@ def test_set_controller_kind_switches_the_section(caplog, monkeypatch):
     assert all(cfg[s] == paper[s] for s in config.SECTIONS if s not in ("controller", "task"))
 
 
+def test_simulate_table_names_the_constraint_of_a_controller_without_k_a(caplog, monkeypatch):
+    """metrics.json's "k_a" holds the task's constraint for a controller without a barrier bound;
+    the printed table says so instead of calling it k_a."""
+    import logging
+
+    from diffctrl.jobs import simulate
+
+    monkeypatch.setattr(logging.getLogger("diffctrl"), "propagate", True)
+    caplog.set_level("INFO", logger="diffctrl")
+    row = dict(mae_deg=[1.0, 2.0], mae_steady_deg=[0.1, 0.2], rmse_deg=[1.0, 2.0], max_abs_q=[2.0, 1.9],
+               k_a=[100.0, 100.0], tau_peak=[50.0, 50.0], status="ok", constraint_violated=False, wall_time_s=1.0)
+    for controller, label in (({"kind": "pd_gravity", "Kp": [1.0], "Kd": [1.0]}, "constraint |q| < (rad)"),
+                              ({"kind": "blf", "k_a": [100.0], "k1": [1.0], "K": [1.0]}, "bound k_a (rad)")):
+        caplog.clear()
+        simulate.print_metrics({**row, "config": {"controller": controller}})
+        lines = [r.getMessage() for r in caplog.records]
+        assert [l for l in lines if l.startswith(label)], lines
+        assert not [l for l in lines if "k_a" in l and controller["kind"] != "blf"], lines
+
+
 def test_switch_names_every_required_key_of_the_new_kind_in_one_line():
     import diffctrl
     from diffctrl.spec import ControllerKind, Field

@@ -69,9 +69,13 @@ def _simulate(sim, out: Path, plots: bool, figures) -> dict:
 def print_metrics(p: dict):
     n = len(p["mae_deg"])
     log.info(f"{'':28s}" + "".join(f"{'joint ' + str(j + 1):>14s}" for j in range(n)))
-    for key, label in [("mae_deg", "MAE (deg)"), ("mae_steady_deg", "MAE steady (deg)"),
-                       ("rmse_deg", "RMSE (deg)"), ("max_abs_q", "max |q| (rad)"),
-                       ("k_a", "bound k_a (rad)"), ("tau_peak", "peak |tau| (N.m)")]:
+    rows = [("mae_deg", "MAE (deg)"), ("mae_steady_deg", "MAE steady (deg)"), ("rmse_deg", "RMSE (deg)"),
+            ("max_abs_q", "max |q| (rad)")]
+    # metrics.json's "k_a" is the controller's barrier bound, or the task's constraint for a
+    # controller without one (pd_gravity, ...): the row says which it is
+    has_k_a = "k_a" in (p.get("config", {}).get("controller") or {})
+    rows += [("k_a", "bound k_a (rad)" if has_k_a else "constraint |q| < (rad)"), ("tau_peak", "peak |tau| (N.m)")]
+    for key, label in rows:
         log.info(f"{label:28s}" + "".join(f"{io.fmt(v, '14.6g', '—'):>14s}" for v in p[key]))
     log.info(f"status: {p['status']}   constraint violated: {p['constraint_violated']}   "
              f"rollout: {p['wall_time_s']:.1f} s (compile + run; the whole wait is the last line)")
