@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from diffctrl import core, metrics
+from diffctrl.plots import analysis as analysis_plots
 from diffctrl.plots import compare as compare_plots
 from diffctrl.plots import jaka as jaka_plots
 from diffctrl.plots import paper
@@ -55,7 +56,7 @@ def figures(monkeypatch):
         seen[Path(path).name] = fig
         return io.save_figure(fig, path, **kw)
 
-    for module in (paper, compare_plots, sweep_plots, tune_plots, jaka_plots):
+    for module in (paper, compare_plots, sweep_plots, tune_plots, jaka_plots, analysis_plots):
         if hasattr(module, "save_figure"):
             monkeypatch.setattr(module, "save_figure", keep)
     return seen
@@ -97,6 +98,7 @@ def test_paper_figures_labels_units_and_ranges(out, figures):
     assert all(ax.get_ylabel().endswith("(deg)") for ax in f6.axes)
     for fig in figures.values():
         assert all(ax.get_ylabel() and ax.get_ylabel().endswith(")") for ax in fig.axes), fig.texts
+        assert_inside(fig)
     acc = [ax for ax in f2.axes if ax.get_ylabel() == "q̈1 (rad/s²)"][0]
     lo, hi = acc.get_ylim()
     late = tr.t >= 1.0
@@ -188,6 +190,8 @@ def test_sweep_figures_labels_colours_and_axes(out, figures):
     ax = infl.axes[0]
     assert ax.get_xlabel() == "observer.lipschitz (1/s)" and ax.get_xscale() == "log"
     assert ax.get_ylabel() == "max_j mae_steady_deg (deg)" and infl.get_suptitle().startswith("The worst joint's")
+    for fig in figures.values():
+        assert_inside(fig)
 
 
 def test_tune_loss_plots_eps_only_when_the_observer_uses_it(out, figures):
@@ -214,6 +218,7 @@ def test_figure_9_shows_the_claim_band_the_window_and_the_bound(out, figures):
     assert "start-up peak" in err_ax.get_title(loc="right")
     track = [a for a in fig.axes if a.get_ylabel() == "q1 (deg)"][0]
     assert sorted(round(l.get_ydata()[0], 3) for l in track.lines[2:]) == [-11.459, 11.459]  # ±0.2 rad
+    assert_inside(fig)
 
 
 def test_every_metric_key_has_a_unit():
@@ -223,3 +228,97 @@ def test_every_metric_key_has_a_unit():
     assert keys and set(keys) == set(metrics.UNITS)
     for key, unit in keys.items():
         assert unit and unit == metrics.UNITS[key], (key, unit)
+
+
+# ----------------------------------------------------------------------------------------------
+# Every figure: its labels (with units), legend entries, and no text outside the canvas.
+
+
+def assert_inside(fig):
+    """Every panel as drawn (its labels, title, tick labels), every legend and the figure's title
+    lie on the canvas: nothing clipped."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = fig.canvas if hasattr(fig.canvas, "get_renderer") else FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    W, H = fig.bbox.width, fig.bbox.height
+    parts = [(f"axes {ax.get_ylabel()!r}", ax.get_tightbbox(renderer)) for ax in fig.axes if ax.get_visible()]
+    parts += [(f"legend {[t.get_text() for t in lg.get_texts()]}", lg.get_window_extent(renderer))
+              for lg in list(fig.legends) + [ax.get_legend() for ax in fig.axes] if lg is not None]
+    parts += [(t.get_text(), t.get_window_extent(renderer)) for t in [fig._suptitle, *fig.texts]
+              if t is not None and t.get_text()]
+    for what, bb in parts:
+        assert bb.x0 >= -1 and bb.y0 >= -1 and bb.x1 <= W + 1 and bb.y1 <= H + 1, (what, bb, W, H)
+
+
+def test_compare_figures_labels_legend_and_degrees(out, figures):
+    trajs = {name: {k: np.asarray(v) for k, v in trajectory(s)._asdict().items()}
+             for name, s in (("proposed", 1.0), ("pd", 30.0))}
+    labels = {"proposed": "Proposed", "pd": "PD"}
+    compare_plots.figure7(trajs, labels, 1.0, out / "fig7.png")
+    compare_plots.figure8(trajs, labels, 1.0, out / "fig8.png")
+    f7, f8 = figures["fig7.png"], figures["fig8.png"]
+    # both columns of Fig. 7 (whole run, start-up) carry the joint's angle in degrees
+    assert [ax.get_ylabel() for ax in f7.axes] == ["$q_1$ (deg)", "$q_1$ (deg)", "$q_2$ (deg)", "$q_2$ (deg)"]
+    np.testing.assert_allclose(f7.axes[0].lines[0].get_ydata(), np.degrees(trajs["proposed"]["xd"][:, 0]))
+    assert legend_texts(f7) == ["desired $x_d$", "Proposed", "PD"]
+    assert [ax.get_ylabel() for ax in f8.axes] == ["$|e_1|$ (deg)", "$|e_2|$ (deg)"]
+    assert legend_texts(f8) == ["Proposed", "PD"]
+    for fig in (f7, f8):
+        assert_inside(fig)
+
+
+def test_tune_figures_labels_and_legends(out, figures):
+    tune_plots.tracking(out / "tracking.png", trajectory(), trajectory(0.3), 1.0, tau_max=50.0)
+    tr = figures["tracking.png"]
+    assert [ax.get_ylabel() for ax in tr.axes] == ["e1 = q1 − x_d (deg)", "e2 = q2 − x_d (deg)",
+                                                   "τ1 (N·m)", "τ2 (N·m)"]
+    assert legend_texts(tr) == ["paper gains", "tuned gains", "±τ_max = 50 N·m"]
+    assert_inside(tr)
+
+
+@pytest.mark.parametrize("method,entry", [("gradient", "learning rate"), ("cmaes", "CMA-ES step size σ"),
+                                          ("lm", "LM damping μ")])
+def test_tune_loss_names_what_the_methods_step_size_is(out, figures, method, entry):
+    """history.json's "lr" column is a learning rate, CMA-ES's σ or the LM damping μ: the panel
+    says which (it called σ and μ a learning rate)."""
+    rows = {"step": list(range(5)), "rollouts": [32 * k for k in range(5)], "loss": [1.0, 0.8, 0.7, 0.6, 0.5],
+            "val_loss": [1.0] + [np.nan] * 4, "eps": [1e-2] * 5, "lr": [0.1] * 5}
+    tune_plots.loss_curves(out / f"loss_{method}.png", rows, smoothing=False, method=method)
+    fig = figures[f"loss_{method}.png"]
+    assert legend_texts(fig) == ["training batch", "validation (held out)", entry]
+    loss_ax, step_ax = fig.axes
+    assert loss_ax.get_xlabel() == "training rollouts" and loss_ax.get_ylabel() == "loss (1)"
+    assert ("learning rate" in step_ax.get_ylabel()) == (method == "gradient"), step_ax.get_ylabel()
+    assert_inside(fig)
+
+
+def test_analysis_figures_labels_and_legends(out, figures):
+    lam = 0.97 * np.exp(1j * np.linspace(-0.3, 0.3, 6))
+    result = {
+        "equilibrium": {"q_star": [0.1, -0.2], "margin": 0.03, "eigenvalues_re": lam.real.tolist(),
+                        "eigenvalues_im": lam.imag.tolist()},
+        "periodic": {"floquet_exponents": [-0.5, -3.0, float("nan")], "period_s": 12.566, "steps": 6283,
+                     "margin_step": 1e-4},
+        "bode": {"omega": np.geomspace(0.1, 100, 50).tolist(),
+                 "response": 1.0 / (1j * np.geomspace(0.1, 100, 50)[:, None, None] + np.ones((1, 2, 2)))},
+        "slices": {f: {"rows": [{"factor": x, "margin_step": 1e-4 / x if x < 8 else float("nan"),
+                                 "margin_equilibrium": 0.03, "status": 0 if x < 8 else 1,
+                                 "mae_steady_deg": [0.005 * x, 0.004 * x]} for x in (0.25, 1.0, 4.0, 16.0)]}
+                   for f in ("controller.k1", "controller.K")},
+    }
+    analysis_plots.eigenvalues(out / "eigenvalues.png", result)
+    analysis_plots.bode(out / "bode.png", result)
+    analysis_plots.slices(out / "slices.png", result)
+    eig, bode, sl = figures["eigenvalues.png"], figures["bode.png"], figures["slices.png"]
+    assert [eig.axes[0].get_ylabel(), eig.axes[1].get_ylabel()] == ["Im λ", "ln|μ| / T (1/s)"]
+    assert bode.axes[0].get_ylabel() == "|H| (dB rad/(N·m))" and bode.axes[1].get_ylabel() == "∠H (deg)"
+    assert legend_texts(bode) == ["e1 / τ1", "e1 / τ2", "e2 / τ1", "e2 / τ2"]
+    # the slices: both y axes labelled with units, one legend naming the right axis' curve and the failures
+    labelled = [ax.get_ylabel() for ax in sl.axes if ax.get_visible()]
+    assert labelled.count("margin per step (1)") == 2 and labelled.count("max_j steady MAE (deg)") == 2, labelled
+    assert legend_texts(sl) == ["periodic 1 − max|μ|^(1/N)", "equilibrium 1 − max|λ|", "orbit diverged",
+                                "max_j steady MAE (deg), right axis", "rollout status not ok"]
+    for fig in (eig, bode, sl):
+        assert_inside(fig)

@@ -67,7 +67,8 @@ def main(args) -> int:
         refused = _refused(tuned_text)
         if refused is None:  # a tuner never writes a tuned.toml that the project refuses
             io.write_text(out / "tuned.toml", tuned_text)
-        plots.loss_curves(out / "loss.png", result.history.rows, smoothing=problem.cfg_train["observer"]["smooth"])
+        plots.loss_curves(out / "loss.png", result.history.rows, smoothing=problem.cfg_train["observer"]["smooth"],
+                          method=result.method)
         act = problem.cfg["actuator"]
         plots.tracking(out / "tracking.png", before["trajectory"], after["trajectory"],
                        problem.cfg["run"]["steady_start"], tau_max=act["tau_max"] if act["saturation"] else None)

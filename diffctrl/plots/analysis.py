@@ -77,13 +77,21 @@ def slices(path, result: dict) -> None:
         ax.semilogx(x[ok_e], me[ok_e], "s--", color="C2", ms=4, label="equilibrium 1 − max|λ|")
         ax.plot(x[~ok], np.zeros((~ok).sum()), "rv", label="orbit diverged")
         ax.axhline(0.0, color="k", lw=0.8)
-        ax.set(title=f, xlabel="× config value")
+        ax.set(title=f, xlabel=f"{f}, × config value", ylabel="margin per step (1)")
         ax2 = ax.twinx()
         good = np.isfinite(mae)
-        ax2.semilogy(x[good], mae[good], ".:", color="C3", label="max steady MAE (deg)")
-        ax2.plot(x[bad & good], mae[bad & good], "x", color="C3", ms=8)
+        ax2.semilogy(x[good], mae[good], ".:", color="C3", label="max_j steady MAE (deg), right axis")
+        if (bad & good).any():
+            ax2.plot(x[bad & good], mae[bad & good], "x", color="C3", ms=8, label="rollout status not ok")
+        ax2.set_ylabel("max_j steady MAE (deg)", color="C3", fontsize=8)
         ax2.tick_params(labelsize=7, colors="C3")
     for ax in axes[len(fields):]:
         ax.set_visible(False)
-    axes[0].legend(fontsize=6, loc="lower left")
+    # one legend for the figure: both axes' entries of every panel, each once
+    seen = {}
+    for a in fig.axes:
+        for h, name in zip(*a.get_legend_handles_labels()):
+            seen.setdefault(name, h)
+    fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncol=min(len(seen), 3), fontsize=7,
+               frameon=False)
     save_figure(fig, path, dpi=120)

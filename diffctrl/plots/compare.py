@@ -63,7 +63,8 @@ def figure7(trajs: dict, labels: dict, steady_start: float, path) -> None:
                 tr = trajs[name]
                 ax.plot(tr["t"][sel], tr["q"][sel, j] * RAD2DEG, label=labels[name], **style[name])
             ax.grid(alpha=0.3)
-        axes[j, 0].set_ylabel(f"$q_{j + 1}$ (deg)")
+        for ax in axes[j]:  # the start-up column has its own y range: its own label
+            ax.set_ylabel(f"$q_{j + 1}$ (deg)")
     axes[0, 0].set_title("whole run", fontsize=9)
     axes[0, 1].set_title(f"start-up, t < {steady_start:g} s", fontsize=9)
     for ax in axes[-1]:

@@ -6,6 +6,7 @@ written atomically.  They take arrays and dicts (the sweep's rows, its summary),
 """
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -138,8 +139,8 @@ def influence(params: dict[str, np.ndarray], y: np.ndarray, by_param: dict, ylab
         ax.set_ylabel(ylabel)
         ax.set_title(f"eta2 = {by_param[name]['eta2']:.2f}, Spearman rho = {by_param[name]['spearman']:+.2f}",
                      fontsize=9)
-    if title:
-        fig.suptitle(title, fontsize=10)
+    if title:  # wrapped to the figure's width (one panel is 4 inches: ~11 characters an inch at 10 pt)
+        fig.suptitle(textwrap.fill(title, max(20, int(11 * fig.get_figwidth()))), fontsize=10)
     _outside_legend(fig, axes[0], markerscale=3)
     _save(fig, path)
 

@@ -12,10 +12,22 @@ def _save(fig: Figure, path) -> None:
     save_figure(fig, path, dpi=120)
 
 
-def loss_curves(path, rows: dict, *, smoothing: bool = True) -> None:
-    """Training and validation loss against training rollouts spent, and the learning rate
-    (CMA-ES: its step size sigma) against step, with the annealed observer eps when the tuning
-    loop smooths the observer (``smoothing``: the explicit observer; the implicit one uses no eps)."""
+# What history.json's "lr" column holds, per tune.method: (legend entry, axis label)
+STEP_SIZE = {
+    "gradient": ("learning rate", "learning rate (log-gain per step)"),
+    "population": ("learning rate", "learning rate (log-gain per step)"),
+    "cmaes": ("CMA-ES step size σ", "σ (in θ = log-gain)"),
+    "lm": ("LM damping μ", "μ (relative to diag(J'J))"),
+    "cmaes_lm": ("CMA-ES σ, then LM damping μ", "σ (in θ), then μ (relative to diag(J'J))"),
+}
+
+
+def loss_curves(path, rows: dict, *, smoothing: bool = True, method: str = "gradient") -> None:
+    """Training and validation loss against training rollouts spent, and the method's step size
+    against step (``method``: the ``tune.method`` whose history this is, which says what its "lr"
+    column holds: a learning rate, CMA-ES's σ or the LM damping μ), with the annealed observer eps
+    when the tuning loop smooths the observer (``smoothing``: the explicit observer; the implicit
+    one uses no eps)."""
     fig = Figure(figsize=(9, 3.6), layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
     step = np.asarray(rows["step"])
@@ -25,13 +37,15 @@ def loss_curves(path, rows: dict, *, smoothing: bool = True) -> None:
     has = np.isfinite(val)
     if has.any():
         ax.semilogy(spent[has], val[has], "o-", label="validation (held out)")
-    ax.set(xlabel="training rollouts" if "rollouts" in rows else "step", ylabel="loss", title="loss (1.0 per weight at the initial gains)")
+    ax.set(xlabel="training rollouts" if "rollouts" in rows else "step", ylabel="loss (1)",
+           title="loss (1.0 per weight at the initial gains)")
     ax.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
+    entry, unit = STEP_SIZE.get(method, ("step size", "step size"))
     if smoothing:
         ax2.semilogy(step, rows["eps"], label="observer eps (s)")
-    ax2.semilogy(step, rows["lr"], label="learning rate (CMA-ES: sigma)")
-    ax2.set(xlabel="step", ylabel="eps (s), learning rate" if smoothing else "learning rate (log-gain per step)",
-            title="schedules" if smoothing else "schedule (the implicit observer uses no eps)")
+    ax2.semilogy(step, rows["lr"], label=entry)
+    ax2.set(xlabel="step", ylabel=f"eps (s), {unit}" if smoothing else unit,
+            title=f"{method}: schedules" if smoothing else f"{method}: step size\n(the implicit observer uses no eps)")
     ax2.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
     _save(fig, path)
 
