@@ -194,6 +194,30 @@ def test_sweep_figures_labels_colours_and_axes(out, figures):
         assert_inside(fig)
 
 
+def test_sweep_figures_diverged_time_and_tick_labels(out, figures):
+    """The divergence time is a panel only when a rollout diverged (NaN means it never did: the
+    panel said "no finite value"), and x tick labels do not run into each other, on a log axis
+    over one decade (matplotlib's sub-decade labels "2×10^0 3×10^0 ...") or a linear one in 1e5."""
+    rng = np.random.default_rng(2)
+    n = 64
+    omega = np.exp(rng.uniform(np.log(0.5), np.log(5.0), n))
+    mae = np.abs(rng.normal(0.005, 0.001, (n, N))) * omega[:, None]
+    base = {"metric/mae_steady_deg": mae, "metric/effort": 3e5 * rng.uniform(0.1, 1.0, n),
+            "metric/status": np.zeros(n, np.int32)}
+    by = {"disturbance.omega": {"eta2": 0.9, "spearman": 1.0}}
+    for name, t in (("never", np.full(n, np.nan)), ("some", np.where(np.arange(n) < 3, 1.5, np.nan))):
+        d = out / name
+        d.mkdir(exist_ok=True)
+        sweep_plots.all_figures(d, {**base, "metric/first_nonfinite_t": t}, {"disturbance.omega": omega}, mae.max(1),
+                                by, {}, "mae_steady_deg", param_labels={"disturbance.omega": "disturbance.omega (rad/s)"},
+                                log_params={"disturbance.omega"})
+        titles = [ax.get_title() for ax in figures["metrics_hist.png"].axes]
+        assert ("diverged rollouts: first non-finite t (s)" in titles) == (name == "some"), titles
+        assert not [x for x in titles if "no finite value" in x], titles
+        for fig in figures.values():
+            assert_x_ticks_apart(fig)
+
+
 def test_tune_loss_plots_eps_only_when_the_observer_uses_it(out, figures):
     rows = {"step": list(range(5)), "loss": [1.0, 0.8, 0.7, 0.6, 0.5], "val_loss": [1.0] + [np.nan] * 4,
             "eps": [1e-2] * 5, "lr": [0.1] * 5}
@@ -250,6 +274,23 @@ def assert_inside(fig):
               if t is not None and t.get_text()]
     for what, bb in parts:
         assert bb.x0 >= -1 and bb.y0 >= -1 and bb.x1 <= W + 1 and bb.y1 <= H + 1, (what, bb, W, H)
+
+
+def assert_x_ticks_apart(fig):
+    """No two drawn x tick labels of a panel overlap (major and minor alike)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = fig.canvas if hasattr(fig.canvas, "get_renderer") else FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    for ax in fig.axes:
+        lo, hi = sorted(ax.get_xlim())
+        ticks = ax.xaxis.get_major_ticks() + ax.xaxis.get_minor_ticks()
+        boxes = sorted(((t.label1.get_window_extent(renderer), t.label1.get_text()) for t in ticks
+                        if t.label1.get_visible() and t.label1.get_text() and lo <= t.get_loc() <= hi),
+                       key=lambda b: b[0].x0)
+        for (a, ta), (b, tb) in zip(boxes, boxes[1:]):
+            assert a.x1 <= b.x0 + 0.5, (ax.get_title(), ta, tb)
 
 
 def test_compare_figures_labels_legend_and_degrees(out, figures):

@@ -43,18 +43,52 @@ def _log_scale(v: np.ndarray) -> bool:
     return v.size > 1 and v.min() > 0 and v.max() / v.min() > 100
 
 
+def _x_ticks(ax, log: bool) -> None:
+    """Tick labels that fit a narrow panel: on a log axis 1-2-5 per decade written plainly
+    ("0.5", "2", "20") where the range allows (matplotlib labels a sub-decade axis's minor ticks
+    "2×10^0 3×10^0 ...", which run into each other), on a linear one large or small numbers with a
+    common exponent."""
+    from matplotlib import ticker
+
+    if log:
+        lo, hi = ax.get_xlim()
+        decades = np.log10(hi / lo) if lo > 0 and hi > lo else np.inf
+        if decades > 6:
+            return  # matplotlib's own labels (every n-th decade) fit already
+        subs = (1.0, 2.0, 5.0) if decades <= 1.5 else (1.0,)
+        ax.xaxis.set_major_locator(ticker.LogLocator(base=10, subs=subs))
+        ax.xaxis.set_minor_locator(ticker.LogLocator(base=10, subs=tuple(range(2, 10))))
+        ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+        if 1e-3 <= lo and hi <= 1e4:
+            ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    else:
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
+
+
 def _thin(n: int) -> np.ndarray:
     return np.arange(n) if n <= MAX_POINTS else np.linspace(0, n - 1, MAX_POINTS).astype(int)
 
 
+# Not a metric but when a rollout went non-finite (NaN: it never did): a panel only when some did
+DIVERGED_T = "first_nonfinite_t"
+DIVERGED_TITLE = "diverged rollouts: first non-finite t (s)"
+
+
 def _series(data: dict, prefix: str) -> dict[str, list[tuple[str, np.ndarray]]]:
-    """One panel per array under ``prefix`` (status excluded), one series per joint."""
+    """One panel per array under ``prefix`` (status excluded), one series per joint; the
+    divergence time only when some rollout diverged."""
     out = {}
     for key, v in data.items():
         if key.startswith(prefix) and key != "metric/status":
             v = np.asarray(v, np.float64).reshape(len(v), -1)
+            if key[len(prefix):] == DIVERGED_T and not np.isfinite(v).any():
+                continue
             out[key[len(prefix):]] = [(f"joint {j + 1}" if v.shape[1] > 1 else "", v[:, j]) for j in range(v.shape[1])]
     return out
+
+
+def _title(name: str) -> str:
+    return DIVERGED_TITLE if name == DIVERGED_T else metrics_lib.label(name)
 
 
 def _joint_legend(fig: Figure, axes, panels: dict):
@@ -79,7 +113,8 @@ def histograms(panels: dict, path: Path, bins: int = 60):
             ax.hist(v, bins=edges, histtype="step", label=label or None, color=None if label else SCALAR)
         if log:
             ax.set_xscale("log")
-        ax.set_title(metrics_lib.label(name), fontsize=9)
+        _x_ticks(ax, log)
+        ax.set_title(_title(name), fontsize=9)
         ax.set_ylabel("rollouts")
     _joint_legend(fig, axes, panels)
     _save(fig, path)
@@ -98,9 +133,10 @@ def cdfs(panels: dict, path: Path):
             log = log or _log_scale(v)
         if log:
             ax.set_xscale("log")
+        _x_ticks(ax, log)
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-        ax.set_title(metrics_lib.label(name), fontsize=9)
+        ax.set_title(_title(name), fontsize=9)
         ax.set_ylabel("fraction of rollouts <= x")
     _joint_legend(fig, axes, panels)
     _save(fig, path)
@@ -135,6 +171,7 @@ def influence(params: dict[str, np.ndarray], y: np.ndarray, by_param: dict, ylab
             ax.set_yscale("log")
         if name in log_x:
             ax.set_xscale("log")
+        _x_ticks(ax, name in log_x)
         ax.set_xlabel(labels.get(name, name))
         ax.set_ylabel(ylabel)
         ax.set_title(f"eta2 = {by_param[name]['eta2']:.2f}, Spearman rho = {by_param[name]['spearman']:+.2f}",
