@@ -45,7 +45,8 @@ def loss_curves(path, rows: dict, *, smoothing: bool = True, method: str = "grad
         ax2.semilogy(step, rows["eps"], label="observer eps (s)")
     ax2.semilogy(step, rows["lr"], label=entry)
     ax2.set(xlabel="step", ylabel=f"eps (s), {unit}" if smoothing else unit,
-            title=f"{method}: schedules" if smoothing else f"{method}: step size\n(the implicit observer uses no eps)")
+            title=(f"observer eps and {entry}\n(tune.method = {method})" if smoothing else
+                   f"{entry} (tune.method = {method})\n(the implicit observer uses no eps)"))
     ax2.legend(loc="upper left", bbox_to_anchor=(0, -0.18), ncol=2, frameon=False, fontsize=8)
     _save(fig, path)
 
