@@ -1,5 +1,8 @@
 """The ``diffctrl`` command.  Each sub-command is a module in :mod:`diffctrl.jobs` exposing
-``HELP`` (one line), ``add_arguments(parser)`` and ``main(args) -> int``.
+``HELP`` (one line), ``add_arguments(parser)`` and ``main(args) -> int``.  Only the chosen job's
+module is imported (``diffctrl --help`` reads the ``HELP`` lines from the jobs' sources,
+:func:`diffctrl.jobs.literal.literal`), and a job module imports the library (jax) in ``main``:
+``diffctrl --help``, ``--version`` and ``diffctrl JOB --help`` load no jax.
 
 A user mistake (bad config, bad flag value, missing file, unusable output folder, damaged
 checkpoint: the errors of :mod:`diffctrl.errors`; a missing optional dependency) prints one line
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import logging
 import signal
 import sys
@@ -28,6 +32,7 @@ from diffctrl import walltime  # noqa: I001  (first: the clock of the end-to-end
 import diffctrl
 from diffctrl import xla_flags
 from diffctrl.errors import ConfigError, UserError
+from diffctrl.jobs.literal import literal
 
 JOBS = {
     "reproduce": "diffctrl.jobs.reproduce",
@@ -105,17 +110,16 @@ def main(argv=None) -> int:
                              "or plant kind of its own (docs/own-controller.md); repeatable")
     sub = parser.add_subparsers(dest="job", metavar="JOB")
     sub.required = True
-    modules = {}
+    jobs = {}  # the jobs' parsers, their arguments not added yet (add_help=False: JOB --help needs them)
     for name, path in JOBS.items():
-        try:
-            mod = importlib.import_module(path)
-        except ModuleNotFoundError as exc:  # a job not (yet) in this checkout is not offered
-            if exc.name != path:
-                raise
+        if importlib.util.find_spec(path) is None:  # a job not (yet) in this checkout is not offered
             continue
-        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
-        mod.add_arguments(p)
-        modules[name] = mod
+        text = literal(path, "HELP")
+        jobs[name] = sub.add_parser(name, help=text, description=text, add_help=False)
+    job = parser.parse_known_args(argv)[0].job  # the job named (--help, --version, a bad job: exits here)
+    mod = importlib.import_module(JOBS[job])  # this job's module alone
+    jobs[job].add_argument("-h", "--help", action="help", help="show this help message and exit")
+    mod.add_arguments(jobs[job])
     args = parser.parse_args(argv)
     setup_logging(args.verbose - args.quiet)
 
@@ -130,7 +134,7 @@ def main(argv=None) -> int:
 
             for spec in args.plugin:
                 kinds.load_plugin(spec)
-        rc = int(modules[args.job].main(args) or 0)
+        rc = int(mod.main(args) or 0)
         if not getattr(args, "stdout_is_data", False):  # a job that printed data (sweep --rerun's JSON) sets it
             log.info("%s", walltime.end_to_end())  # the whole wait, not only the rollouts'
         return rc

@@ -30,7 +30,6 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-import jax
 import numpy as np
 
 from diffctrl.errors import CheckpointError, RunFolderError, UserError
@@ -46,11 +45,12 @@ FORMAT = 1  # of the run record
 
 def to_jsonable(x: Any):
     """Arrays -> lists / numbers; non-finite floats -> None (JSON null)."""
+    jax = sys.modules.get("jax")  # no jax array exists before jax is imported (this module does not import it)
     if isinstance(x, dict):
         return {k: to_jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [to_jsonable(v) for v in x]
-    if isinstance(x, (jax.Array, np.ndarray, np.generic)):
+    if isinstance(x, (np.ndarray, np.generic)) or (jax is not None and isinstance(x, jax.Array)):
         a = np.asarray(x)
         if a.dtype == bool or np.issubdtype(a.dtype, np.integer) or a.dtype.kind in "US":
             return a.tolist()

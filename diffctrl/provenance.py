@@ -10,8 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jax
-
 PACKAGES = ("diffctrl", "jax", "jaxlib", "numpy", "optax", "matplotlib", "mujoco", "mujoco-mjx")
 
 _COMMAND: list[str] | None = None
@@ -30,6 +28,8 @@ def command() -> list[str]:
 
 def versions() -> dict:
     """Python, package versions and the JAX backend."""
+    import jax  # here, not at import: the CLI's --help and the run-folder code import no jax
+
     out = {"python": platform.python_version()}
     for name in PACKAGES:
         try:

@@ -56,6 +56,47 @@ def test_cli_applies_the_xla_defaults_before_jax():
     assert got == (want if want != "''" else "None")
 
 
+@pytest.mark.parametrize("argv", ["--help", "--version", *(f"{job} --help" for job in cli.JOBS)])
+def test_help_and_version_import_no_jax_and_no_other_job(argv):
+    """The command as its entry runs it (``python -m diffctrl.cli``): ``--help``, ``--version`` and
+    ``JOB --help`` print and exit 0 with neither jax, optax nor matplotlib imported, and no job
+    module but the one named."""
+    out = run_py("""
+        import contextlib, io, json, runpy, sys
+        sys.argv = ["diffctrl", *sys.argv[1:]]
+        with contextlib.redirect_stdout(io.StringIO()) as buf:
+            try:
+                runpy.run_module("diffctrl.cli", run_name="__main__")
+                code = "no exit"
+            except SystemExit as e:
+                code = e.code
+        heavy = [m for m in ("jax", "optax", "matplotlib") if m in sys.modules]
+        jobs = sorted(m for m in sys.modules if m.startswith("diffctrl.jobs.") and m != "diffctrl.jobs.literal")
+        print(json.dumps([code, bool(buf.getvalue().strip()), heavy, jobs]))
+    """, *argv.split())
+    assert out.returncode == 0, out.stderr
+    job = argv.split()[0]
+    jobs = [job, *({"reproduce": ["simulate"]}.get(job, []))] if job in cli.JOBS else []  # reproduce runs simulate's code
+    assert json.loads(out.stdout) == [0, True, [], sorted(cli.JOBS[j] for j in jobs)]
+
+
+def test_help_texts_read_without_import_equal_the_imported_values():
+    """``diffctrl.jobs.literal.literal`` (how --help avoids jax) gives what importing would."""
+    names = [(path, "HELP") for path in cli.JOBS.values()] + [
+        ("diffctrl.compare", "DEFAULT_CONFIG"), ("diffctrl.compare_tuned", "DEFAULT_OUT"), ("diffctrl.analysis", "GAINS")]
+    out = run_py("""
+        import importlib, json, sys
+        from diffctrl.jobs.literal import literal
+        names = json.loads(sys.argv[1])
+        read = [literal(m, n) for m, n in names]
+        assert "jax" not in sys.modules
+        print(json.dumps([read, [getattr(importlib.import_module(m), n) for m, n in names]]))
+    """, json.dumps(names))
+    assert out.returncode == 0, out.stderr
+    read, imported = json.loads(out.stdout)
+    assert read == imported and all(read)
+
+
 def test_default_flags_respect_the_switch_and_a_users_flags(monkeypatch):
     monkeypatch.setenv("DIFFCTRL_XLA_DEFAULTS", "0")
     assert xla_flags.default_flags() == ""

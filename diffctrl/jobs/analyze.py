@@ -11,13 +11,14 @@ from pathlib import Path
 import numpy as np
 
 from diffctrl import io
+from diffctrl.jobs.literal import literal
 
 log = logging.getLogger(__name__)
 HELP = "linear analysis of the closed loop: Floquet multipliers, margins, Bode and eigenvalue plots"
 
 
 def add_arguments(p):
-    from diffctrl.analysis import GAINS
+    gains = literal("diffctrl.analysis", "GAINS")  # no jax for --help
 
     p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's 2-DOF case)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
@@ -26,7 +27,7 @@ def add_arguments(p):
     p.add_argument("--q-star", metavar="Q", type=float, nargs="+", default=None,
                    help="equilibrium joint angles (rad; default: the reference at the steady start)")
     p.add_argument("--slices", metavar="FIELD", nargs="*", default=None,
-                   help=f"margin along x{{0.25 .. 16}} slices of these gains (no FIELD: {', '.join(GAINS)}; "
+                   help=f"margin along x{{0.25 .. 16}} slices of these gains (no FIELD: {', '.join(gains)}; "
                         "about 10 s each per gain value on 2 cores)")
     p.add_argument("--factors", metavar="X", type=float, nargs="+", default=None,
                    help="--slices: the gain factors (default 0.25 0.5 1 2 4 8 16)")

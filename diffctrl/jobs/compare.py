@@ -6,21 +6,21 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from diffctrl import compare, config
+from diffctrl.jobs.literal import literal
 
 log = logging.getLogger(__name__)
 HELP = "Compare the proposed controller with the baselines (paper Table 3, Figures 7-8)."
 
 
 def add_arguments(p) -> None:
-    from diffctrl import compare_tuned
-
+    # the library's defaults, read without importing it: --help loads no jax
+    default_config, tuned_out = literal("diffctrl.compare", "DEFAULT_CONFIG"), literal("diffctrl.compare_tuned", "DEFAULT_OUT")
     p.add_argument("--config", default=None,
-                   help=f"compare config (TOML); default: the packaged {compare.DEFAULT_CONFIG}")
+                   help=f"compare config (TOML); default: the packaged {default_config}")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. compare.nn_adaptive.controller.gamma=100 (repeatable)")
     p.add_argument("--out", default=None,
-                   help=f"output directory (default: results/compare, with --tuned {compare_tuned.DEFAULT_OUT})")
+                   help=f"output directory (default: results/compare, with --tuned {tuned_out})")
     p.add_argument("--fresh", action="store_true", help="recompute every method, replacing results in --out")
     p.add_argument("--tuned", action="store_true",
                    help="tune every method with the shared [compare.tune] settings first, then compare paper "
@@ -29,7 +29,7 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
-    from diffctrl import compare_tuned
+    from diffctrl import compare, compare_tuned, config
 
     path = args.config if args.config is not None else compare.default_config_path()
     raw = config.load_raw(path, args.set)
@@ -48,7 +48,7 @@ def main(args) -> int:
     return 0
 
 
-def figures(report: compare.Report, out) -> list[str]:
+def figures(report, out) -> list[str]:
     """Draw Figures 7-8 of a comparison (:func:`diffctrl.compare.compare`'s report) into ``out``;
     returns the names written."""
     from diffctrl.plots import compare as plots

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffctrl import io, runner
+from diffctrl import io
 
 log = logging.getLogger(__name__)
 HELP = "run one closed-loop rollout of a config; write metrics.json and figures"
@@ -47,6 +47,8 @@ def simulate(sim, out_dir, *, plots: bool = True, figures=None) -> dict:
 
 
 def _simulate(sim, out: Path, plots: bool, figures) -> dict:
+    from diffctrl import runner  # here: the job's --help imports no jax
+
     t0 = time.perf_counter()
     result = runner.run(sim, trajectory=True)
     wall = time.perf_counter() - t0

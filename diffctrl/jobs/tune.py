@@ -11,10 +11,7 @@ from __future__ import annotations
 
 import logging
 
-from diffctrl import config, io, metrics
-from diffctrl import tune as tuning
-from diffctrl.plots import tune as plots
-from diffctrl.tune.checkpoint import CHECKPOINT
+from diffctrl import io
 
 log = logging.getLogger(__name__)
 HELP = "tune config fields (gains) by gradient, population or CMA-ES over randomized scenarios"
@@ -31,6 +28,11 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
+    from diffctrl import config
+    from diffctrl import tune as tuning
+    from diffctrl.plots import tune as plots
+    from diffctrl.tune.checkpoint import CHECKPOINT
+
     cfg = config.validate(config.load_raw_for_cli(args.config, args.set), extra_sections=("tune",))
     problem = tuning.make_problem(cfg)
     with tuning.open_folder(problem, args.out, resume=args.resume, fresh=args.fresh) as folder:
@@ -82,6 +84,8 @@ def _refused(text: str) -> str | None:
     """Why ``diffctrl simulate --config`` would refuse this tuned config (None: it would not)."""
     import tomllib
 
+    from diffctrl import config
+
     try:
         config.validate(tomllib.loads(text))
     except config.ConfigError as exc:
@@ -90,6 +94,8 @@ def _refused(text: str) -> str | None:
 
 
 def print_report(report: dict) -> None:
+    from diffctrl import metrics
+
     rows = [("nominal mae_steady (deg)", lambda r: r["nominal"]["mae_steady_deg"]),
             ("nominal tau_peak (N·m)", lambda r: r["nominal"]["tau_peak"]),
             ("nominal status", lambda r: r["nominal"]["status"])]
