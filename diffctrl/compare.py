@@ -29,7 +29,7 @@ different config (``--fresh`` recomputes).  The folder is a :class:`diffctrl.io.
 identity is the shared case (everything but the methods' controllers and observers).  The tables
 are always rebuilt from those files.  :func:`compare` draws nothing: its :class:`Report` carries
 the trajectories Figures 7-8 need, and ``diffctrl compare`` draws them
-(:func:`diffctrl.jobs.compare.figures`).
+(:func:`diffctrl.jobs.compare.figures`, passed as ``figures=``: drawn while the folder is held).
 """
 from __future__ import annotations
 
@@ -333,9 +333,11 @@ class Report(NamedTuple):
         return self.markdown.removeprefix(f"**Warning: {self.warning}**\n\n") if self.warning else self.markdown
 
 
-def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None) -> Report:
+def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None, figures=None) -> Report:
     """Validate a raw compare config, run (or reuse) every method in ``out``, and write
-    table.md, table.csv and table.json (with provenance) there."""
+    table.md, table.csv and table.json (with provenance) there.  ``figures(report, folder) -> [names]``
+    is called while the folder is still held, to draw into it; the report's ``files`` then lists
+    those names too (``diffctrl compare`` passes :func:`diffctrl.jobs.compare.figures`)."""
     base, methods = load_methods(raw)
     with open_folder(out, base, fresh=fresh) as folder:
         out = folder.path
@@ -359,4 +361,8 @@ def compare(raw: dict, out, *, fresh: bool = False, config_file=None, log=None) 
             "provenance": io.provenance(base.config, base.seed, config_file=None if config_file is None else str(config_file),
                                         methods={m.name: m.sim.config for m in methods}),
         })
-    return Report(md, ["table.md", "table.csv", "table.json"], warn, {m.name: m.label for m in methods}, trajs, steady)
+        report = Report(md, ["table.md", "table.csv", "table.json"], warn, {m.name: m.label for m in methods}, trajs,
+                        steady)
+        if figures is not None:
+            report = report._replace(files=report.files + list(figures(report, out)))
+    return report

@@ -45,9 +45,8 @@ def child(args) -> dict:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out or tmp) / f"devices_{args.child}"
-        res = sweeps.sweep(sw, out, devices=args.child, progress=args.progress)
-        if not args.no_plots:
-            sweep_job.figures(sw, res, out)
+        draw = None if args.no_plots else lambda res, folder: sweep_job.figures(sw, res, folder)
+        res = sweeps.sweep(sw, out, devices=args.child, progress=args.progress, figures=draw)  # as `diffctrl sweep`
     total = time.perf_counter() - t0
     t = res.timing
     steps = round(args.horizon / args.dt)

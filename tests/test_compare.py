@@ -12,6 +12,7 @@ import pytest
 
 from diffctrl import cli, config
 from diffctrl import compare, io, runner
+from diffctrl.errors import RunFolderError
 
 SHORT = ["run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"]
 # A second PD method: it differs from pd_gravity only in floats, so the two run as one batch.
@@ -130,6 +131,15 @@ def test_the_library_draws_nothing_the_job_draws_from_its_report(compare_out, tm
     assert report.files == ["table.md", "table.csv", "table.json"] and report.steady_start == 0.1
     assert list(report.labels) == list(report.trajectories) == [m.name for m in compare.load_methods(raw)[1]]
     assert compare_job.figures(report, tmp_path) == sorted(p.name for p in tmp_path.iterdir()) == sorted(figures)
+
+    def draw(rep, folder):  # the job passes its figures so: drawn while the folder is still held
+        with pytest.raises(RunFolderError, match="in use by another run"):
+            io.RunFolder.open(folder, job="compare")
+        assert rep.trajectories.keys() == report.trajectories.keys()
+        return ["drawn.png"]
+
+    again = compare.compare(raw, compare_out, config_file=compare.default_config_path(), figures=draw)
+    assert again.files == [*report.files, "drawn.png"]
 
 
 def test_rerun_reuses_results_and_refuses_another_config(compare_out, monkeypatch, capsys):

@@ -81,9 +81,17 @@ def swept(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sweep")
     spec = write_spec(tmp / "spec.toml")
     sw = sweeps.load(spec)
-    res = sweeps.sweep(sw, tmp / "out", progress=False)
-    assert not list((tmp / "out").glob("*.png"))  # the library draws nothing; the job does:
-    sweep_job.figures(sw, res, tmp / "out")
+    drawn = []
+
+    def draw(res, folder):  # as the job does: the figures are drawn while the folder is still held
+        assert not list(folder.glob("*.png"))  # the library draws nothing
+        with pytest.raises(RunFolderError, match="in use by another run"):
+            io.RunFolder.open(folder, job="sweep")
+        sweep_job.figures(sw, res, folder)
+        drawn.append(folder)
+
+    res = sweeps.sweep(sw, tmp / "out", progress=False, figures=draw)
+    assert drawn == [tmp / "out"]
     return spec, sw, res, tmp / "out"
 
 

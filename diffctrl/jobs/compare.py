@@ -41,8 +41,8 @@ def main(args) -> int:
         files = report.files
     else:
         out = args.out if args.out is not None else "results/compare"
-        report = compare.compare(raw, out, fresh=args.fresh, config_file=path)
-        files = report.files + figures(report, out)
+        report = compare.compare(raw, out, fresh=args.fresh, config_file=path, figures=figures)  # drawn in the held folder
+        files = report.files
     log.info(getattr(report, "table", report.markdown))  # its warning is logged once, to stderr
     log.info(f"compare: wrote {out}/" + ", ".join(files))
     return 0

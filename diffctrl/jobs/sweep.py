@@ -55,12 +55,11 @@ def main(args) -> int:
         args.stdout_is_data = True  # the JSON alone on stdout (no end-to-end line after it)
         return _rerun(sw, args.rerun, out, args.devices)
 
+    draw = None if args.no_plots else lambda res, folder: figures(sw, res, folder)  # in the folder, while it is held
     res = sweeps.sweep(sw, out, resume=args.resume, fresh=args.fresh, devices=args.devices,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, figures=draw)
     if res is None:  # not process 0
         return 0
-    if not args.no_plots:
-        figures(sw, res, out)
     s, rank = res.summary, sw.options["rank_by"]
     t = res.timing
     if "run_s" in t:

@@ -1,10 +1,12 @@
 """The sweep driver: chunks over the device mesh, the store and the summary (it draws nothing:
-``diffctrl sweep`` draws the figures from the result, :func:`diffctrl.jobs.sweep.figures`)."""
+``diffctrl sweep`` draws the figures from the result, :func:`diffctrl.jobs.sweep.figures`, passed
+as ``figures=`` so that they are drawn while the folder is held)."""
 from __future__ import annotations
 
 import logging
 import math
 import time
+from pathlib import Path
 from typing import Callable, NamedTuple
 
 import jax
@@ -34,7 +36,8 @@ def spans(done: np.ndarray) -> list[tuple[int, int]]:
 
 def sweep(sw: Sweep, out=None, *, resume: bool = False, fresh: bool = False, devices=None,
           progress: bool = True,
-          on_chunk: Callable[[int, int], bool | None] | None = None) -> SweepResult | None:
+          on_chunk: Callable[[int, int], bool | None] | None = None,
+          figures: Callable[[SweepResult, Path], object] | None = None) -> SweepResult | None:
     """Run (or, with ``resume``, finish) the sweep; results in memory and, with ``out``, on disk.
 
     Without ``out`` the rows are collected in memory (nothing to resume from).  ``devices``: see
@@ -42,10 +45,15 @@ def sweep(sw: Sweep, out=None, *, resume: bool = False, fresh: bool = False, dev
     ``on_chunk(done, n)`` is called after every chunk (``done`` rollouts of ``n`` stored); if it
     returns False the sweep stops there (the folder keeps what is done; resume to finish) and
     None is returned.  Returns None on processes other than 0 of a multi-process run.
+    ``figures(result, folder)`` (with ``out``, on process 0) is called with the finished result while
+    the folder is still held, to draw into it (``diffctrl sweep`` passes :func:`diffctrl.jobs.sweep.figures`).
     """
     store = Store(out, sw) if out is not None else None
     try:
-        return _sweep(sw, store, resume, fresh, devices, progress, on_chunk)
+        res = _sweep(sw, store, resume, fresh, devices, progress, on_chunk)
+        if figures is not None and res is not None and store is not None:
+            figures(res, store.out)
+        return res
     finally:
         if store is not None:
             store.close()
