@@ -79,6 +79,25 @@ def max_abs(p: SumOfSinesParams, horizon: float, n_samples: int = 20001) -> np.n
     return np.max(np.abs(xd), axis=0)
 
 
+def sampling_scales(p: SumOfSinesParams, t0: float, t1: float, f_samp: float, f_ctrl: float | None = None) -> dict:
+    """Error scales (deg, per joint) of following this reference from position samples at
+    ``f_samp`` Hz, over [t0, t1) (host side, a 1e-4 s grid): ``zoh_deg`` = h/2 mean|x_d'| (a
+    zero-order-held sample), ``second_order_deg`` = h^2/6 mean|x_d''| (a predictor knowing position
+    and velocity at each sample, not the acceleration), h = 1/f_samp; with ``f_ctrl`` also
+    ``lag_deg`` = h_c mean|x_d'| (one control step h_c = 1/f_ctrl of lag).  experiments/jaka_rates.py
+    prints them beside the JAKA's errors at each rate."""
+    a, w, ph = (np.asarray(x, np.float64) for x in (p.amplitude, p.omega, p.phase))
+    t = np.arange(t0, t1, 1e-4)[:, None, None]
+    v = (a * w * np.cos(w * t + ph)).sum(-1)
+    acc = -(a * w ** 2 * np.sin(w * t + ph)).sum(-1)
+    h, deg = 1.0 / f_samp, 180.0 / math.pi
+    out = {"zoh_deg": (h / 2 * np.abs(v).mean(0) * deg).tolist(),
+           "second_order_deg": (h * h / 6 * np.abs(acc).mean(0) * deg).tolist()}
+    if f_ctrl:
+        out["lag_deg"] = (np.abs(v).mean(0) * deg / f_ctrl).tolist()
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Config section ``[reference]`` (registered in diffctrl.config.kinds).
 

@@ -28,7 +28,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the corpus lives with the tests
 from bad_inputs_cases import CASES, Case, SkipCase, case_class  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ Parts (each measured in the same run, on whatever backend JAX uses):
   two_link  2-DOF closed loop (observer + BLF + actuator + plant), metrics-only and
             full-trajectory mode: env-steps/s for batch 1 ... 2^max, compile time, memory;
   numpy     the same loop in plain NumPy: one rollout in a Python loop, and a time loop
-            vectorised over a batch of 1024 (experiments/numpy_loop.py);
+            vectorised over a batch of 1024 (diffctrl/numpy_loop.py);
   grad      gradient of the batch loss w.r.t. 9 gains, reverse mode (checkpointed scan) and
             forward mode, as multiples of the forward batch rollout's time and memory;
   jaka      JAKA Zu 7 MJX closed loop env-steps/s against batch, and MuJoCo's native batched
@@ -30,8 +30,6 @@ xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from diffctrl import config, core  # noqa: E402
 from diffctrl import io  # noqa: E402
@@ -95,7 +93,7 @@ def bench_two_link(args, rows):
 
 
 def bench_numpy(args, rows):
-    import numpy_loop
+    from diffctrl import numpy_loop
 
     sim = two_link_sim(args.steps)
     P = numpy_loop.Paper(sim.config)

@@ -23,11 +23,8 @@ xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import numpy_loop  # noqa: E402
-
 from diffctrl import config  # noqa: E402
-from diffctrl import io, runner  # noqa: E402
+from diffctrl import io, numpy_loop, runner  # noqa: E402
 
 
 def best_of(fn, repeat):

@@ -34,12 +34,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffctrl import config, core, io  # noqa: E402
+from diffctrl import references  # noqa: E402
+from diffctrl.config import kinds  # noqa: E402
+from diffctrl.plants.mjx_arm import rate_overrides  # noqa: E402  (the run.* of each rate)
 
 ROOT = Path(__file__).resolve().parents[1]
 GAIN_FIELDS = ("observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
                "observer.ndo_c2", "controller.k1", "controller.K")
 GAIN_SETS = {"paper": "jaka_paper.toml", "tuned": "jaka_paper_tuned.toml", "1kHz": "jaka_1khz.toml"}
-PHYSICS_DT = 1e-3
 # (label, control Hz, sampling Hz)
 RATES = [("100/20", 100, 20), ("100/25", 100, 25), ("100/50", 100, 50), ("100/100", 100, 100),
          ("20/20", 20, 20), ("50/50", 50, 50), ("200/200", 200, 200), ("500/500", 500, 500),
@@ -47,28 +49,11 @@ RATES = [("100/20", 100, 20), ("100/25", 100, 25), ("100/50", 100, 50), ("100/10
 QUICK = [("100/20", 100, 20), ("100/100", 100, 100), ("1000/1000", 1000, 1000)]
 
 
-def rate_overrides(f_ctrl: int, f_samp: int) -> list[str]:
-    every, sub = f_ctrl // f_samp, int(round(1.0 / (f_ctrl * PHYSICS_DT)))
-    assert every * f_samp == f_ctrl and sub >= 1
-    save = max(f_ctrl // 100, 1)
-    return [f"run.dt={1.0 / f_ctrl!r}", f"run.sample_every={every}", f"run.substeps={sub}", f"run.save_every={save}"]
-
-
 def reference_scales(cfg: dict, f_samp: float, f_ctrl: float | None = None) -> dict:
-    """ZOH bound h/2 mean|x_d'| and the 2nd-order one h^2/6 mean|x_d''| over the steady window
-    (deg), h = 1/f_samp; with f_ctrl also the one-step lag h_c mean|x_d'| (h_c = 1/f_ctrl) that
-    the prediction for t_k + h_c (observer.aligned = false) regulated against x_d(t_k) implies."""
-    p = config._reference_params(cfg["reference"], np.float64)
-    a, w, ph = (np.asarray(x) for x in (p.amplitude, p.omega, p.phase))
-    t = np.arange(cfg["run"]["steady_start"], cfg["run"]["horizon"], 1e-4)[:, None, None]
-    v = (a * w * np.cos(w * t + ph)).sum(-1)
-    acc = -(a * w ** 2 * np.sin(w * t + ph)).sum(-1)
-    h, deg = 1.0 / f_samp, 180.0 / math.pi
-    out = {"zoh_deg": (h / 2 * np.abs(v).mean(0) * deg).tolist(),
-           "second_order_deg": (h * h / 6 * np.abs(acc).mean(0) * deg).tolist()}
-    if f_ctrl:
-        out["lag_deg"] = (np.abs(v).mean(0) * deg / f_ctrl).tolist()
-    return out
+    """diffctrl.references.sampling_scales over the config's steady window (the lag: the prediction
+    for t_k + h_c, observer.aligned = false, regulated against x_d(t_k))."""
+    p = kinds.reference_params(cfg["reference"], np.float64)
+    return references.sampling_scales(p, cfg["run"]["steady_start"], cfg["run"]["horizon"], f_samp, f_ctrl)
 
 
 def gain_sets(names) -> dict:

@@ -1,4 +1,4 @@
-"""A representative subset of the bad-input corpus (experiments/bad_inputs_cases.py), run in
+"""A representative subset of the bad-input corpus (tests/bad_inputs_cases.py), run in
 process through diffctrl.cli.main: exit 2, one line ``error: ...``, no traceback.  The whole
 corpus (over 200 cases, subprocesses, kills, damaged files) is experiments/bad_inputs.py."""
 import sys
@@ -8,7 +8,7 @@ import pytest
 
 from diffctrl import cli
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the corpus beside this file
 import bad_inputs_cases  # noqa: E402
 
 BY_NAME = {c.name: c for c in bad_inputs_cases.CASES}

@@ -1,14 +1,17 @@
 """Every script under experiments/ runs: each one's ``--help`` in one child process (the
 measurements take minutes to hours at full size; their smoke modes are tested next to the code
-they measure).  The modules the scripts import (a case list, a part of the GPU suite, the NumPy
-reference loop) are named here and must not be scripts."""
+they measure).  The modules the scripts import (the parts of the GPU suite) are named here and
+must not be scripts; no test imports experiments/ (what a test needs lives in the library or in
+tests/)."""
+import ast
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = {"bad_inputs_cases.py", "gpu_cli_parts.py", "gpu_parts.py", "numpy_loop.py"}  # imported, not run
+MODULES = {"gpu_cli_parts.py", "gpu_parts.py"}  # imported (by gpu_suite.py), not run
 DRIVER = r'''
 import contextlib, io, json, runpy, sys, traceback
 out = {}
@@ -40,3 +43,22 @@ def test_shell_scripts_parse():
     for path in sorted((ROOT / "experiments").glob("*.sh")):
         r = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True)
         assert r.returncode == 0, (path.name, r.stderr)
+
+
+def test_no_test_imports_experiments():
+    """What a test needs from an experiment lives in the library (or tests/): no test puts
+    experiments/ on sys.path, loads a file from it or imports a module named as one of its scripts."""
+    scripts = {p.stem for p in (ROOT / "experiments").glob("*.py")}
+    reach = re.compile(r"(?:sys\.path\.(?:insert|append)|spec_from_file_location)\(.*experiments")  # on one line
+    bad = {}
+    for path in sorted((ROOT / "tests").glob("*.py")):
+        text = path.read_text()
+        names = set()
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                names.add(node.module.split(".")[0])
+        if found := sorted(names & scripts) + reach.findall(text):
+            bad[path.name] = found
+    assert not bad, bad

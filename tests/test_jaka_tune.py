@@ -1,11 +1,10 @@
 """JAKA Zu 7 tuning at the paper's rates (issue 15 item 4): the tune config evaluates exactly the
 paper config, the tuned config changes only gains, the tuner runs on the MJX plant (smoke: a few
 control steps, batch 2) with forward-mode gradients matching central differences, and the
-reference scales of experiments/jaka_rates.py match their closed forms."""
+reference scales and rate overrides of experiments/jaka_rates.py (diffctrl.references.sampling_scales,
+diffctrl.plants.mjx_arm.rate_overrides) match their closed forms."""
 import functools
-import importlib.util
 import math
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -14,16 +13,8 @@ import pytest
 from diffctrl import config
 from diffctrl import tune as tuning
 
-ROOT = Path(__file__).resolve().parents[1]
 GAIN_FIELDS = ("observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1",
                "observer.ndo_c2", "controller.k1", "controller.K")
-
-
-def load_script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_tune_jaka_evaluates_the_paper_config():
@@ -87,18 +78,22 @@ def test_tuner_smoke_on_the_jaka(x64):
 
 
 def test_rate_sweep_reference_scales():
-    """ZOH bound h/2 mean|x_d'| and 2nd-order bound h^2/6 mean|x_d''| of experiments/jaka_rates.py
-    against their closed forms for one sine a sin(w t) over whole periods: mean|x_d'| = 2 a w / pi,
-    mean|x_d''| = 2 a w^2 / pi."""
-    rates = load_script("jaka_rates")
+    """ZOH bound h/2 mean|x_d'| and 2nd-order bound h^2/6 mean|x_d''| (the reference scales that
+    experiments/jaka_rates.py prints) against their closed forms for one sine a sin(w t) over whole
+    periods: mean|x_d'| = 2 a w / pi, mean|x_d''| = 2 a w^2 / pi."""
+    from diffctrl import references
+    from diffctrl.config import kinds
+    from diffctrl.plants import mjx_arm
+
     a, w = 0.05, math.pi  # period 2 s; window [5, 20) s... 7.5 periods: use [4, 20) = 8 periods
     cfg = {"run": {"steady_start": 4.0, "horizon": 20.0},
            "reference": {"kind": "sum_of_sines", "preset": "custom", "offset": [0.0],
                          "amplitude": [[a]], "omega": [[w]], "phase": [[0.3]]}}
-    s = rates.reference_scales(cfg, 20.0)
+    s = references.sampling_scales(kinds.reference_params(cfg["reference"], np.float64),
+                                   cfg["run"]["steady_start"], cfg["run"]["horizon"], 20.0)
     deg, h = 180.0 / math.pi, 1.0 / 20.0
     assert s["zoh_deg"][0] == pytest.approx(h / 2 * 2 * a * w / math.pi * deg, rel=1e-3)
     assert s["second_order_deg"][0] == pytest.approx(h * h / 6 * 2 * a * w * w / math.pi * deg, rel=1e-3)
-    assert rates.rate_overrides(100, 20) == ["run.dt=0.01", "run.sample_every=5", "run.substeps=10",
-                                             "run.save_every=1"]
-    assert rates.rate_overrides(1000, 1000)[1:3] == ["run.sample_every=1", "run.substeps=1"]
+    assert mjx_arm.rate_overrides(100, 20) == ["run.dt=0.01", "run.sample_every=5", "run.substeps=10",
+                                               "run.save_every=1"]
+    assert mjx_arm.rate_overrides(1000, 1000)[1:3] == ["run.sample_every=1", "run.substeps=1"]

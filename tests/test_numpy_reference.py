@@ -1,14 +1,8 @@
 """The NumPy closed loop used as the benchmarks' baseline is the same loop as the JAX one."""
-import sys
-from pathlib import Path
-
 import numpy as np
 
-from diffctrl import runner
+from diffctrl import numpy_loop, runner
 from tests.conftest import short_sim
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import numpy_loop  # noqa: E402
 
 
 def test_numpy_loop_matches_jax_loop(x64):

@@ -53,6 +53,7 @@ from diffctrl.spec import BuildContext, Field, PlantKind
 
 N_JOINTS = 6
 MODEL_FILE = "jaka_zu7.xml"
+PHYSICS_DT = 1e-3  # s: the MuJoCo timestep of the packaged JAKA configs (run.dt / run.substeps)
 
 
 @functools.cache
@@ -270,3 +271,13 @@ def kind_params(v: dict, ctx: BuildContext):
 
 
 KIND = PlantKind(fields=FIELDS, n_joints=lambda sec: N_JOINTS, make=_make, params=kind_params)
+
+
+def rate_overrides(f_ctrl: int, f_samp: int, physics_dt: float = PHYSICS_DT) -> list[str]:
+    """The ``run.*`` overrides that put the arm at control rate ``f_ctrl`` and position sampling
+    ``f_samp`` (Hz; f_ctrl a multiple of f_samp) with the physics step kept at ``physics_dt``
+    (experiments/jaka_rates.py's rate sweep)."""
+    every, sub = f_ctrl // f_samp, int(round(1.0 / (f_ctrl * physics_dt)))
+    assert every * f_samp == f_ctrl and sub >= 1
+    save = max(f_ctrl // 100, 1)
+    return [f"run.dt={1.0 / f_ctrl!r}", f"run.sample_every={every}", f"run.substeps={sub}", f"run.save_every={save}"]

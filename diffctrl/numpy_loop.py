@@ -1,4 +1,5 @@
-"""The 2-DOF closed loop of diffctrl written in plain NumPy, for the benchmarks' baselines.
+"""The 2-DOF closed loop of diffctrl written in plain NumPy: the benchmarks' baseline
+(``experiments/bench_two_link.py``, ``bench.py``) and an independent check of the JAX loop.
 
 Same equations, same discretisation, same order of operations as ``diffctrl.core.rollout`` with
 the paper config (paper deadzone with its hump-wise compensation, saturation, hybrid observer, BLF; no noise,

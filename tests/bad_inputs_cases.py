@@ -1,7 +1,7 @@
-"""The bad-input corpus replayed by experiments/bad_inputs.py (and, a subset, by
-tests/test_bad_inputs.py): malformed TOML, wrong types, NaN/inf, bounds, bad paths, damaged
-checkpoints and chunks, non-UTF-8 configs, kills during writes, and valid inputs whose results
-must be right (exit 0)."""
+"""The bad-input corpus replayed by experiments/bad_inputs.py (all of it) and by
+tests/test_bad_inputs.py (a subset; it lives here so that no test imports experiments/):
+malformed TOML, wrong types, NaN/inf, bounds, bad paths, damaged checkpoints and chunks, non-UTF-8
+configs, kills during writes, and valid inputs whose results must be right (exit 0)."""
 from __future__ import annotations
 
 import json
@@ -111,7 +111,7 @@ def sweep_argv(tmp, _=None, *extra):
 
 def tune_argv(tmp, _=None, *extra):
     sets = sum((["--set", s] for s in TUNE_SETS), [])
-    return ["tune", "--config", str(ROOT / "configs" / "tune_two_link.toml"), *sets, "--out", str(tmp / "tu"),
+    return ["tune", "--config", str(ROOT / "diffctrl" / "configs" / "tune_two_link.toml"), *sets, "--out", str(tmp / "tu"),
             "--no-progress", *extra]
 
 
