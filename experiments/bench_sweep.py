@@ -49,9 +49,10 @@ def child(args) -> dict:
         res = sweeps.sweep(sw, out, devices=args.child, progress=args.progress, figures=draw)  # as `diffctrl sweep`
     total = time.perf_counter() - t0
     t = res.timing
-    steps = round(args.horizon / args.dt)
-    return {"devices": t["devices"], "platform": t["platform"], "n": args.n, "batch": args.batch, "dt": args.dt,
-            "horizon": args.horizon, "steps": steps, "compile_s": t["compile_s"], "run_s": t["run_s"],
+    steps = sw.sim.loop.config.n_steps  # the loop timed, read back from the built sweep
+    return {"devices": t["devices"], "platform": t["platform"], "n": args.n, "batch": args.batch,
+            "dt": sw.sim.loop.config.dt, "horizon": args.horizon, "steps": steps,
+            "observer": sw.sim.config["observer"]["discretization"], "config": args.config, "compile_s": t["compile_s"], "run_s": t["run_s"],
             "rollouts_per_s": t["rollouts_per_s"], "steps_per_s": t["rollouts_per_s"] * steps,
             "total_s": total, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "load_avg_1min": [load0, os.getloadavg()[0]], "status": res.summary["status"],
@@ -63,7 +64,7 @@ def main():
     p.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4])
     p.add_argument("--platform", choices=("cpu", "gpu"), default="cpu",
                    help="cpu: force N host devices; gpu: use the first N GPUs")
-    p.add_argument("--config", default=str(ROOT / "configs" / "sweep_two_link.toml"))
+    p.add_argument("--config", default=str(ROOT / "diffctrl" / "configs" / "sweep_two_link.toml"))
     p.add_argument("--n", type=int, default=2048)
     p.add_argument("--batch", type=int, default=64, help="rollouts per device per call")
     p.add_argument("--dt", type=float, default=1e-4)
@@ -97,6 +98,8 @@ def main():
             print(f"  run {rep + 1}: {d} device(s): {rows[-1]['rollouts_per_s']:.1f} rollouts/s "
                   f"(load {rows[-1]['load_avg_1min'][0]:.1f})", file=sys.stderr)
 
+    r0 = rows[0]
+    print(f"loop: {r0['config']}: observer {r0['observer']}, dt = {r0['dt']:g} s, {r0['steps']} steps per rollout")
     best = {d: max(r["rollouts_per_s"] for r in rows if r["devices"] == d) for d in args.devices}
     base = best[args.devices[0]] / args.devices[0]
     print(f"{'devices':>7} {'n':>8} {'steps':>6} {'runs':>4} {'compile s':>9} {'best r/s':>9} {'median r/s':>10} "
