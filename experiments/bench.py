@@ -60,8 +60,11 @@ def compiled_bytes(fn, *args):
 
 
 def two_link_sim(steps, unroll=1, checkpoint=False, extra=()):
-    sim = config.load(overrides=[f"run.horizon={steps * 1e-4}", "run.steady_start=0.0", "run.save_every=1",
+    """The packaged paper case (with ``extra``) for ``steps`` control steps at its own run.dt."""
+    dt = config.load(overrides=list(extra)).config["run"]["dt"]
+    sim = config.load(overrides=[f"run.horizon={steps * dt!r}", "run.steady_start=0.0", "run.save_every=1",
                                  f"run.unroll={unroll}", *extra])
+    assert sim.loop.config.n_steps == steps, (sim.loop.config.n_steps, steps)  # what the rows count
     if checkpoint:
         sim = sim._replace(loop=sim.loop._replace(config=sim.loop.config.__class__(
             **{**sim.loop.config.__dict__, "checkpoint": True})))
@@ -76,6 +79,8 @@ def bench_two_link(args, rows):
     out = []
     for mode in ("metrics", "trajectory"):
         sim = two_link_sim(args.steps, unroll=args.unroll, extra=[f"run.save_every={args.save_every}"])
+        print(f"two_link loop: observer {sim.config['observer']['discretization']}, dt = {sim.loop.config.dt:g} s, "
+              f"{sim.loop.config.n_steps} steps per rollout", flush=True)
         traj = mode == "trajectory"
         fn = jax.jit(jax.vmap(lambda p: core.rollout(sim.loop, p, trajectory=traj)))
         top = args.max_batch_log2 if not traj else min(args.max_batch_log2, args.max_traj_batch_log2)
@@ -83,7 +88,8 @@ def bench_two_link(args, rows):
             B = 2 ** lg
             p = batched(sim, B)
             _, first, best = timed(lambda: fn(p), args.repeat)
-            r = {"part": "two_link", "mode": mode, "batch": B, "steps": args.steps, "unroll": args.unroll,
+            r = {"part": "two_link", "mode": mode, "batch": B, "steps": args.steps, "dt": sim.loop.config.dt,
+                 "observer": sim.config["observer"]["discretization"], "unroll": args.unroll,
                  "seconds": best, "first_call_s": first, "env_steps_per_s": B * args.steps / best,
                  "bytes": compiled_bytes(lambda q: jax.vmap(lambda p_: core.rollout(sim.loop, p_, trajectory=traj))(q), p)}
             out.append(r)

@@ -327,11 +327,7 @@ def part_two_link(rec, smoke):
 
 def part_grad(rec, smoke):
     jax.config.update("jax_enable_x64", True)
-    try:  # the tuner's package (diffctrl.tune) or, before it, its module
-        from diffctrl import tune as tuning
-        tuning.make_problem
-    except (ImportError, AttributeError):
-        from diffctrl import tuning
+    from diffctrl import tune as tuning
 
     sets = ["tune.val_batch=0", "tune.eval_batch=0"]
     if smoke:

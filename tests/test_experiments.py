@@ -1,6 +1,6 @@
-"""Every script under experiments/ runs: each one's ``--help`` in one child process (the
-measurements take minutes to hours at full size; their smoke modes are tested next to the code
-they measure).  The modules the scripts import (the parts of the GPU suite) are named here and
+"""Every script under experiments/ runs and is indexed in experiments/README.md: each one's
+``--help`` in one child process (the measurements take minutes to hours at full size; their smoke
+modes are tested next to the code they measure).  The modules the scripts import (the parts of the GPU suite) are named here and
 must not be scripts; no test imports experiments/ (what a test needs lives in the library or in
 tests/)."""
 import ast
@@ -43,6 +43,13 @@ def test_shell_scripts_parse():
     for path in sorted((ROOT / "experiments").glob("*.sh")):
         r = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True)
         assert r.returncode == 0, (path.name, r.stderr)
+
+
+def test_the_index_names_every_script():
+    """experiments/README.md has one row per script (.py and .sh), and no row of a script that is gone."""
+    rows = set(re.findall(r"^\| `([\w.-]+\.(?:py|sh))` \|", (ROOT / "experiments" / "README.md").read_text(), re.M))
+    scripts = {p.name for p in (ROOT / "experiments").iterdir() if p.suffix in (".py", ".sh")}
+    assert rows == scripts, (sorted(scripts - rows), sorted(rows - scripts))
 
 
 def test_no_test_imports_experiments():
