@@ -7,7 +7,7 @@ Parts (each measured in the same run, on whatever backend JAX uses):
   two_link  2-DOF closed loop (observer + BLF + actuator + plant), metrics-only and
             full-trajectory mode: env-steps/s for batch 1 ... 2^max, compile time, memory;
   numpy     the same loop in plain NumPy: one rollout in a Python loop, and a time loop
-            vectorised over a batch of 1024 (experiments/numpy_loop.py);
+            vectorised over a batch of 1024 (diffctrl/numpy_loop.py);
   grad      gradient of the batch loss w.r.t. 9 gains, reverse mode (checkpointed scan) and
             forward mode, as multiples of the forward batch rollout's time and memory;
   jaka      JAKA Zu 7 MJX closed loop env-steps/s against batch, and MuJoCo's native batched
@@ -30,8 +30,6 @@ xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from diffctrl import config, core  # noqa: E402
 from diffctrl import io  # noqa: E402
@@ -62,8 +60,11 @@ def compiled_bytes(fn, *args):
 
 
 def two_link_sim(steps, unroll=1, checkpoint=False, extra=()):
-    sim = config.load(overrides=[f"run.horizon={steps * 1e-4}", "run.steady_start=0.0", "run.save_every=1",
+    """The packaged paper case (with ``extra``) for ``steps`` control steps at its own run.dt."""
+    dt = config.load(overrides=list(extra)).config["run"]["dt"]
+    sim = config.load(overrides=[f"run.horizon={steps * dt!r}", "run.steady_start=0.0", "run.save_every=1",
                                  f"run.unroll={unroll}", *extra])
+    assert sim.loop.config.n_steps == steps, (sim.loop.config.n_steps, steps)  # what the rows count
     if checkpoint:
         sim = sim._replace(loop=sim.loop._replace(config=sim.loop.config.__class__(
             **{**sim.loop.config.__dict__, "checkpoint": True})))
@@ -78,6 +79,8 @@ def bench_two_link(args, rows):
     out = []
     for mode in ("metrics", "trajectory"):
         sim = two_link_sim(args.steps, unroll=args.unroll, extra=[f"run.save_every={args.save_every}"])
+        print(f"two_link loop: observer {sim.config['observer']['discretization']}, dt = {sim.loop.config.dt:g} s, "
+              f"{sim.loop.config.n_steps} steps per rollout", flush=True)
         traj = mode == "trajectory"
         fn = jax.jit(jax.vmap(lambda p: core.rollout(sim.loop, p, trajectory=traj)))
         top = args.max_batch_log2 if not traj else min(args.max_batch_log2, args.max_traj_batch_log2)
@@ -85,7 +88,8 @@ def bench_two_link(args, rows):
             B = 2 ** lg
             p = batched(sim, B)
             _, first, best = timed(lambda: fn(p), args.repeat)
-            r = {"part": "two_link", "mode": mode, "batch": B, "steps": args.steps, "unroll": args.unroll,
+            r = {"part": "two_link", "mode": mode, "batch": B, "steps": args.steps, "dt": sim.loop.config.dt,
+                 "observer": sim.config["observer"]["discretization"], "unroll": args.unroll,
                  "seconds": best, "first_call_s": first, "env_steps_per_s": B * args.steps / best,
                  "bytes": compiled_bytes(lambda q: jax.vmap(lambda p_: core.rollout(sim.loop, p_, trajectory=traj))(q), p)}
             out.append(r)
@@ -95,7 +99,7 @@ def bench_two_link(args, rows):
 
 
 def bench_numpy(args, rows):
-    import numpy_loop
+    from diffctrl import numpy_loop
 
     sim = two_link_sim(args.steps)
     P = numpy_loop.Paper(sim.config)
