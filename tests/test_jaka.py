@@ -1,5 +1,5 @@
 """JAKA Zu 7: MJCF kinematics vs the paper's Table 2, MJX dynamics vs plain MuJoCo, the MJX
-plant, and the closed loop (tracking, vmap, grad) on short horizons."""
+plant (and reverse mode through its step), and the closed loop (tracking, vmap) on short horizons."""
 import copy
 from pathlib import Path
 
@@ -251,13 +251,35 @@ def test_vmap_over_scenarios_matches_single_runs():
     np.testing.assert_allclose(batch[1], single, atol=3e-4)
 
 
-def test_grad_of_tracking_loss_wrt_controller_gain_is_finite():
-    cfg = config.validate(config.load_raw(CONFIG_1KHZ, SHORT))
-    loop = config.build_loop(cfg)
-    make = config.param_builder(cfg, ["controller.k1"])
-    loss = lambda k1: core.rollout(loop, make({"controller.k1": k1})).metrics["mse_steady"]
-    g = jax.jit(jax.grad(loss))(jnp.float32(50.0))
-    assert np.isfinite(float(g)) and float(g) != 0.0
+def test_reverse_mode_through_the_mjx_step_is_the_adjoint_of_forward_mode():
+    """Reverse mode through the MJX plant's step (what jax.grad of a JAKA rollout transposes at
+    every step): <u, J v> = <J^T u, v> for the Jacobian of (q, qd) after one step with respect to
+    (tau, q, qd), on random tangents, and both nonzero.  The closed-loop rollout's reverse mode
+    is core.rollout's (tested on the 2-DOF loop); forward mode through the JAKA loop is checked
+    against central differences in test_jaka_tune.  (One step: the whole loop's reverse-mode
+    compile costs ~110 s on 2 cores, this one ~15 s.)"""
+    plant, params = _plant(coulomb=[2.0, 1.0, 0.5, 0.1, 0.05, 0.01], viscous=[1.0] * 6,
+                           qd0=[0.2, -0.1, 0.3, -0.2, 0.1, 0.05])
+    s0 = plant.init(params)
+
+    def f(x):
+        tau, q, qd = x[:6], x[6:12], x[12:]
+        s, _ = plant.step(params, s0._replace(q=q, qd=qd), PlantInput(tau=tau, t=jnp.float32(0.3)))
+        return jnp.concatenate([s.q, s.qd])
+
+    x0 = jnp.concatenate([jnp.asarray([5.0, -20.0, 8.0, 1.0, 0.5, 0.1]), s0.q, s0.qd])
+    rng = np.random.default_rng(SEED)
+    u, v = (jnp.asarray(rng.standard_normal(n), jnp.float32) for n in (12, 18))
+    jvp = jax.jit(lambda v: jax.jvp(f, (x0,), (v,))[1])
+    Jv = jvp(v)
+    JTu = jax.jit(lambda u: jax.vjp(f, x0)[1](u)[0])(u)
+    lhs, rhs = float(u @ Jv), float(JTu @ v)
+    assert abs(lhs) > 1e-3 and np.all(np.isfinite(np.asarray(JTu)))
+    scale = float(np.abs(np.asarray(u)) @ np.abs(np.asarray(Jv)))
+    assert abs(lhs - rhs) <= 1e-5 * scale, (lhs, rhs)
+    # a torque alone changes the velocity within the step (qd_{k+1} - qd_k = h M^-1 dtau)
+    dtau = jvp(jnp.concatenate([jnp.ones(6), jnp.zeros(12)]))
+    assert float(jnp.abs(dtau[6:]).min()) > 0
 
 
 @pytest.mark.parametrize("override, field", [
