@@ -19,10 +19,21 @@ k counted from ``LoopConfig.k0``; t_k is exact whatever the dtype: an integer st
 into a compensated :class:`~diffctrl.timebase.Time`, which the plant and the time signals get):
 
 1. measure y_k = q(t_k) (+ noise), held for ``sample_every`` control steps (multi-rate sampling);
-2. advance the observer (explicit Euler) with y_k and the model torque of step k-1;
-3. compute the control at t_k from the estimates and the reference;
-4. pass it through the actuator chain (compensation, deadzone, hysteresis, saturation);
+2. advance the observer with y_k and the model torque that acted over [t_{k-1}, t_k];
+3. compute the control from the estimates and the reference x_d(t_k + lead dt);
+4. pass the command to apply now through the actuator chain (compensation, deadzone,
+   hysteresis, saturation): step 3's (``delay = 0``) or step k-1's (``delay = 1``);
 5. integrate the plant over [t_k, t_k + dt] with the torque held (zero-order hold).
+
+**Timing model** (``LoopConfig.delay``, ``LoopConfig.reference_lead``; config ``run.delay``,
+``run.reference_time``).  The measurement is taken at t_k.  The torque computed from it acts
+over [t_k, t_{k+1}] (``delay = 0``: no computation time) or over [t_{k+1}, t_{k+2}] (``delay = 1``:
+one control period of computation delay; over [t_0, t_1] no command exists yet and the drive
+gets 0).  The controller regulates the observer's estimate against x_d at ``reference_lead``
+steps after t_k: 0 is x_d(t_k), 1 is x_d(t_{k+1}), the time of the observer's one-step
+prediction (``observer.aligned = false``).  A consistent loop regulates the estimate for the
+instant the torque starts to act against x_d at that instant.  The metrics' error is always the
+true q(t_k) − x_d(t_k).
 
 Batching is ``vmap`` outside: nothing inside a component knows it is batched.
 """
@@ -77,7 +88,7 @@ class ObserverOutput(NamedTuple):
 
 
 class ControllerInput(NamedTuple):
-    t: jax.Array  # () time, rounded to the dtype (the reference is already evaluated exactly)
+    t: jax.Array  # () the reference's time t_{k+lead}, rounded to the dtype (ref is already evaluated exactly)
     y: jax.Array  # (n,) latest measurement
     obs: ObserverOutput
     ref: Reference
@@ -127,11 +138,19 @@ class LoopConfig:
     k0: int = 0
     track_fail_deg: float = metrics_lib.TRACK_FAIL_DEG  # status "tracking lost" when a steady |e_i| exceeds it
     track_tol_deg: float = metrics_lib.TRACK_TOL_DEG  # status "not tracking" when a steady mean |e_i| exceeds it
+    # timing model (module docstring): control periods between the measurement y_k and the start of
+    # the torque it produces (0 or 1), and the step offset of the controller's reference x_d(t_{k+lead})
+    delay: int = 0
+    reference_lead: int = 0
 
     def __post_init__(self):
-        if not (0 < self.n_steps and 0 <= self.k0 < MAX_STEPS - self.n_steps):
-            raise ValueError(f"n_steps={self.n_steps}, k0={self.k0}: need n_steps > 0 and 0 <= k0 < 2^31 - n_steps "
+        if not (0 < self.n_steps and 0 <= self.k0 < MAX_STEPS - self.n_steps - 1):
+            raise ValueError(f"n_steps={self.n_steps}, k0={self.k0}: need n_steps > 0 and 0 <= k0 < 2^31 - n_steps - 1 "
                              f"(the step counter is int32)")
+        if self.delay not in (0, 1):
+            raise ValueError(f"delay={self.delay!r}: 0 or 1 control periods")
+        if self.reference_lead not in (0, 1):
+            raise ValueError(f"reference_lead={self.reference_lead!r}: 0 or 1 control steps")
         if self.n_steps % self.save_every:
             raise ValueError(f"n_steps={self.n_steps} is not a multiple of save_every={self.save_every}")
 
@@ -171,6 +190,7 @@ class Carry(NamedTuple):
     controller: Any
     y_held: jax.Array  # (n,) last sample (read only when sample_every > 1)
     tau_model: jax.Array  # (n,) model torque of the previous step (the observer's input)
+    cmd_pending: jax.Array | None  # (n,) controller output of step k-1, applied at step k (delay = 1; else None)
     tau_prev: jax.Array  # (n,) previous command (metrics only)
     qdd_prev: jax.Array  # (n,) previous plant acceleration (metrics only)
     acc: metrics_lib.Accumulator
@@ -237,6 +257,7 @@ def init_carry(loop: Loop, params: LoopParams) -> Carry:
         controller=loop.controller.init(params.controller),
         y_held=y0,
         tau_model=zeros,
+        cmd_pending=zeros if loop.config.delay else None,
         tau_prev=zeros,
         qdd_prev=zeros,
         acc=metrics_lib.init(n, dtype),
@@ -275,16 +296,22 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k, extra=None) -> t
     with jax.named_scope("observer"):
         obs_state, obs = loop.observer.step(params.observer, carry.observer,
                                             ObserverInput(y=y, tau=carry.tau_model, fresh=fresh))
-    # 3. control at t_k
+    # 3. control: the estimate against x_d(t_{k + lead})
     with jax.named_scope("controller"):
-        ref = loop.reference(params.reference, time)
+        ref = loop.reference(params.reference, time)  # x_d(t_k): the metrics' error
+        t_c, ref_c = t, ref
+        if cfg.reference_lead:
+            time_c = timebase.at_step(k + cfg.k0 + cfg.reference_lead, cfg.dt, dtype)
+            t_c, ref_c = time_c.value, loop.reference(params.reference, time_c)
         if extra is not None:
             ref = ref._replace(xd=ref.xd + extra.xd)
+            ref_c = ref_c._replace(xd=ref_c.xd + extra.xd)
         ctrl_state, tau_cmd = loop.controller.step(params.controller, carry.controller,
-                                                   ControllerInput(t=t, y=y, obs=obs, ref=ref))
-    # 4. actuator chain
+                                                   ControllerInput(t=t_c, y=y, obs=obs, ref=ref_c))
+    # 4. actuator chain, on the command that acts over [t_k, t_{k+1}]
     with jax.named_scope("actuator"):
-        act_state, act = loop.actuator.step(params.actuator, carry.actuator, tau_cmd)
+        cmd = carry.cmd_pending if cfg.delay else tau_cmd
+        act_state, act = loop.actuator.step(params.actuator, carry.actuator, cmd)
     # 5. plant over [t_k, t_k + dt]
     with jax.named_scope("plant"):
         tau_plant = act.applied if extra is None else act.applied + extra.torque
@@ -299,7 +326,7 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k, extra=None) -> t
         tau_cmd=tau_cmd, tau_prev=carry.tau_prev, tau_applied=act.applied, saturated=act.saturated, excess=act.excess,
         first=(k == 0), k=k)
     new = Carry(plant=plant_state, actuator=act_state, observer=obs_state, controller=ctrl_state,
-                y_held=y, tau_model=act.model, tau_prev=tau_cmd, qdd_prev=pout.qdd, acc=acc)
+                y_held=y, tau_model=act.model, cmd_pending=tau_cmd if cfg.delay else None, tau_prev=tau_cmd, qdd_prev=pout.qdd, acc=acc)
     rec = StepRecord(t=t, q=q_true, qd=qd_true, qdd=pout.qdd, xd=ref.xd, xd_dot=ref.xd_dot,
                      q_hat=obs.q_hat, qd_hat=obs.qd_hat, qdd_hat=obs.qdd_hat, d_hat=obs.d_hat,
                      d_true=d_true, tau_cmd=tau_cmd, tau_applied=act.applied)

@@ -72,10 +72,20 @@ def build_loop(cfg: dict) -> core.Loop:
                                save_every=run["save_every"], noise=cfg["noise"]["enabled"], unroll=run["unroll"],
                                track_fail_deg=cfg["task"]["track_fail_deg"], track_tol_deg=cfg["task"]["track_tol_deg"],
                                checkpoint=run["checkpoint"],
-                               checkpoint_segment=run["checkpoint_segment"])
+                               checkpoint_segment=run["checkpoint_segment"],
+                               delay=run["delay"], reference_lead=reference_lead(cfg))
     return core.make_loop(loop_cfg, plant=plant, actuator=make("actuator"), observer=make("observer"),
                           controller=kinds.controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx),
                           reference=make("reference"))
+
+
+def reference_lead(cfg: dict) -> int:
+    """Control steps from t_k to the instant of the controller's reference (``run.reference_time``):
+    0 for "sample"; for "estimate" the instant of the estimate the observer hands over, t_k with
+    ``observer.aligned = true``, its one-step prediction for t_{k+1} with ``aligned = false``."""
+    if cfg["run"]["reference_time"] == "sample":
+        return 0
+    return 0 if cfg["observer"]["aligned"] else 1
 
 
 def build_params(cfg: dict) -> core.LoopParams:

@@ -6,11 +6,20 @@ from __future__ import annotations
 from diffctrl.metrics import TRACK_FAIL_DEG, TRACK_TOL_DEG
 from diffctrl.spec import AUTO, Field
 
+REFERENCE_TIMES = ("sample", "estimate")
+
 RUN = {
     "horizon": Field("float", 20.0, gt=0, static=True, unit="s", doc="simulated time"),
     "dt": Field("float", 1e-4, gt=0, static=True, unit="s", doc="control period"),
     "substeps": Field("int", 1, gt=0, doc="plant integration steps per control period"),
     "sample_every": Field("int", 1, gt=0, doc="position sampled every N control steps"),
+    # the timing model (diffctrl.core): when the torque computed from y_k acts, which x_d it regulates to
+    "delay": Field("int", 0, ge=0, le=1, unit="control periods",
+                   doc="from the measurement to its torque: 0 (acts over [t_k, t_k+1]) or 1 (one period of "
+                       "computation delay: over [t_k+1, t_k+2])"),
+    "reference_time": Field("str", "sample", choices=REFERENCE_TIMES,
+                            doc="x_d the controller regulates against: at the sample's t_k, or at the time of the "
+                                "observer's estimate (t_k+1 with observer.aligned = false)"),
     "steady_start": Field("float", 5.0, ge=0, static=True, unit="s", doc="start of the steady-state window"),
     "save_every": Field("int", 100, gt=0, doc="trajectory decimation for plots"),
     "dtype": Field("str", "float32", choices=("float32", "float64")),
