@@ -148,8 +148,10 @@ def test_reference_derivatives_are_exact(x64):
 def test_multirate_sampling_holds_the_measurement():
     """Position sampled every 5th control step: still tracks, and worse than every step."""
     exp_ = "observer.discretization='explicit'"  # the implicit form: tests/test_implicit_observer.py
-    smoke = "task.track_tol_deg=360"  # the window t >= 0.1 s lies in the start-up transient
-    fast = runner.run(short_sim(exp_, smoke)).metrics
-    slow = runner.run(short_sim("run.sample_every=5", exp_, smoke)).metrics
+    # past the 2 rad start-up (t >= 2 s of 3 s: within it, saturation decides and 5x sampling can come out
+    # ahead on a joint); the 5x-sampled loop is then 0.35-1.7 deg off, not tracking at 1 deg
+    smoke = ["task.track_tol_deg=360", "run.horizon=3.0", "run.steady_start=2.0"]
+    fast = runner.run(short_sim(exp_, *smoke)).metrics
+    slow = runner.run(short_sim("run.sample_every=5", exp_, *smoke)).metrics
     assert int(slow["status"]) == 0
     assert np.all(np.asarray(slow["mae_steady_deg"]) > np.asarray(fast["mae_steady_deg"]))

@@ -71,3 +71,22 @@ def test_ndo_tracks_a_known_disturbance(x64):
     predicted = 5.0 * w**2 / abs(complex(400.0 - w**2, 40.0 * w))  # |s²/(s+20)²| at s = jω
     assert steady.max() < 1.1 * predicted
     assert steady.max() > 0.9 * predicted  # ... and exactly the lag the theory says
+
+
+def test_levant_multirate_correction_is_the_differentiator_at_the_sampling_period(x64):
+    """At a fresh sample with sample_every = S, the correction of (52) is the one of the
+    differentiator stepped at H = S h: from z1 = z2 = a = 0 one multi-rate step equals one step
+    of length H in every state (issue 27: the weight also entered the recursion, v0 = S c0 + z1,
+    and the velocity correction came out √S too large).  Between samples no correction acts."""
+    p = levant.LevantParams(*(jnp.array([v, v], jnp.float64) for v in (2.0, 1.5, 1.1, 4.0)), eps=jnp.asarray(1e-2))
+    s = levant.LevantState(z0=jnp.array([1e-3, -2e-4]), z1=jnp.zeros(2), z2=jnp.zeros(2))
+    y, a = jnp.zeros(2), jnp.zeros(2)
+    for smooth in (False, True):
+        multi = levant.step(levant.LevantConfig(dt=0.01, sample_every=5, smooth=smooth), p, s, y, a, 1.0)[0]
+        single = levant.step(levant.LevantConfig(dt=0.05, smooth=smooth), p, s, y, a, 1.0)[0]
+        for name in ("z0", "z1", "z2"):
+            np.testing.assert_allclose(getattr(multi, name), getattr(single, name), rtol=1e-12, err_msg=name)
+        held = levant.step(levant.LevantConfig(dt=0.01, sample_every=5, smooth=smooth), p, s, y, a, 0.0)[0]
+        np.testing.assert_array_equal(held.z0, s.z0)  # z1 = 0: only the prediction, which is 0 here
+        np.testing.assert_array_equal(held.z1, s.z1)
+        np.testing.assert_array_equal(held.z2, s.z2)

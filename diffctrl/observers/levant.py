@@ -27,8 +27,12 @@ while h·max(l_i)/τ ≲ 1, and it tends to the exact form as τ → 0.  (One wi
 stages makes the last stage's slope l3 L/ε and the gradients overflow for any useful ε.)
 
 Multi-rate: when positions arrive every ``sample_every`` control steps, the model prediction
-runs every step and the correction terms act only on fresh samples, weighted by
-``sample_every`` (i.e. the differentiator is run at the sampling period).
+runs every step and the correction terms act only on fresh samples, their increments weighted
+by w = ``sample_every`` (i.e. the differentiator is run at the sampling period H = w h): z0 +=
+H c0, z1 += H c1, z2 += H ż2 on top of the prediction, with c0, c1, ż2 the stages above
+evaluated on the errors themselves.  (Before issue 27 the weight also entered the recursion,
+v0 = w c0 + z1, so the second stage saw |z1 − v0| = w |c0| and the velocity correction was √w
+too large: √5 at the JAKA's 100 Hz / 20 Hz, i.e. l2 acted as √5 l2.)
 """
 from __future__ import annotations
 
@@ -86,10 +90,11 @@ def step(cfg: LevantConfig, params: LevantParams, state: LevantState, y, a, fres
     z0, z1, z2 = state
     tau = params.eps
     eps0, eps1, eps2 = L * tau ** 3, L * tau ** 2, L * tau  # homogeneous widths (smooth only)
+    # the recursion of (52) on the errors as they are; the weight w scales the increments only
     c0 = -params.l1 * L ** (1.0 / 3.0) * spow(z0 - y, 2.0 / 3.0, eps0, cfg.smooth)
-    v0 = w * c0 + z1
+    v0 = c0 + z1
     c1 = -params.l2 * jnp.sqrt(L) * spow(z1 - v0, 0.5, eps1, cfg.smooth)
-    v1 = w * c1 + z2 + a
+    v1 = c1 + z2 + a
     dz2 = -w * params.l3 * L * sgn(z2 - (v1 - a), eps2, cfg.smooth)
-    new = LevantState(z0 + h * v0 + 0.5 * h * h * (z2 + a), z1 + h * v1, z2 + h * dz2)
+    new = LevantState(z0 + h * (w * c0 + z1) + 0.5 * h * h * (z2 + a), z1 + h * (w * c1 + z2 + a), z2 + h * dz2)
     return new, (new.z0, new.z1, new.z2 + a)
