@@ -29,7 +29,7 @@ def run(disc, dt, T=4.0, sample_every=1, noise=0.0, y_junk=False):
     eta = jnp.asarray(noise * rng.uniform(-1, 1, n + 1))
     if disc == "implicit":
         cfg = li.ImplicitConfig(dt=dt, sample_every=sample_every)
-        s0, stepper, shift = li.init(p, jnp.array([Y(0.0)])), li.step, 1  # estimates at t_{k+1}
+        s0, stepper, shift = li.init(p, jnp.array([Y(0.0)]), sample_every), li.step, 1  # estimates at t_{k+1}
     else:
         cfg = levant.LevantConfig(dt=dt, sample_every=sample_every)
         s0, stepper, shift = levant.init(p, jnp.array([Y(0.0)])), levant.step, 1
@@ -116,6 +116,52 @@ def test_multirate_uses_only_fresh_samples(x64):
     np.testing.assert_array_equal(e, junk)
     err = np.abs(e).max(0)
     assert err[1] < 2 * 21.5 * (1e-3) ** 2 and err[2] < 0.05, err  # O(H²), H = 1 ms, with the extrapolation between samples
+
+
+def _sliding(S=5, h=0.01, periods=4, a_rng=None):
+    """The implicit observer on samples of a cubic every S steps (gains large enough to stay on
+    the sliding set), with model inputs a_j drawn at random: the states after each step."""
+    p = li.LevantParams(*(jnp.array([v], jnp.float64) for v in (2.0, 1.5, 1.1, 1e6)), eps=jnp.asarray(1e-4))
+    cfg = li.ImplicitConfig(dt=h, sample_every=S)
+    Y = lambda t: 0.3 + 0.5 * t - 0.8 * t * t + 0.4 * t ** 3
+    s = li.init(p, jnp.array([Y(0.0)]), S)
+    rng = np.random.default_rng(0) if a_rng is None else a_rng
+    out = []
+    for k in range(periods * S + 1):
+        fresh = float(k % S == 0)
+        a = jnp.array([rng.normal(0.0, 50.0)])
+        s, est = li.step(cfg, p, s, jnp.array([Y(k * h)]), a, fresh)
+        out.append((k, s, est))
+    return cfg, p, Y, out
+
+
+def test_multirate_velocity_at_a_sample_is_the_samples_backward_difference(x64):
+    """(I5): on the sliding set the velocity handed out at a sample is the second-order backward
+    difference of the samples, (3 y_k − 4 y_{k−S} + y_{k−2S}) / (2H), whatever the model inputs a_j
+    of the period were (issue 27: the offset (H/2)(z2 + a) took the latest a, which adds
+    (H/2)(a_k − mean a) to it)."""
+    cfg, p, Y, out = _sliding()
+    S, h = cfg.sample_every, cfg.dt
+    H = S * h
+    for k, s, (q, qd, _) in out:
+        if k % S or k < 2 * S + S:
+            continue
+        want = (3 * Y(k * h) - 4 * Y((k - S) * h) + Y((k - 2 * S) * h)) / (2 * H)
+        np.testing.assert_allclose(qd[0], want, rtol=1e-9, err_msg=f"k = {k}")
+
+
+def test_multirate_model_input_enters_the_velocity_through_the_prediction_only(x64):
+    """Between samples a change δ of this step's model input a moves the velocity estimate by
+    h δ (the model prediction over the step), not by a direct feedthrough: before the fix it
+    was (h + H/2) δ, a loop gain (K/M + k1) H/2 = 3.6 per step on the JAKA's J6 at 20 Hz."""
+    cfg, p, Y, out = _sliding(periods=3)
+    S, h = cfg.sample_every, cfg.dt
+    k, s, _ = out[2 * S + 1]  # the state after step k, a step between samples follows
+    a, delta = jnp.array([3.0]), 1.0
+    y = jnp.array([Y((k + 1) * h)])
+    _, (_, v0, _) = li.step(cfg, p, s, y, a, 0.0)
+    _, (_, v1, _) = li.step(cfg, p, s, y, a + delta, 0.0)
+    np.testing.assert_allclose(v1 - v0, h * delta, rtol=1e-9)
 
 
 @pytest.mark.parametrize("c1,c2", [(40.0, 400.0), (40.0, 1000.0), (300.0, 50.0)])

@@ -109,7 +109,7 @@ def _make_implicit(cfg: HybridConfig, model: RigidBodyModel) -> Component:
     ndo_step = ndo.make_step(cfg.ndo_discretization)
 
     def init(params: HybridParams, y0) -> HybridState:
-        ls = levant_implicit.init(params.levant, y0)
+        ls = levant_implicit.init(params.levant, y0, cfg.sample_every)
         return HybridState(levant=ls, ndo=ndo.init(params.ndo, levant_implicit.outputs(icfg, ls)[1]))
 
     def step(params: HybridParams, state: HybridState, inputs):

@@ -42,7 +42,17 @@ noise ε, O(ε), O(ε^(2/3)), O(ε^(1/3)) off the sliding set.  They are the est
 sample instant* (y is used the step it arrives): no one-step lag.
 
 Multi-rate: between samples only the model prediction runs (z0 += h q̂̇ + h²/2 (z2 + a),
-z1 += h (z2 + a)); (I2)/(I3) act on fresh samples with H = the time since the last one.
+z1 += h (z2 + a)); (I2)/(I3) act on fresh samples with H = the time since the last one.  The
+offset of (I4) that moves z1 from mid-period to the sample instant is the acceleration over
+that half period, so it is taken once, at the sample, from the samples themselves and held:
+
+    q̂̇ = z1 + δv,   δv = (H/2)(z2⁺ + ā) at the sample, ā = (1/H) Σ_j h a_j over the period    (I5)
+
+(on the sliding set z2⁺ + ā is the second backward difference of the samples, so q̂̇ at a sample
+is (3y_k − 4y_{k−S} + y_{k−2S})/(2H) whatever the model inputs a_j were).  At sample_every = 1,
+ā = a and (I5) is (I4).  Before issue 27 the offset was (H/2)(z2 + a) with the latest a at every
+step: a direct feedthrough of the last torque into the velocity estimate with gain H/2, a loop
+gain (K/M + k1) H/2 per step on the alternating mode (3.6 on the JAKA's J6 at 20 Hz sampling).
 """
 from __future__ import annotations
 
@@ -64,6 +74,10 @@ class ImplicitState(NamedTuple):
     z0c: jax.Array  # (n,) z0 at the last sample
     a: jax.Array  # (n,) model input a = f + d̂ of the last step
     tau: jax.Array  # () time since the last sample (s)
+    # multi-rate only (None at sample_every = 1, where every step is a sample): Σ h a since the
+    # last sample, and the velocity offset (H/2) a_s of (I4) frozen at the last sample (I5)
+    ia: jax.Array | None = None
+    dv: jax.Array | None = None
 
     CLOCKS = ("tau",)  # fields that count time: not states of the dynamics (diffctrl.linear)
 
@@ -81,9 +95,10 @@ def gains(params: LevantParams):
             params.l3 * L)
 
 
-def init(params: LevantParams, y0) -> ImplicitState:
+def init(params: LevantParams, y0, sample_every: int = 1) -> ImplicitState:
     z = jnp.zeros_like(y0)
-    return ImplicitState(z0=y0, z1=z, z2=z, z0c=y0, a=z, tau=jnp.zeros((), y0.dtype))
+    multi = z if sample_every > 1 else None
+    return ImplicitState(z0=y0, z1=z, z2=z, z0c=y0, a=z, tau=jnp.zeros((), y0.dtype), ia=multi, dv=multi)
 
 
 def _cubic_root(b, c, rho):
@@ -111,9 +126,15 @@ def solve(h, k1, k2, k3, r):
 
 def outputs(cfg: ImplicitConfig, state: ImplicitState):
     """(q̂, q̂̇, q̂̈) of (I4) at the instant of ``state``."""
-    H = cfg.dt * cfg.sample_every
     acc = state.z2 + state.a
+    if cfg.sample_every > 1:  # (I5): the offset frozen at the last sample
+        return state.z0, state.z1 + _zero_if_none(state.dv, acc), acc
+    H = cfg.dt * cfg.sample_every
     return state.z0, state.z1 + 0.5 * H * acc, acc
+
+
+def _zero_if_none(x, like):
+    return jnp.zeros_like(like) if x is None else x
 
 
 def step(cfg: ImplicitConfig, params: LevantParams, state: ImplicitState, y, a, fresh):
@@ -134,12 +155,17 @@ def step(cfg: ImplicitConfig, params: LevantParams, state: ImplicitState, y, a, 
     z0n = y + s * s * s
     if cfg.sample_every > 1:
         keep = fresh > 0
+        ia = _zero_if_none(state.ia, a) + h * a  # Σ h a_j over the period [t_s, t_k]
+        dv = 0.5 * H * (z2n + ia / H)  # (I5): (H/2) x the samples' second difference on the sliding set
         z0n = jnp.where(keep, z0n, z0p)
         z1n = jnp.where(keep, z1n, z1p)
         z2n = jnp.where(keep, z2n, state.z2)
         z0c = jnp.where(keep, z0n, state.z0c)
         tau = jnp.where(keep, jnp.zeros_like(H), H)
+        ia = jnp.where(keep, jnp.zeros_like(ia), ia)
+        dv = jnp.where(keep, dv, _zero_if_none(state.dv, a))
+        new = ImplicitState(z0=z0n, z1=z1n, z2=z2n, z0c=z0c, a=a, tau=tau, ia=ia, dv=dv)
     else:
         z0c, tau = z0n, jnp.zeros_like(H)
-    new = ImplicitState(z0=z0n, z1=z1n, z2=z2n, z0c=z0c, a=a, tau=tau)
+        new = ImplicitState(z0=z0n, z1=z1n, z2=z2n, z0c=z0c, a=a, tau=tau)
     return new, outputs(cfg, new)
