@@ -25,15 +25,10 @@ into a compensated :class:`~diffctrl.timebase.Time`, which the plant and the tim
    hysteresis, saturation): step 3's (``delay = 0``) or step k-1's (``delay = 1``);
 5. integrate the plant over [t_k, t_k + dt] with the torque held (zero-order hold).
 
-**Timing model** (``LoopConfig.delay``, ``LoopConfig.reference_lead``; config ``run.delay``,
-``run.reference_time``).  The measurement is taken at t_k.  The torque computed from it acts
-over [t_k, t_{k+1}] (``delay = 0``: no computation time) or over [t_{k+1}, t_{k+2}] (``delay = 1``:
-one control period of computation delay; over [t_0, t_1] no command exists yet and the drive
-gets 0).  The controller regulates the observer's estimate against x_d at ``reference_lead``
-steps after t_k: 0 is x_d(t_k), 1 is x_d(t_{k+1}), the time of the observer's one-step
-prediction (``observer.aligned = false``).  A consistent loop regulates the estimate for the
-instant the torque starts to act against x_d at that instant.  The metrics' error is always the
-true q(t_k) − x_d(t_k).
+**Timing model** (``run.delay``, ``run.reference_time``; docs/paper-notes.md): y_k is taken at
+t_k; its torque acts over [t_k, t_{k+1}] (delay 0) or one period later (delay 1; the drive gets
+0 over [t_0, t_1]); the controller regulates against x_d(t_{k+lead}), lead 1 being the time of
+the one-step prediction (``observer.aligned = false``).  The metrics' error is q(t_k) − x_d(t_k).
 
 Batching is ``vmap`` outside: nothing inside a component knows it is batched.
 """
@@ -130,27 +125,22 @@ class LoopConfig:
     noise: bool = False  # add Gaussian position-measurement noise (needs a key)
     unroll: int = 1  # lax.scan unroll factor of the time loop
     checkpoint: bool = False  # jax.checkpoint the scan body (bounded reverse-mode memory)
-    # With checkpoint=True (metrics mode): 0 or 1 remats every step (reverse mode keeps one carry
-    # per step, memory ∝ n_steps); S > 1 remats segments of S steps (one carry per segment plus
-    # one segment's residuals, memory ∝ n_steps/S + S, smallest near S = √n_steps).
+    # checkpoint=True (metrics mode): 0 or 1 remats every step (memory ∝ n_steps); S > 1 segments of
+    # S steps (one carry per segment plus one segment's residuals: ∝ n_steps/S + S, least at √n_steps)
     checkpoint_segment: int = 0
-    # first step: the run covers [k0 dt, (k0 + n_steps) dt) from the initial state (long-time behaviour)
-    k0: int = 0
+    k0: int = 0  # first step: the run covers [k0 dt, (k0 + n_steps) dt) from the initial state
     track_fail_deg: float = metrics_lib.TRACK_FAIL_DEG  # status "tracking lost" when a steady |e_i| exceeds it
     track_tol_deg: float = metrics_lib.TRACK_TOL_DEG  # status "not tracking" when a steady mean |e_i| exceeds it
-    # timing model (module docstring): control periods between the measurement y_k and the start of
-    # the torque it produces (0 or 1), and the step offset of the controller's reference x_d(t_{k+lead})
-    delay: int = 0
-    reference_lead: int = 0
+    delay: int = 0  # timing model (module docstring): periods from y_k to its torque (0 or 1)
+    reference_lead: int = 0  # ... and the step offset of the controller's reference x_d(t_{k+lead})
 
     def __post_init__(self):
         if not (0 < self.n_steps and 0 <= self.k0 < MAX_STEPS - self.n_steps - 1):
             raise ValueError(f"n_steps={self.n_steps}, k0={self.k0}: need n_steps > 0 and 0 <= k0 < 2^31 - n_steps - 1 "
                              f"(the step counter is int32)")
-        if self.delay not in (0, 1):
-            raise ValueError(f"delay={self.delay!r}: 0 or 1 control periods")
-        if self.reference_lead not in (0, 1):
-            raise ValueError(f"reference_lead={self.reference_lead!r}: 0 or 1 control steps")
+        for name in ("delay", "reference_lead"):
+            if getattr(self, name) not in (0, 1):
+                raise ValueError(f"{name}={getattr(self, name)!r}: 0 or 1 control steps")
         if self.n_steps % self.save_every:
             raise ValueError(f"n_steps={self.n_steps} is not a multiple of save_every={self.save_every}")
 
@@ -299,15 +289,12 @@ def _step(loop: Loop, params: LoopParams, key, carry: Carry, k, extra=None) -> t
     # 3. control: the estimate against x_d(t_{k + lead})
     with jax.named_scope("controller"):
         ref = loop.reference(params.reference, time)  # x_d(t_k): the metrics' error
-        t_c, ref_c = t, ref
-        if cfg.reference_lead:
-            time_c = timebase.at_step(k + cfg.k0 + cfg.reference_lead, cfg.dt, dtype)
-            t_c, ref_c = time_c.value, loop.reference(params.reference, time_c)
+        time_c = timebase.at_step(k + cfg.k0 + cfg.reference_lead, cfg.dt, dtype) if cfg.reference_lead else time
+        ref_c = loop.reference(params.reference, time_c) if cfg.reference_lead else ref
         if extra is not None:
-            ref = ref._replace(xd=ref.xd + extra.xd)
-            ref_c = ref_c._replace(xd=ref_c.xd + extra.xd)
+            ref, ref_c = (r._replace(xd=r.xd + extra.xd) for r in (ref, ref_c))
         ctrl_state, tau_cmd = loop.controller.step(params.controller, carry.controller,
-                                                   ControllerInput(t=t_c, y=y, obs=obs, ref=ref_c))
+                                                   ControllerInput(t=time_c.value, y=y, obs=obs, ref=ref_c))
     # 4. actuator chain, on the command that acts over [t_k, t_{k+1}]
     with jax.named_scope("actuator"):
         cmd = carry.cmd_pending if cfg.delay else tau_cmd
