@@ -95,7 +95,7 @@ def gains(params: LevantParams):
             params.l3 * L)
 
 
-def init(params: LevantParams, y0, sample_every: int = 1) -> ImplicitState:
+def init(params: LevantParams, y0, sample_every: int) -> ImplicitState:
     z = jnp.zeros_like(y0)
     multi = z if sample_every > 1 else None
     return ImplicitState(z0=y0, z1=z, z2=z, z0c=y0, a=z, tau=jnp.zeros((), y0.dtype), ia=multi, dv=multi)
@@ -128,13 +128,8 @@ def outputs(cfg: ImplicitConfig, state: ImplicitState):
     """(q̂, q̂̇, q̂̈) of (I4) at the instant of ``state``."""
     acc = state.z2 + state.a
     if cfg.sample_every > 1:  # (I5): the offset frozen at the last sample
-        return state.z0, state.z1 + _zero_if_none(state.dv, acc), acc
-    H = cfg.dt * cfg.sample_every
-    return state.z0, state.z1 + 0.5 * H * acc, acc
-
-
-def _zero_if_none(x, like):
-    return jnp.zeros_like(like) if x is None else x
+        return state.z0, state.z1 + state.dv, acc
+    return state.z0, state.z1 + 0.5 * cfg.dt * acc, acc
 
 
 def step(cfg: ImplicitConfig, params: LevantParams, state: ImplicitState, y, a, fresh):
@@ -155,7 +150,7 @@ def step(cfg: ImplicitConfig, params: LevantParams, state: ImplicitState, y, a, 
     z0n = y + s * s * s
     if cfg.sample_every > 1:
         keep = fresh > 0
-        ia = _zero_if_none(state.ia, a) + h * a  # Σ h a_j over the period [t_s, t_k]
+        ia = state.ia + h * a  # Σ h a_j over the period [t_s, t_k]
         dv = 0.5 * H * (z2n + ia / H)  # (I5): (H/2) x the samples' second difference on the sliding set
         z0n = jnp.where(keep, z0n, z0p)
         z1n = jnp.where(keep, z1n, z1p)
@@ -163,7 +158,7 @@ def step(cfg: ImplicitConfig, params: LevantParams, state: ImplicitState, y, a, 
         z0c = jnp.where(keep, z0n, state.z0c)
         tau = jnp.where(keep, jnp.zeros_like(H), H)
         ia = jnp.where(keep, jnp.zeros_like(ia), ia)
-        dv = jnp.where(keep, dv, _zero_if_none(state.dv, a))
+        dv = jnp.where(keep, dv, state.dv)
         new = ImplicitState(z0=z0n, z1=z1n, z2=z2n, z0c=z0c, a=a, tau=tau, ia=ia, dv=dv)
     else:
         z0c, tau = z0n, jnp.zeros_like(H)

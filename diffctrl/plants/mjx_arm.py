@@ -278,6 +278,8 @@ def rate_overrides(f_ctrl: int, f_samp: int, physics_dt: float = PHYSICS_DT) -> 
     ``f_samp`` (Hz; f_ctrl a multiple of f_samp) with the physics step kept at ``physics_dt``
     (experiments/jaka_rates.py's rate sweep)."""
     every, sub = f_ctrl // f_samp, int(round(1.0 / (f_ctrl * physics_dt)))
-    assert every * f_samp == f_ctrl and sub >= 1
+    if every * f_samp != f_ctrl or sub < 1:
+        raise ValueError(f"control rate {f_ctrl} Hz must be a multiple of the sampling rate {f_samp} Hz "
+                         f"and at most 1/physics_dt = {1.0 / physics_dt:g} Hz")
     save = max(f_ctrl // 100, 1)
     return [f"run.dt={1.0 / f_ctrl!r}", f"run.sample_every={every}", f"run.substeps={sub}", f"run.save_every={save}"]

@@ -38,7 +38,7 @@ def _evosax_cma_es():
     try:
         from evosax.algorithms import CMA_ES
     except ImportError:
-        raise ConfigError('tune.cmaes.library = "evosax" needs evosax (a dependency of diffctrl): '
+        raise ConfigError('tune.cmaes.library = "evosax" needs evosax (optional, not installed with diffctrl): '
                           'pip install evosax') from None
     return CMA_ES
 
