@@ -115,6 +115,29 @@ def test_forward_and_reverse_mode_agree(problem, reverse_grad):
         np.testing.assert_allclose(grad_f[p], grad_r[p], rtol=1e-8, atol=1e-12)
 
 
+def test_joint_normalization_weighs_each_joint_by_its_own_start_error(problem):
+    """tune.normalize = "joint": the tracking term is the joints' mean of rmse_j / rmse_j(start),
+    rmse_j the joint's own steady-window error (whose squares average to the pooled mse_steady),
+    rmse_j(start) its training-batch mean at the starting values; the pooled form differs."""
+    pj = make('tune.normalize="joint"', "tune.weights={rmse_steady = 1.0}")
+    sj = as_scales(pj, tuning.initial_scales(pj))
+    th0 = pj.initial_theta()
+    th = dict(th0, **{"controller.k1": th0["controller.k1"] + 0.3, "controller.K": th0["controller.K"] - 0.2})
+    eps = pj.settings.eps_start
+    f_j = jitted_loss(pj)
+    loss, (ok, m) = f_j(th, eps, sj)
+    _, (_, m0) = f_j(th0, eps, sj)
+    _, (_, mb) = jitted_loss(problem)(th, eps, ones(problem))
+    assert np.all(np.asarray(ok))
+    rmse, rmse0 = np.asarray(m["rmse_steady"]), np.asarray(m0["rmse_steady"])
+    assert rmse.shape == (pj.settings.batch, 2)
+    np.testing.assert_allclose((rmse ** 2).mean(axis=1), np.asarray(mb["mse_steady"]), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(sj["rmse_steady"]), rmse0.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(float(loss), (rmse / rmse0.mean(axis=0)).mean(), rtol=1e-10)
+    pooled = np.sqrt((rmse ** 2).mean(axis=1)).mean() / np.sqrt((rmse0 ** 2).mean(axis=1)).mean()
+    assert abs(float(loss) / pooled - 1.0) > 1e-3  # the joints' start errors differ: the two forms do too
+
+
 def test_feasible_k_a_and_positive_gains_for_any_theta(problem):
     """k_a >= max|x_d| + margin (> max|x_d|) and every gain > 0, however extreme theta is."""
     xd_max = np.asarray(problem.k_lo["controller.k_a"]) - problem.settings.k_a_margin

@@ -34,12 +34,17 @@ def lm_run():
     return p, tuning.tune(p, progress=False)
 
 
-def test_normal_equations_give_the_gradient_of_the_batch_loss():
+@pytest.mark.parametrize("normalize", ["batch", "joint"])
+def test_normal_equations_give_the_gradient_of_the_batch_loss(normalize):
     """With every step of the window as a residual (stride 1), J'r is the batch loss's gradient
     (forward mode, the gradient tuner's) to float64 precision, also with an effort term (a
-    per-rollout sqrt residual); J'J is symmetric positive semi-definite."""
-    p = problem("lm", 40, 'tune.weights={rmse_steady = 1.0, effort = 0.01}')
+    per-rollout sqrt residual) and, per joint (tune.normalize = "joint"), both tracking terms
+    with their per-joint scales; J'J is symmetric positive semi-definite."""
+    weights = "{rmse_steady = 1.0, effort = 0.01}" if normalize == "batch" else \
+        "{rmse_steady = 1.0, mse_steady = 0.5, effort = 0.01}"
+    p = problem("lm", 40, f"tune.weights={weights}", f'tune.normalize="{normalize}"')
     scales = as_scales(p, tuning.initial_scales(p))
+    assert np.shape(scales["rmse_steady"]) == ((2,) if normalize == "joint" else ())
     th = p.initial_theta()
     x, _ = ravel_pytree(th)
     H, g, loss, n_ok = jax.jit(make_normal_equations(p, scales, 1))(x)

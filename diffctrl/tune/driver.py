@@ -17,7 +17,7 @@ from diffctrl import config as config_lib
 from diffctrl import core, io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
-from diffctrl.tune.loss import batch_loss, combine, initial_scales
+from diffctrl.tune.loss import batch_loss, combine, initial_scales, term, tracking
 from diffctrl.tune.methods import Method, make_method, take
 from diffctrl.tune.problem import Problem
 
@@ -81,14 +81,14 @@ def tune(problem: Problem, *, out: str | Path | io.RunFolder | None = None, resu
 def full_validation(problem: Problem, thetas: list[dict], scales: dict) -> list[float]:
     """The batch loss (tracking and other weighted terms, fail penalty; no limit hinge) of each θ on
     the validation scenarios, run on the evaluation's loop (its horizon, steady window and dtype)."""
-    sc = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items() if np.ndim(v) == 0}
+    sc = {k: jnp.asarray(v, problem.dtype) for k in problem.weights for v in [scales[k]]}
     build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes))
     vals, keys = problem.sets["val"]
 
     def one(th, v, k):
         m = core.rollout(problem.loop_eval, build({**v, **problem.gains(th)}), k).metrics
-        m = dict(m, rmse_steady=jnp.sqrt(m["mse_steady"]))
-        loss = sum(w * jnp.mean(m[n]) / sc[n] for n, w in problem.weights.items())
+        m = tracking(problem, m)
+        loss = sum(term(w, m[n], sc[n]) for n, w in problem.weights.items())
         return loss, (m["status"] == 0) & jnp.isfinite(loss)
 
     f = jax.jit(lambda th: combine(problem, *jax.vmap(one, in_axes=(None, 0, 0))(th, vals, keys)))

@@ -10,7 +10,9 @@ written as a sum of squares around the current point θk.  The tracking terms ar
 errors of the steady window: mse_i ≈ |e_i|²/N with e_i the errors q − x_d every ``stride``
 control steps, and rmse_i = sqrt(mse_i) is majorised at θk by mse_i / (2 a_i) + a_i / 2
 (a_i = rmse_i(θk); the iteratively reweighted least squares of a sum of norms), so each rollout
-gives the residuals c_i e_i with c_i² = (w_rmse / (s_rmse a_i) + 2 w_mse / s_mse) / (N B);
+gives the residuals c_i e_i with c_i² = (w_rmse / (s_rmse a_i) + 2 w_mse / s_mse) / (N B)
+(``tune.normalize = "joint"``: the same per joint j, with rmse_ij, a_ij and the joint's scales,
+the loss term being the joints' mean of rmse_ij / s_j);
 every other loss term t_i (effort, chatter, a tune.limits hinge, ...) is one residual
 sqrt(2 t_i / B).  The Jacobian of the residuals is DiffTune's sensitivity propagation: forward
 mode (``jax.jacfwd``) through the scan, one tangent per entry of θ, for the whole training
@@ -96,12 +98,19 @@ def make_normal_equations(problem: Problem, scales: dict, stride: int):
         n_ok = jnp.sum(ok)
         B = jnp.maximum(n_ok, 1).astype(e.dtype)
         N = e.shape[1]
-        a = jnp.where(ok & (a > 0), a, 1.0)
-        c2 = jnp.where(ok, (w_r / (s_r * a) + 2.0 * w_m / s_m) / (N * B), 0.0)  # (B,)
         J_e = jnp.where(ok[:, None, None], J_e, 0.0)
         e = jnp.where(ok[:, None], e, 0.0)
-        H = jnp.einsum("b,bnd,bne->de", c2, J_e, J_e)
-        g = jnp.einsum("b,bnd,bn->d", c2, J_e, e)
+        if a.ndim == 1:  # pooled over the joints (tune.normalize = "batch"): one weight per rollout
+            a = jnp.where(ok & (a > 0), a, 1.0)
+            c2 = jnp.where(ok, (w_r / (s_r * a) + 2.0 * w_m / s_m) / (N * B), 0.0)  # (B,)
+            H = jnp.einsum("b,bnd,bne->de", c2, J_e, J_e)
+            g = jnp.einsum("b,bnd,bn->d", c2, J_e, e)
+        else:  # per joint ("joint"): a, s_r, s_m (joints,); e is time-major, entry t * joints + j
+            a = jnp.where(ok[:, None] & (a > 0), a, 1.0)
+            c2 = jnp.where(ok[:, None], (w_r / (s_r * a) + 2.0 * w_m / s_m) / (N * B), 0.0)  # (B, joints)
+            c2 = jnp.tile(c2, (1, N // a.shape[1]))  # (B, N)
+            H = jnp.einsum("bn,bnd,bne->de", c2, J_e, J_e)
+            g = jnp.einsum("bn,bnd,bn->d", c2, J_e, e)
         if J_t.shape[1]:  # one residual sqrt(2 t / B) per other term: J'J = ∇t∇t' / (2 B t), J'r = ∇t / B
             okt = ok[:, None]
             tpos = jnp.where(okt & (t > 0), t, 1.0)

@@ -33,6 +33,7 @@ import numpy as np
 
 from diffctrl import config as config_lib
 from diffctrl import core, stability
+from diffctrl.metrics import RAD2DEG
 from diffctrl.numerics import global_norm
 from diffctrl.tune.problem import Problem
 from diffctrl.tune.settings import EPS_FLOOR, LOSS_METRICS, REPORTED
@@ -85,11 +86,29 @@ def _wants(problem: Problem, metric: str) -> bool:
     return metric in problem.weights or metric in dict(problem.settings.limits)
 
 
+def tracking(problem: Problem, metrics: dict) -> dict:
+    """The rollout's metrics with the tracking terms of the loss: ``rmse_steady`` = sqrt(mse_steady)
+    (rad; pooled over the joints), or with ``tune.normalize = "joint"`` ``mse_steady`` and
+    ``rmse_steady`` per joint, (n,), so that each joint is scaled by its own start value."""
+    if problem.settings.normalize == "joint":
+        mse = (metrics["rmse_steady_deg"] / RAD2DEG) ** 2
+        return dict(metrics, mse_steady=mse, rmse_steady=jnp.sqrt(mse))
+    return dict(metrics, rmse_steady=jnp.sqrt(metrics["mse_steady"]))
+
+
+def term(weight: float, value, scale):
+    """One weighted, scaled loss term: a per-joint metric's mean over joints over a scalar scale,
+    or (``tune.normalize = "joint"``) the joints' mean of value / scale with a per-joint scale."""
+    if jnp.ndim(scale) == 0:
+        return weight * jnp.mean(value) / scale
+    return weight * jnp.mean(value / scale)
+
+
 def _run(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, trajectory: bool = False):
     build = config_lib.param_builder(problem.cfg_train, _fields(problem))
     params = build({**scenario, **_values(problem, theta, eps)})
     res = core.rollout(loop, params, key, trajectory=trajectory)
-    m = dict(res.metrics, rmse_steady=jnp.sqrt(res.metrics["mse_steady"]))
+    m = tracking(problem, res.metrics)
     # the margin costs a second scan: only when the loss reads it (else NaN, never read)
     m["slow_time_steady"] = (slow_time_steady(loop, params, key) if _wants(problem, "slow_time_steady")
                              else jnp.full((), jnp.nan, m["mse_steady"].dtype))
@@ -99,7 +118,7 @@ def _run(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, ke
 def _terms(problem: Problem, m: dict, scales: dict, refs: dict | None) -> dict:
     """The rollout's loss terms {metric: w·metric/scale (per-joint metrics: their mean over joints)}
     and, with ``refs``, {"limit/<metric>": limit_penalty·hinge}; ℓ is their sum."""
-    out = {name: w * jnp.mean(m[name]) / scales[name] for name, w in problem.weights.items()}
+    out = {name: term(w, m[name], scales[name]) for name, w in problem.weights.items()}
     if refs is not None:
         s = problem.settings
         out.update({f"limit/{name}": s.limit_penalty * limit_hinge(m[name], refs[name], r) for name, r in s.limits})
@@ -235,7 +254,8 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
 
 def initial_scales(problem: Problem) -> dict:
     """Per-metric normalisation: batch mean over ok rollouts at the initial gains and eps_start
-    (1 where that mean is zero or undefined, e.g. no saturation at the start); with
+    (1 where that mean is zero or undefined, e.g. no saturation at the start; with
+    ``tune.normalize = "joint"`` a per-joint metric's mean per joint, an array (n,)); with
     ``tune.limits``, each limit's references on the training and validation sets
     (:func:`limit_references`, arrays under :func:`limit_key`)."""
     theta0 = problem.initial_theta()
@@ -247,6 +267,10 @@ def initial_scales(problem: Problem) -> dict:
     out = {}
     for k in problem.weights:
         v = np.asarray(m[k], np.float64)[ok]
+        if s.normalize == "joint" and v.ndim == 2:  # a per-joint metric: each joint's own mean
+            mean = v.mean(axis=0) if v.shape[0] else np.zeros(v.shape[1])
+            out[k] = np.where(np.isfinite(mean) & (mean > 0), mean, 1.0)
+            continue
         mean = float(v.mean()) if v.size else 0.0
         out[k] = mean if (math.isfinite(mean) and mean > 0) else 1.0
     for which in ("train", "val"):

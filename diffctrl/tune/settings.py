@@ -49,6 +49,12 @@ TRANSFORMS = ("log", "softplus")
 LIMIT_REFS = ("batch", "rollout")
 METHODS = ("gradient", "cmaes", "population", "lm", "cmaes_lm")
 SCALES = ("log", "linear")
+# tune.normalize: what the loss divides a metric by (diffctrl.tune.loss.initial_scales).  "batch": its
+# training-batch mean at the start, over rollouts and joints, with the tracking terms pooled over the
+# joints (rmse_steady = sqrt of the joints' mean squared error); "joint": every per-joint metric by
+# that joint's own mean, the tracking terms taken per joint (rmse_steady = the joints' mean of
+# rmse_j / rmse_j(start)): each joint's relative error weighs the same, whatever its size.
+NORMALIZE = ("batch", "joint")
 # Forward mode's cost grows with the number of parameters, reverse mode's does not.  First
 # round (explicit observer, float64, batch 8): forward 2.3x a forward batch for 1, 3.9x for 8,
 # 5.5x for 16; reverse 7.0x with sqrt(n) segments, 5.6x with per-step remat, so forward mode up
@@ -108,6 +114,9 @@ SCHEMA = {
     "limit_ref": Field("str", "batch", choices=LIMIT_REFS,
                        doc="reference of tune.limits: the scenario set's max over ok rollouts at the starting "
                            "values (batch) or each rollout's own value there (rollout)"),
+    "normalize": Field("str", "batch", choices=NORMALIZE,
+                       doc="loss scales: each metric over its training-batch mean at the start (batch), or each "
+                           "joint's tracking error (and per-joint metric) over that joint's own (joint)"),
     "select": Field("str", "best_val", choices=("best_val", "last"),
                     doc="result: the step with the lowest validation loss, or the last step"),
     "allow_plant": Field("bool", False, doc="let tune.fields move the system itself (plant, disturbance, noise, "
@@ -230,6 +239,7 @@ class Settings:
     limit_penalty: float = 100.0
     limit_ref: str = "batch"
     allow_plant: bool = False  # tune.fields may name fields outside CONTROLLER_SIDE
+    normalize: str = "batch"  # the loss scales (NORMALIZE)
 
     @property
     def paths(self) -> tuple[str, ...]:
