@@ -11,8 +11,9 @@ special cases:
 """
 from __future__ import annotations
 
+import functools
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,7 @@ class SumOfSinesParams(NamedTuple):
     amplitude: jax.Array  # (n, J)
     omega: jax.Array  # (n, J) rad/s
     phase: jax.Array  # (n, J) rad
+    start: Any = None  # (2, n): the arm's q0, qd0, where a blended start begins (reference.blend_time)
 
 
 def sum_of_sines(p: SumOfSinesParams, t) -> Reference:
@@ -42,6 +44,33 @@ def sum_of_sines(p: SumOfSinesParams, t) -> Reference:
     xd_dot = jnp.sum(p.amplitude * p.omega * c, axis=-1)
     xd_ddot = -jnp.sum(p.amplitude * p.omega * p.omega * s, axis=-1)
     return Reference(xd, xd_dot, xd_ddot)
+
+
+def blend_weights(s):
+    """φ(s) = 1 − (10 s³ − 15 s⁴ + 6 s⁵) and its derivatives in s, s clipped to [0, 1]: 1 → 0 with
+    φ' = φ'' = 0 at both ends (the quintic smoothstep)."""
+    s = jnp.clip(s, 0.0, 1.0)
+    phi = 1.0 - s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+    return phi, -30.0 * s * s * (1.0 - s) ** 2, -60.0 * s * (1.0 - s) * (1.0 - 2.0 * s)
+
+
+def blended(p: SumOfSinesParams, t, blend_time: float) -> Reference:
+    """The sum of sines entered smoothly from the arm's start (``reference.blend_time`` = T > 0):
+
+        x_d(t) = x_s(t) + φ(t/T) (p0(t) − x_s(t)),   p0(t) = q0 + q̇0 t,
+
+    x_s the sum of sines, φ :func:`blend_weights`.  x_d(0) = q0, ẋ_d(0) = q̇0 (no step for the loop
+    to take), and x_d = x_s exactly from t = T on; in between x_d is a convex combination of the
+    arm's extrapolated start and x_s, so with q̇0 = 0 it stays within any bound both respect.
+    ẋ_d and ẍ_d are the exact derivatives."""
+    ref = sum_of_sines(p, t)
+    tv = timebase.as_time(t, p.offset.dtype).value
+    phi, d1, d2 = blend_weights(tv / blend_time)
+    d1, d2 = d1 / blend_time, d2 / (blend_time * blend_time)
+    q0, qd0 = p.start[0], p.start[1]
+    gap, gap_dot = q0 + qd0 * tv - ref.xd, qd0 - ref.xd_dot
+    return Reference(ref.xd + phi * gap, ref.xd_dot + d1 * gap + phi * gap_dot,
+                     ref.xd_ddot + d2 * gap + 2.0 * d1 * gap_dot - phi * ref.xd_ddot)
 
 
 def paper_two_link() -> dict:
@@ -71,11 +100,16 @@ def paper_jaka() -> dict:
                 phase=[[ph for _, _, ph in r] for r in rows])
 
 
-def max_abs(p: SumOfSinesParams, horizon: float, n_samples: int = 20001) -> np.ndarray:
-    """max_t |x_d,i(t)| over [0, horizon] on a fine grid (host-side, for config validation)."""
+def max_abs(p: SumOfSinesParams, horizon: float, n_samples: int = 20001, blend_time: float = 0.0) -> np.ndarray:
+    """max_t |x_d,i(t)| over [0, horizon] on a fine grid (host-side, for config validation); with
+    ``blend_time`` > 0 of the blended start from ``p.start`` (:func:`blended`)."""
     t = np.linspace(0.0, horizon, n_samples)[:, None, None]
     a, w, ph = (np.asarray(x, np.float64) for x in (p.amplitude, p.omega, p.phase))
     xd = np.asarray(p.offset, np.float64) + np.sum(a * np.sin(w * t + ph), axis=-1)
+    if blend_time > 0:
+        phi = np.asarray(blend_weights(t[:, :, 0] / blend_time)[0], np.float64)
+        q0, qd0 = (np.asarray(x, np.float64) for x in p.start)
+        xd = xd + phi * (q0 + qd0 * t[:, :, 0] - xd)
     return np.max(np.abs(xd), axis=0)
 
 
@@ -109,6 +143,9 @@ FIELDS = {
     "amplitude": Field("matrix", [], unit="rad", doc="a_ij, one row per joint (custom)"),
     "omega": Field("matrix", [], unit="rad/s", doc="ω_ij (custom)"),
     "phase": Field("matrix", [], unit="rad", doc="φ_ij (custom)"),
+    "blend_time": Field("float", 0.0, nonneg=True, static=True, unit="s",
+                        doc="0: the reference from t = 0, a step from the arm's start (the paper's); T > 0: x_d "
+                            "starts at plant.q0, plant.qd0 and joins the reference smoothly at t = T"),
 }
 
 
@@ -122,4 +159,18 @@ def _finish(sec: dict):
             raise ConfigError(f"reference.{key} is required with reference.preset = 'custom'")
 
 
-KIND = Kind(fields=FIELDS, params_type=SumOfSinesParams, make=lambda sec, ctx: sum_of_sines, finish=_finish)
+def _start(v, ctx) -> dict:
+    """The arm's initial state (plant.q0, plant.qd0; traced when a scenario draws them), where a
+    blended reference starts."""
+    plant = ctx.cfg["plant"]
+    q0, qd0 = (jnp.broadcast_to(jnp.asarray(plant[k], ctx.dtype), (ctx.n,)) for k in ("q0", "qd0"))
+    return {"start": jnp.stack([q0, qd0])}
+
+
+def _make(sec: dict, ctx):
+    if sec["blend_time"] == 0:
+        return sum_of_sines
+    return functools.partial(blended, blend_time=float(sec["blend_time"]))
+
+
+KIND = Kind(fields=FIELDS, params_type=SumOfSinesParams, derive=_start, make=_make, finish=_finish)

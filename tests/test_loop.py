@@ -145,6 +145,57 @@ def test_reference_derivatives_are_exact(x64):
                                rtol=1e-12)
 
 
+def test_blended_start_begins_at_the_arm_and_joins_the_reference(x64):
+    """reference.blend_time = T: x_d(0) = q0 and ẋ_d(0) = q̇0 (the arm's state), exact derivatives
+    throughout, x_d bit for bit the sum of sines from t = T on, and within max(|q0|, |x_s|) while
+    q̇0 = 0 (a convex combination); max_abs sees the blend."""
+    T = 0.8
+    base = {"run": {"dtype": "float64"}, "reference": {"blend_time": T}}
+    for qd0 in ([0.0, 0.0], [0.3, -0.2]):
+        cfg = config.validate({**base, "plant": {"q0": [0.1, -0.2], "qd0": qd0}})
+        p = config.build_params(cfg).reference
+        f = lambda s: references.blended(p, s, T)
+        r0 = f(0.0)
+        np.testing.assert_allclose(r0.xd, [0.1, -0.2], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(r0.xd_dot, qd0, rtol=0, atol=1e-15)
+        for t in np.linspace(0.0, 1.2, 9):
+            r = f(t)
+            np.testing.assert_allclose(r.xd_dot, jax.jacfwd(lambda s: f(s).xd)(jnp.asarray(t)), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(r.xd_ddot, jax.jacfwd(lambda s: f(s).xd_dot)(jnp.asarray(t)), rtol=1e-12,
+                                       atol=1e-12)
+        for t in (T, 1.0, 7.3):
+            for a, b in zip(f(t), references.sum_of_sines(p, t)):
+                np.testing.assert_array_equal(a, b)
+    cfg = config.validate({**base, "plant": {"q0": [0.1, -0.2]}})
+    p = config.build_params(cfg).reference
+    ts = np.linspace(0.0, T, 401)
+    xd = np.stack([np.asarray(references.blended(p, t, T).xd) for t in ts])
+    xs = np.stack([np.asarray(references.sum_of_sines(p, t).xd) for t in ts])
+    assert np.all(np.abs(xd) <= np.maximum(np.abs(xs), [0.1, 0.2]) + 1e-12)
+    np.testing.assert_allclose(config.reference_max_abs(cfg["reference"], 20.0, cfg["plant"]),
+                               config.reference_max_abs(cfg["reference"], 20.0), rtol=1e-6)
+
+
+def test_blended_start_takes_no_step_and_tracks_the_same_in_the_steady_window():
+    """The paper's loop from rest at q0 with the reference blended in over 1 s: the start-up step
+    (errors > 100°, the torque saturated, the observer's velocity error ~5 rad/s) is gone — the
+    error stays below 0.1° and the torque inside its limit — and the steady-window error is the
+    paper start's to 1 % (the blend ends long before the window)."""
+    over = ["run.horizon=6.0", "run.steady_start=5.0", "plant.q0=[0.1, -0.1]", "run.save_every=1"]
+    out = {}
+    for T in (0.0, 1.0):
+        sim = config.load(overrides=over + [f"reference.blend_time={T}"])
+        res = core.rollout(sim.loop, sim.params, jax.random.PRNGKey(0), trajectory=True)
+        tr = res.trajectory
+        tau_max = np.asarray(sim.params.actuator.tau_max)
+        out[T] = dict(e=np.degrees(np.abs(np.asarray(tr.q - tr.xd)).max(0)), mae=np.asarray(res.metrics["mae_steady_deg"]),
+                      sat=np.mean(np.abs(np.asarray(tr.tau_applied)) >= 0.999 * tau_max),
+                      obs=np.abs(np.asarray(tr.qd - tr.qd_hat)).max())
+    assert np.all(out[0.0]["e"] > 100.0) and out[0.0]["sat"] > 0.01 and out[0.0]["obs"] > 1.0
+    assert np.all(out[1.0]["e"] < 0.1) and out[1.0]["sat"] == 0.0 and out[1.0]["obs"] < 0.1
+    np.testing.assert_allclose(out[1.0]["mae"], out[0.0]["mae"], rtol=0.01)
+
+
 def test_multirate_sampling_holds_the_measurement():
     """Position sampled every 5th control step: still tracks, and worse than every step."""
     exp_ = "observer.discretization='explicit'"  # the implicit form: tests/test_implicit_observer.py

@@ -23,7 +23,7 @@ Every error is a :class:`ConfigError` with a one-line message naming the field a
 from diffctrl.config.build import (Sim, _dtype, _reference_params, build, build_loop, build_params,
                                    check_traceable, field_schema, get_field, param_builder, tunable_fields)
 from diffctrl.config.kinds import (CONTROLLER_MODULES, PLANT_MODULES, controller_kind, plant_kind,
-                                   register_controller, register_plant, section_fields)
+                                   reference_max_abs, register_controller, register_plant, section_fields)
 from diffctrl.config.load import (DEFAULT_CONFIG, apply_overrides, default_config_text, load, load_for_cli,
                                   load_raw, load_raw_for_cli, override_key, packaged_config, packaged_configs,
                                   parse_value, quoted_field_hint, resolve_config)
@@ -46,6 +46,6 @@ __all__ = [
     "build_loop", "build_params", "check_traceable", "check_value", "constraint_follows_k_a", "controller_kind",
     "default_config_text", "field_schema", "get_field", "load", "load_for_cli", "load_raw", "load_raw_for_cli",
     "override_key", "packaged_config", "packaged_configs", "param_builder", "parse_value", "plant_kind", "quoted_field_hint",
-    "register_controller", "register_plant", "resolve_config",
+    "reference_max_abs", "register_controller", "register_plant", "resolve_config",
     "section_fields", "to_toml", "tunable_fields", "validate", "validate_section",
 ]

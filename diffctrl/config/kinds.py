@@ -228,15 +228,23 @@ def controller_kind(name) -> ControllerKind:
     return _kind("controller", name)
 
 
-def reference_params(ref: dict, dtype):
-    """The reference section as SumOfSinesParams (NumPy float64 for host-side checks)."""
+def reference_params(ref: dict, dtype, plant: dict | None = None):
+    """The reference section as SumOfSinesParams (NumPy float64 for host-side checks); with the
+    plant section, its start (q0, qd0) for a blended reference."""
     cast = (lambda x: np.asarray(x, np.float64)) if dtype is np.float64 else (lambda x: jnp.asarray(x, dtype))
-    return references.SumOfSinesParams(*(cast(ref[k]) for k in ("offset", "amplitude", "omega", "phase")))
+    coef = [cast(ref[k]) for k in ("offset", "amplitude", "omega", "phase")]
+    start = None
+    if plant is not None:
+        n = coef[0].shape[0]
+        start = cast(np.stack([np.broadcast_to(np.asarray(plant[k], np.float64), (n,)) for k in ("q0", "qd0")]))
+    return references.SumOfSinesParams(*coef, start=start)
 
 
-def reference_max_abs(ref: dict, horizon: float) -> np.ndarray:
-    """max_t |x_d,i(t)| over [0, horizon] of a validated reference section (host side)."""
-    return references.max_abs(reference_params(ref, np.float64), horizon)
+def reference_max_abs(ref: dict, horizon: float, plant: dict | None = None) -> np.ndarray:
+    """max_t |x_d,i(t)| over [0, horizon] of a validated reference section (host side), the
+    blended start included (``reference.blend_time``, from the plant section's q0, qd0)."""
+    blend = ref.get("blend_time", 0.0) if plant is not None else 0.0
+    return references.max_abs(reference_params(ref, np.float64, plant), horizon, blend_time=blend)
 
 
 def section_fields(cfg: dict | None, section: str) -> dict | None:

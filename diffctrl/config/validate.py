@@ -132,7 +132,7 @@ def _check_dtype_range(cfg: dict):
 
 def _check_feasible(cfg: dict, bound_key: str | None):
     """The reference and the initial position must lie inside the barrier / output bound."""
-    xd_max = kinds.reference_max_abs(cfg["reference"], cfg["run"]["horizon"])
+    xd_max = kinds.reference_max_abs(cfg["reference"], cfg["run"]["horizon"], cfg["plant"])
     if bound_key is not None:
         bound, field = np.asarray(cfg["controller"][bound_key]), f"controller.{bound_key}"
     else:

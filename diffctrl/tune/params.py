@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffctrl import config as config_lib, references
+from diffctrl import config as config_lib
 from diffctrl.config import ConfigError
 from diffctrl.tune.settings import CONTROLLER_SIDE, FieldSpec, Settings
 
@@ -171,7 +171,7 @@ def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple
     and against the starting values (:func:`start_value`)."""
     n = len(base["plant"]["q0"])
     horizon = max(base["run"]["horizon"], cfg_train["run"]["horizon"])
-    xd_max = references.max_abs(config_lib._reference_params(base["reference"], np.float64), horizon)
+    xd_max = config_lib.reference_max_abs(base["reference"], horizon, base["plant"])
     bound = config_lib.controller_kind(base["controller"]["kind"]).bound
     bound_path = f"controller.{bound}" if bound else None
     shapes, maps, k_lo = {}, {}, {}
