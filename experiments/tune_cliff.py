@@ -10,7 +10,7 @@ and, for one training scenario on either side of the cliff along the LM directio
 trajectories: tracking error, the observer's velocity error, the commanded torque (saturation).
 Prints a table; writes a JSON with provenance and a figure.
 
-    PYTHONPATH=. python experiments/tune_cliff.py [--out experiments/results/tune_cliff] [--smoke]
+    PYTHONPATH=. python experiments/tune_cliff.py [--out experiments/results/tune_cliff] [--smoke] [--set K=V ...]
 """
 from __future__ import annotations
 
@@ -46,10 +46,12 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "experiments/results/tune_cliff"))
     ap.add_argument("--points", type=int, default=21, help="points per slice")
     ap.add_argument("--smoke", action="store_true", help="tiny rollouts and batch, a few points (for the tests)")
+    ap.add_argument("--set", action="append", default=[], metavar="K=V",
+                    help="a config override, e.g. reference.blend_time=1.0 (the blended start)")
     args = ap.parse_args()
     out = Path(args.out)
     io.prepare_folder(out)
-    sets = ['tune.method="lm"'] + (SMOKE if args.smoke else [])
+    sets = ['tune.method="lm"'] + (SMOKE if args.smoke else []) + args.set
     n_pts = 3 if args.smoke else args.points
     cfg = config.validate(config.load_raw_for_cli(args.config, sets), extra_sections=("tune",))
     p = tuning.make_problem(cfg)
@@ -119,7 +121,8 @@ def main() -> int:
               f"first non-finite t {s['first_nonfinite_t']:.3f} s")
     result = {**provenance(cfg, cfg["run"]["seed"], smoke=args.smoke), "fields_order": names,
               "lm_direction": d.tolist(), "lm_slice": {"t": ts.tolist(), "loss": lm_loss, "n_ok": lm_ok},
-              "field_slices": {"offset": ss.tolist(), **fields}, "scenario": i, "sides": sides}
+              "field_slices": {"offset": ss.tolist(), **fields}, "scenario": i, "sides": sides,
+              "overrides": args.set, "cliff_crossed": bool(min(lm_ok) < lm_ok[0])}
     io.write_json(out / "tune_cliff.json", result)
     _figure(out / "tune_cliff.png", result)
     print(f"\nwrote {out / 'tune_cliff.json'} and {out / 'tune_cliff.png'}")
@@ -156,13 +159,16 @@ def _figure(path, r):
         for side, style in (("before", "-"), ("after", "--")):
             tr = r["sides"][side]["trajectory"]
             y = np.asarray(tr[key], np.float64) * scale
-            a.plot(tr["t"], np.clip(y[:, 0], -1e3, 1e3), style, label=f"{side} the cliff (t = {r['sides'][side]['t_along']:.3f})")
+            where = f"{side} the cliff" if r.get("cliff_crossed", True) else "along the step"
+            a.plot(tr["t"], np.clip(y[:, 0], -1e3, 1e3), style, label=f"{where} (t = {r['sides'][side]['t_along']:.3f})")
         a.set_xlabel("t (s)")
         a.set_ylabel(lab)
         if key != "tau_cmd":
             a.set_yscale("symlog", linthresh=1e-2)
         a.legend(fontsize=7)
-    fig.suptitle("The start-up cliff of tune_two_link.toml (training scenario %d)" % r["scenario"])
+    extra = f" with {', '.join(r['overrides'])}" if r.get("overrides") else ""
+    lost = "" if r.get("cliff_crossed", True) else ": no rollout lost along the LM step"
+    fig.suptitle(f"The start-up cliff of tune_two_link.toml{extra} (training scenario {r['scenario']}){lost}")
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)

@@ -17,25 +17,31 @@ def evaluate(problem: Problem, gains_list: list[dict], *, trajectory: bool = Fal
     """For each set of gains: metrics of the nominal evaluation case and of the held-out batch.
 
     Each result is {"nominal": metrics, "held_out": batched metrics (if eval_batch > 0),
-    "trajectory": StepRecord of the nominal case (with ``trajectory=True``)}.
+    "trajectory": StepRecord of the nominal case (with ``trajectory=True``)}.  Every gain set and
+    scenario (the nominal case, i.e. the config's own scenario fields and ``run.seed``'s key, then
+    the held-out batch) runs in one vmapped call: one compile, and one pass of the scan instead of
+    two per gain set (the scan's steps are sequential, so on a GPU a pass costs about the same for
+    1 or 100 rollouts).
     """
-    build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes),
-                                  partial=True)  # the nominal case: the config's scenario fields
-    loop = problem.loop_eval
-    key = jax.random.PRNGKey(problem.cfg["run"]["seed"])
-    one = jax.jit(lambda gv: core.rollout(loop, build(gv), key, trajectory=trajectory))
-    batch = jax.jit(jax.vmap(lambda v, k, gv: core.rollout(loop, build({**v, **gv}), k).metrics,
-                             in_axes=(0, 0, None)))
     vals, keys = problem.sets["eval"]
+    build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes), partial=True)
+    loop = problem.loop_eval
+    nominal = {p: jnp.broadcast_to(jnp.asarray(config_lib.get_field(problem.cfg, p), v.dtype), v.shape[1:])
+               for p, v in vals.items()}
+    V = {p: jnp.concatenate([nominal[p][None], v]) for p, v in vals.items()}
+    K = jnp.concatenate([jax.random.PRNGKey(problem.cfg["run"]["seed"])[None], keys])
+    one = lambda v, k, gv: core.rollout(loop, build({**v, **gv}), k, trajectory=trajectory)
+    run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0)))
+    G = jax.tree.map(lambda *x: jnp.stack(x), *[{p: jnp.asarray(v, problem.dtype) for p, v in g.items()}
+                                                for g in gains_list])
+    res = jax.block_until_ready(run(V, K, G))
     results = []
-    for gains in gains_list:
-        g = {p: jnp.asarray(v, problem.dtype) for p, v in gains.items()}
-        res = jax.block_until_ready(one(g))
-        r = {"nominal": res.metrics}
+    for i in range(len(gains_list)):
+        r = {"nominal": jax.tree.map(lambda x: x[i, 0], res.metrics)}
         if trajectory:
-            r["trajectory"] = res.trajectory
+            r["trajectory"] = jax.tree.map(lambda x: x[i, 0], res.trajectory)
         if keys.shape[0]:
-            r["held_out"] = jax.block_until_ready(batch(vals, keys, g))
+            r["held_out"] = jax.tree.map(lambda x: x[i, 1:], res.metrics)
         results.append(r)
     return results
 
