@@ -27,7 +27,6 @@ discretised per control step on the increment Δv in the unconditionally stable 
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import NamedTuple
 
@@ -36,7 +35,7 @@ import jax.numpy as jnp
 
 from diffctrl.core import ActuatorOutput, Component
 from diffctrl.errors import ConfigError
-from diffctrl.spec import AUTO, Field, Kind
+from diffctrl.spec import AUTO, Field, Kind, static_config
 
 DEADZONE_FORMS = ("none", "paper", "linear")
 # stated tolerance of the paper-form inverse, relative to max(1, |w|) (see _paper_right_inverse)
@@ -75,20 +74,40 @@ class ActuatorState(NamedTuple):
     humps: tuple  # paper-form inverse: rising branches of the nominal D_r (see paper_humps)
 
 
-@dataclasses.dataclass(frozen=True)
+# ----------------------------------------------------------------------------------------------
+# Config section ``[actuator]`` (registered in diffctrl.config.kinds): each field declared once, here;
+# the static ones (but the AUTO inverse_span) are also the attributes of ActuatorConfig.
+
+FIELDS = {
+    "deadzone": Field("str", "paper", choices=DEADZONE_FORMS, doc="form of Eq. (8)"),
+    "b_r": Field("vec", 2.5, param="deadzone.b_r", unit="N·m"),
+    "b_l": Field("vec", -4.5, param="deadzone.b_l", unit="N·m"),
+    "m_r": Field("vec", 1.0, gt=0, param=("deadzone.m_r", "deadzone_nominal.m_r"), doc="slope (linear form)"),
+    "m_l": Field("vec", 1.0, gt=0, param=("deadzone.m_l", "deadzone_nominal.m_l"), doc="slope (linear form)"),
+    "compensate": Field("bool", True, doc="controller-side inverse of the nominal deadzone"),
+    "nominal_b_r": Field("vec", [], param="deadzone_nominal.b_r", doc="compensator's b_r (default: b_r)"),
+    "nominal_b_l": Field("vec", [], param="deadzone_nominal.b_l", doc="compensator's b_l (default: b_l)"),
+    "inverse_span": Field("float", AUTO, gt=0, static=True, unit="N·m",
+                          doc="demand the paper-form inverse reaches (sizes its hump table; default 1.2 max tau_max)"),
+    "saturation": Field("bool", True),
+    "tau_max": Field("vec", 50.0, gt=0, unit="N·m", doc="output saturation, Eq. (7)"),
+    "hysteresis": Field("bool", False, doc="Eq. (9)"),
+    "hysteresis_a": Field("vec", 1.0, ge=0, param="hysteresis.a"),
+    "hysteresis_c": Field("vec", 1.0, gt=0, param="hysteresis.c"),
+    "hysteresis_b": Field("vec", 0.8, ge=0, param="hysteresis.b"),
+}
+
+
+@static_config(FIELDS)
 class ActuatorConfig:
-    deadzone: str = "paper"  # "none" | "paper" | "linear"
-    compensate: bool = True  # controller-side inverse of the nominal deadzone
-    hysteresis: bool = False
-    saturation: bool = True
+    """The chain's static config: the static fields of FIELDS (deadzone, compensate, saturation,
+    hysteresis), declared there once, plus the paper-form inverse's table size and iterations."""
+
     inverse_humps: int = 4  # paper form: humps of D_r searched for the smallest root (covers
-    # w up to the 4th peak, about 4 (3π/2 + 6π − b_r) N·m: ~70 N·m for b_r = 2.5)
+    # w up to the 4th peak, about 4 (3π/2 + 6π − b_r) N·m: ~70 N·m for b_r = 2.5); the config
+    # layer sizes it from inverse_span (humps_needed)
     newton_steps: int = 6  # paper-form inverse: safeguarded Newton steps, on every path (warm or
     # cold start): what the stated tolerance needs from the cold start (see _paper_right_inverse)
-
-    def __post_init__(self):
-        if self.deadzone not in DEADZONE_FORMS:
-            raise ValueError(f"actuator.deadzone must be one of {DEADZONE_FORMS}, got {self.deadzone!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -273,29 +292,6 @@ def make_actuator(cfg: ActuatorConfig) -> Component:
     return Component(init, step)
 
 
-# ----------------------------------------------------------------------------------------------
-# Config section ``[actuator]`` (registered in diffctrl.config.kinds).
-
-FIELDS = {
-    "deadzone": Field("str", "paper", choices=DEADZONE_FORMS, doc="form of Eq. (8)"),
-    "b_r": Field("vec", 2.5, param="deadzone.b_r", unit="N·m"),
-    "b_l": Field("vec", -4.5, param="deadzone.b_l", unit="N·m"),
-    "m_r": Field("vec", 1.0, gt=0, param=("deadzone.m_r", "deadzone_nominal.m_r"), doc="slope (linear form)"),
-    "m_l": Field("vec", 1.0, gt=0, param=("deadzone.m_l", "deadzone_nominal.m_l"), doc="slope (linear form)"),
-    "compensate": Field("bool", True, doc="controller-side inverse of the nominal deadzone"),
-    "nominal_b_r": Field("vec", [], param="deadzone_nominal.b_r", doc="compensator's b_r (default: b_r)"),
-    "nominal_b_l": Field("vec", [], param="deadzone_nominal.b_l", doc="compensator's b_l (default: b_l)"),
-    "inverse_span": Field("float", AUTO, gt=0, static=True, unit="N·m",
-                          doc="demand the paper-form inverse reaches (sizes its hump table; default 1.2 max tau_max)"),
-    "saturation": Field("bool", True),
-    "tau_max": Field("vec", 50.0, gt=0, unit="N·m", doc="output saturation, Eq. (7)"),
-    "hysteresis": Field("bool", False, doc="Eq. (9)"),
-    "hysteresis_a": Field("vec", 1.0, ge=0, param="hysteresis.a"),
-    "hysteresis_c": Field("vec", 1.0, gt=0, param="hysteresis.c"),
-    "hysteresis_b": Field("vec", 0.8, ge=0, param="hysteresis.b"),
-}
-
-
 def humps_needed(span: float, b_r: float) -> int:
     """Paper deadzone: humps of D_r searched so that the inverse reaches demand ``span`` from the
     smallest breakpoint ``b_r`` (hump k peaks near 4 (3π/2 + 2πk − b_r)), plus one spare."""
@@ -322,9 +318,7 @@ def _finish(sec: dict):
 
 def _make(sec: dict, ctx) -> Component:
     humps = humps_needed(sec["inverse_span"], min(sec["nominal_b_r"]))
-    return make_actuator(ActuatorConfig(deadzone=sec["deadzone"], compensate=sec["compensate"],
-                                        hysteresis=sec["hysteresis"], saturation=sec["saturation"],
-                                        inverse_humps=humps))
+    return make_actuator(ActuatorConfig.from_section(sec, ctx, inverse_humps=humps))
 
 
-KIND = Kind(fields=FIELDS, params_type=ActuatorParams, make=_make, finish=_finish)
+KIND = Kind(fields=FIELDS, params_type=ActuatorParams, make=_make, finish=_finish, config=ActuatorConfig)

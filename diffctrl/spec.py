@@ -11,6 +11,7 @@ diffctrl, so components depend only on it, on :mod:`diffctrl.core` and on
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import typing
 from typing import Any, Callable, NamedTuple
@@ -134,6 +135,74 @@ class BuildContext(NamedTuple):
     cfg: dict  # the whole validated config (values may be traced arrays while params are built)
 
 
+_PY_TYPES = {"float": float, "int": int, "bool": bool, "str": str}
+
+
+def in_static_config(key: str, f: Field) -> bool:
+    """Whether a static field is an attribute of its component's config dataclass: every static
+    scalar field but ``kind`` (the registry's) and those the section's ``finish`` fills (AUTO)."""
+    return f.static and key != "kind" and f.kind in _PY_TYPES and f.default is not None and not (
+        isinstance(f.default, str) and f.default == AUTO)
+
+
+def static_config(fields: dict[str, Field]):
+    """Class decorator: a component's frozen config dataclass whose static fields come from its
+    section's ``fields`` (its FIELDS), so each is declared once, as a :class:`Field`.
+
+    The class body declares only what is not a field of the section (the loop's rates ``dt``,
+    ``sample_every``, ``substeps``, ``n`` and values derived from fields, e.g. a table size); a
+    name that is also one of ``fields`` raises TypeError (declared twice).  Every static scalar
+    field of ``fields`` but ``kind`` and AUTO ones is added as a keyword-only attribute with the
+    Field's default; construction checks its choices and bounds (ValueError, one line), then
+    runs the class's own ``__post_init__`` if any.  ``Cls.from_section(sec, ctx, **given)``
+    builds it from a validated section: each added attribute from ``sec``, each attribute of the
+    class body named like a :class:`BuildContext` entry (``dt``, ``n``, ...) from ``ctx``,
+    ``given`` for the rest (derived values).  :func:`config_fields` lists the added ones.
+    """
+    def wrap(cls):
+        own = dict(cls.__dict__.get("__annotations__", {}))
+        twice = sorted(k for k in own if k in fields)
+        if twice:
+            raise TypeError(f"{cls.__name__}: {', '.join(twice)} declared twice, in the class body and as a Field "
+                            f"of its section: declare it once, as the Field")
+        keys = tuple(k for k, f in fields.items() if in_static_config(k, f))
+        for key in keys:
+            own[key] = _PY_TYPES[fields[key].kind]
+            setattr(cls, key, dataclasses.field(default=fields[key].default, kw_only=True,
+                                                metadata={"field": fields[key]}))
+        cls.__annotations__ = own
+        post = cls.__dict__.get("__post_init__")
+
+        def __post_init__(self):
+            for key in keys:
+                f, v = fields[key], getattr(self, key)
+                if f.choices and v not in f.choices:
+                    raise ValueError(f"{cls.__name__}.{key} must be one of {', '.join(f.choices)}, got {v!r}")
+                if f.kind in ("int", "float") and not f.admits(v):
+                    raise ValueError(f"{cls.__name__}.{key} must be {f.bounds_text()}, got {v!r}")
+            if post is not None:
+                post(self)
+
+        def from_section(c, sec: dict, ctx=None, **given):
+            """The config of a validated section: its fields from ``sec``, the rates from ``ctx``
+            (a :class:`BuildContext`), derived values as keywords."""
+            kw = {k: sec[k] for k in keys if k not in given}
+            if ctx is not None:
+                kw.update({a: getattr(ctx, a) for a in own if a not in keys and a not in given and a in ctx._fields})
+            return c(**kw, **given)
+
+        cls.__post_init__ = __post_init__
+        cls.from_section = classmethod(from_section)
+        return dataclasses.dataclass(frozen=True)(cls)
+
+    return wrap
+
+
+def config_fields(cls) -> dict[str, Field]:
+    """The attributes of a :func:`static_config` class that are fields of its section."""
+    return {a.name: a.metadata["field"] for a in dataclasses.fields(cls) if "field" in a.metadata}
+
+
 class Kind(NamedTuple):
     """One section's declaration (an actuator chain, an observer, a reference, a disturbance).
 
@@ -142,7 +211,8 @@ class Kind(NamedTuple):
     grids computed from spans, ...); ``v`` holds every traceable field of the section as an
     array.  ``make(sec, ctx)`` builds the component from the validated section (static values
     only).  ``finish(sec)`` runs after the section's fields are checked: cross-field checks and
-    AUTO defaults (raise :class:`diffctrl.errors.ConfigError`).
+    AUTO defaults (raise :class:`diffctrl.errors.ConfigError`).  ``config``: the component's
+    :func:`static_config` class, if it has one (what ``make`` builds from the section).
     """
 
     fields: dict
@@ -150,6 +220,7 @@ class Kind(NamedTuple):
     derive: Callable | None = None
     make: Callable | None = None
     finish: Callable | None = None
+    config: type | None = None
 
 
 class PlantKind(NamedTuple):
@@ -157,7 +228,8 @@ class PlantKind(NamedTuple):
     ``params(v, ctx) -> (plant_params, nominal_model_params)`` (traceable: only jnp operations on
     ``v``, because sweeps and the tuner call it with traced values); ``ctx.disturbance`` is the
     external disturbance's params.  ``regressor``: (theta(nominal) -> (p,), Y(q, qd, v, a) ->
-    (n, p)) when the arm is linear in parameters (adaptive controllers), else None."""
+    (n, p)) when the arm is linear in parameters (adaptive controllers), else None.  ``config``
+    as for :class:`Kind`."""
 
     fields: dict
     n_joints: Callable[[dict], int]
@@ -165,11 +237,13 @@ class PlantKind(NamedTuple):
     params: Callable
     finish: Callable | None = None
     regressor: tuple | None = None
+    config: type | None = None
 
 
 class ControllerKind(NamedTuple):
     """A controller: ``make(sec, ctx) -> component``; params as for :class:`Kind`; ``bound``: the
-    name of the field that is the barrier bound the controller enforces (k_a), or None."""
+    name of the field that is the barrier bound the controller enforces (k_a), or None;
+    ``config`` as for :class:`Kind`."""
 
     fields: dict
     make: Callable
@@ -177,6 +251,7 @@ class ControllerKind(NamedTuple):
     derive: Callable | None = None
     finish: Callable | None = None
     bound: str | None = None
+    config: type | None = None
 
 
 def assemble(params_type, values: dict):

@@ -140,7 +140,8 @@ def extend_controller(name: str, base: str, fields: dict, wrap) -> ControllerKin
         return {f"inner.{p}": x for p, x in (inner.derive(v, ctx) if inner.derive else {}).items()}
 
     kind = ControllerKind(fields={**moved, **fields}, params_type=params_type, derive=derive,
-                          make=lambda sec, ctx: wrap(inner.make(sec, ctx)), finish=inner.finish, bound=inner.bound)
+                          make=lambda sec, ctx: wrap(inner.make(sec, ctx)), finish=inner.finish, bound=inner.bound,
+                          config=inner.config)
     return register("controller", name, kind)
 
 

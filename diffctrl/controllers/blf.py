@@ -18,7 +18,6 @@ q̂ and q̂̇.
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -27,7 +26,7 @@ import jax.numpy as jnp
 from diffctrl.controllers.common import nominal_model
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import ControllerKind, Field
+from diffctrl.spec import ControllerKind, Field, static_config
 
 _TINY = 1e-6  # barrier guards: keep 1 − x1²/k² and 1 − |w| at least this (finite past a breach)
 
@@ -39,9 +38,22 @@ class BLFParams(NamedTuple):
     model: Any  # nominal model params
 
 
-@dataclasses.dataclass(frozen=True)
+# ----------------------------------------------------------------------------------------------
+# Config section ``[controller]`` with kind = "blf" (registered in diffctrl.config.kinds): each field
+# declared once, here; the static one is also BLFConfig's attribute.
+
+FIELDS = {
+    "kind": Field("str", "blf"),
+    "k_a": Field("vec", 100.0, gt=0, tunable=True, unit="rad", doc="barrier bound, Eq. (27)"),
+    "k1": Field("vec", 100.0, gt=0, tunable=True, unit="1/s", doc="virtual-control gain, Eq. (32)"),
+    "K": Field("vec", 5.0, gt=0, tunable=True, unit="N·m·s/rad", doc="diag K, Eq. (38)"),
+    "compensate_disturbance": Field("bool", True, doc="subtract M0 d̂ in Eq. (38)"),
+}
+
+
+@static_config(FIELDS)
 class BLFConfig:
-    compensate_disturbance: bool = True  # subtract M0 d̂ (Eq. (38) with the right sign)
+    """The controller's static config: compensate_disturbance (FIELDS), declared there once."""
 
 
 def artanh_ratio(w):
@@ -89,17 +101,6 @@ def make_blf_controller(cfg: BLFConfig, model: RigidBodyModel) -> Component:
     return Component(init, step)
 
 
-# ----------------------------------------------------------------------------------------------
-# Config section ``[controller]`` with kind = "blf" (registered in diffctrl.config.kinds).
-
-FIELDS = {
-    "kind": Field("str", "blf"),
-    "k_a": Field("vec", 100.0, gt=0, tunable=True, unit="rad", doc="barrier bound, Eq. (27)"),
-    "k1": Field("vec", 100.0, gt=0, tunable=True, unit="1/s", doc="virtual-control gain, Eq. (32)"),
-    "K": Field("vec", 5.0, gt=0, tunable=True, unit="N·m·s/rad", doc="diag K, Eq. (38)"),
-    "compensate_disturbance": Field("bool", True, doc="subtract M0 d̂ in Eq. (38)"),
-}
-
 KIND = ControllerKind(
-    fields=FIELDS, params_type=BLFParams, derive=nominal_model, bound="k_a",
-    make=lambda sec, ctx: make_blf_controller(BLFConfig(sec["compensate_disturbance"]), ctx.model))
+    fields=FIELDS, params_type=BLFParams, derive=nominal_model, bound="k_a", config=BLFConfig,
+    make=lambda sec, ctx: make_blf_controller(BLFConfig.from_section(sec, ctx), ctx.model))

@@ -31,7 +31,6 @@ within the range of the consequents), one small rule base per joint on that join
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -40,7 +39,7 @@ import jax.numpy as jnp
 from diffctrl.controllers.common import GAIN_ON_S, LAM, grid_centers, grid_spacing, model_torque, tracking
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import ControllerKind, Field
+from diffctrl.spec import ControllerKind, Field, static_config
 
 
 class FuzzyParams(NamedTuple):
@@ -57,10 +56,32 @@ class FuzzyState(NamedTuple):
     theta: jax.Array  # (n, m²) consequent parameters
 
 
-@dataclasses.dataclass(frozen=True)
+# Config section ``[controller]`` (registered in diffctrl.config.kinds): each field declared once, here;
+# the static one (memberships) is also FuzzyConfig's attribute.
+FIELDS = {
+    "kind": Field("str", "fuzzy_adaptive"),
+    "lam": LAM,
+    "K_D": GAIN_ON_S,
+    "gamma": Field("float", 100.0, ge=0, doc="adaptation gain; 0 = off"),
+    "theta_max": Field("float", 50.0, gt=0, unit="N·m", doc="bound on each consequent (so on |F̂_i|)"),
+    "memberships": Field("int", 5, gt=0, doc="Gaussian memberships per input (m² rules per joint)"),
+    "q_span": Field("vec", 3.0, gt=0, unit="rad", param=None, doc="membership centres cover q_i in [-span, span]"),
+    "qd_span": Field("vec", 3.0, gt=0, unit="rad/s", param=None, doc="... and q̇_i in [-span, span]"),
+    "width": Field("float", 1.0, gt=0, param=None, doc="membership width in units of the centre spacing"),
+}
+
+
+@static_config(FIELDS)
 class FuzzyConfig:
+    """The controller's static config: the control period plus memberships (FIELDS), declared
+    there once."""
+
     dt: float
-    n_rules: int  # m² per joint
+
+    @property
+    def n_rules(self) -> int:
+        """m² rules per joint."""
+        return self.memberships ** 2
 
 
 def fuzzy_basis(params: FuzzyParams, q, qd):
@@ -99,20 +120,6 @@ def _derive(v, ctx) -> dict:
     return {"centers": centers, "widths": widths, "model": ctx.nominal}
 
 
-# Config section ``[controller]`` (registered in diffctrl.config.kinds).
-FIELDS = {
-    "kind": Field("str", "fuzzy_adaptive"),
-    "lam": LAM,
-    "K_D": GAIN_ON_S,
-    "gamma": Field("float", 100.0, ge=0, doc="adaptation gain; 0 = off"),
-    "theta_max": Field("float", 50.0, gt=0, unit="N·m", doc="bound on each consequent (so on |F̂_i|)"),
-    "memberships": Field("int", 5, gt=0, doc="Gaussian memberships per input (m² rules per joint)"),
-    "q_span": Field("vec", 3.0, gt=0, unit="rad", param=None, doc="membership centres cover q_i in [-span, span]"),
-    "qd_span": Field("vec", 3.0, gt=0, unit="rad/s", param=None, doc="... and q̇_i in [-span, span]"),
-    "width": Field("float", 1.0, gt=0, param=None, doc="membership width in units of the centre spacing"),
-}
-
 KIND = ControllerKind(
-    fields=FIELDS, params_type=FuzzyParams, derive=_derive,
-    make=lambda sec, ctx: make_fuzzy_adaptive_controller(FuzzyConfig(dt=ctx.dt, n_rules=sec["memberships"] ** 2),
-                                                         ctx.model))
+    fields=FIELDS, params_type=FuzzyParams, derive=_derive, config=FuzzyConfig,
+    make=lambda sec, ctx: make_fuzzy_adaptive_controller(FuzzyConfig.from_section(sec, ctx), ctx.model))

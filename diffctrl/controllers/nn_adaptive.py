@@ -27,7 +27,6 @@ the continuous-time UUB argument is quantitative).
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -37,7 +36,7 @@ from diffctrl.controllers.common import (GAIN_ON_S, LAM, gaussian, grid_centers,
                                          project_ball, tracking)
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import ControllerKind, Field
+from diffctrl.spec import ControllerKind, Field, static_config
 
 MODIFICATIONS = ("e", "sigma")
 
@@ -57,12 +56,36 @@ class NNState(NamedTuple):
     W: jax.Array  # (N, n) output weights Ŵ
 
 
-@dataclasses.dataclass(frozen=True)
+# Config section ``[controller]`` (registered in diffctrl.config.kinds): each field declared once, here;
+# the static ones are also the attributes of NNConfig.
+FIELDS = {
+    "kind": Field("str", "nn_adaptive"),
+    "lam": LAM,
+    "K_v": GAIN_ON_S,
+    "gamma": Field("float", 100.0, ge=0, doc="learning rate F = gamma I; 0 = off"),
+    "kappa": Field("float", 0.01, ge=0, doc="e-/σ-modification gain"),
+    "modification": Field("str", "e", choices=MODIFICATIONS),
+    "w_max": Field("float", 100.0, gt=0, doc="projection bound on ‖Ŵ‖_F"),
+    "centers": Field("int", 5, gt=0, doc="centres per input on the grid (N = centers^(2n))"),
+    "q_span": Field("vec", 3.0, gt=0, unit="rad", param=None, doc="grid covers q_i in [-span, span]"),
+    "qd_span": Field("vec", 3.0, gt=0, unit="rad/s", param=None, doc="grid covers q̇_i in [-span, span]"),
+    "width": Field("float", 1.0, gt=0, param=None, doc="RBF width b_i in units of the grid spacing"),
+    "model_feedforward": Field("bool", True, doc="add the nominal M0 q̈_r + C0 q̇_r + G0"),
+}
+
+
+@static_config(FIELDS)
 class NNConfig:
+    """The controller's static config: the control period and joints plus the static fields of
+    FIELDS (modification, centers, model_feedforward), declared there once."""
+
     dt: float
-    n_basis: int
-    modification: str = "e"  # "e" | "sigma"
-    model_feedforward: bool = True
+    n: int  # joints: the network has 2n inputs
+
+    @property
+    def n_basis(self) -> int:
+        """N = centers^(2n) RBFs on the grid."""
+        return self.centers ** (2 * self.n)
 
 
 def basis(params: NNParams, q, qd):
@@ -89,12 +112,6 @@ def make_nn_adaptive_controller(cfg: NNConfig, model: RigidBodyModel) -> Compone
     return Component(init, step)
 
 
-def _make(sec, ctx):
-    n_basis = sec["centers"] ** (2 * ctx.n)
-    return make_nn_adaptive_controller(NNConfig(dt=ctx.dt, n_basis=n_basis, modification=sec["modification"],
-                                                model_feedforward=sec["model_feedforward"]), ctx.model)
-
-
 def _derive(v, ctx) -> dict:
     """RBF centres and widths from the spans; the nominal model."""
     count = ctx.cfg["controller"]["centers"]
@@ -103,20 +120,5 @@ def _derive(v, ctx) -> dict:
             "model": ctx.nominal}
 
 
-# Config section ``[controller]`` (registered in diffctrl.config.kinds).
-FIELDS = {
-    "kind": Field("str", "nn_adaptive"),
-    "lam": LAM,
-    "K_v": GAIN_ON_S,
-    "gamma": Field("float", 100.0, ge=0, doc="learning rate F = gamma I; 0 = off"),
-    "kappa": Field("float", 0.01, ge=0, doc="e-/σ-modification gain"),
-    "modification": Field("str", "e", choices=MODIFICATIONS),
-    "w_max": Field("float", 100.0, gt=0, doc="projection bound on ‖Ŵ‖_F"),
-    "centers": Field("int", 5, gt=0, doc="centres per input on the grid (N = centers^(2n))"),
-    "q_span": Field("vec", 3.0, gt=0, unit="rad", param=None, doc="grid covers q_i in [-span, span]"),
-    "qd_span": Field("vec", 3.0, gt=0, unit="rad/s", param=None, doc="grid covers q̇_i in [-span, span]"),
-    "width": Field("float", 1.0, gt=0, param=None, doc="RBF width b_i in units of the grid spacing"),
-    "model_feedforward": Field("bool", True, doc="add the nominal M0 q̈_r + C0 q̇_r + G0"),
-}
-
-KIND = ControllerKind(fields=FIELDS, params_type=NNParams, derive=_derive, make=_make)
+KIND = ControllerKind(fields=FIELDS, params_type=NNParams, derive=_derive, config=NNConfig,
+                      make=lambda sec, ctx: make_nn_adaptive_controller(NNConfig.from_section(sec, ctx), ctx.model))

@@ -28,7 +28,6 @@ The regressor depends on the plant: each plant kind that is linear in its parame
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Callable, NamedTuple
 
 import jax
@@ -37,7 +36,7 @@ import jax.numpy as jnp
 from diffctrl.controllers.common import GAIN_ON_S, LAM, sat, tracking
 from diffctrl.core import Component
 from diffctrl.errors import ConfigError
-from diffctrl.spec import ControllerKind, Field
+from diffctrl.spec import ControllerKind, Field, static_config
 
 
 class RobustAdaptiveParams(NamedTuple):
@@ -54,8 +53,22 @@ class RobustAdaptiveState(NamedTuple):
     theta_hat: jax.Array  # (p,)
 
 
-@dataclasses.dataclass(frozen=True)
+# Config section ``[controller]`` (registered in diffctrl.config.kinds): each field declared once, here.
+FIELDS = {
+    "kind": Field("str", "robust_adaptive"),
+    "lam": LAM,
+    "K_D": GAIN_ON_S,
+    "gamma": Field("float", 1.0, ge=0, doc="relative adaptation gain; 0 = off"),
+    "k_s": Field("vec", 12.0, ge=0, unit="N·m", doc="robust gain (disturbance bound)"),
+    "phi": Field("vec", 0.05, gt=0, unit="rad/s", doc="boundary layer on s"),
+    "theta_bound": Field("float", 0.5, ge=0, doc="projection box half-width, relative to θ0"),
+}
+
+
+@static_config(FIELDS)
 class RobustAdaptiveConfig:
+    """The controller's static config (it has no static field of its own)."""
+
     dt: float  # control period (the adaptation law is integrated with it)
 
 
@@ -90,18 +103,9 @@ def _regressor_pair(ctx) -> tuple[Callable, Callable]:
     return ctx.regressor
 
 
-# Config section ``[controller]`` (registered in diffctrl.config.kinds).
-FIELDS = {
-    "kind": Field("str", "robust_adaptive"),
-    "lam": LAM,
-    "K_D": GAIN_ON_S,
-    "gamma": Field("float", 1.0, ge=0, doc="relative adaptation gain; 0 = off"),
-    "k_s": Field("vec", 12.0, ge=0, unit="N·m", doc="robust gain (disturbance bound)"),
-    "phi": Field("vec", 0.05, gt=0, unit="rad/s", doc="boundary layer on s"),
-    "theta_bound": Field("float", 0.5, ge=0, doc="projection box half-width, relative to θ0"),
-}
-
 KIND = ControllerKind(
     fields=FIELDS, params_type=RobustAdaptiveParams,
     derive=lambda v, ctx: {"theta0": _regressor_pair(ctx)[0](ctx.nominal).astype(ctx.dtype)},
-    make=lambda sec, ctx: make_robust_adaptive_controller(RobustAdaptiveConfig(dt=ctx.dt), _regressor_pair(ctx)[1]))
+    config=RobustAdaptiveConfig,
+    make=lambda sec, ctx: make_robust_adaptive_controller(RobustAdaptiveConfig.from_section(sec, ctx),
+                                                          _regressor_pair(ctx)[1]))

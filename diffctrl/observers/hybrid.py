@@ -29,7 +29,6 @@ the step by one: the state is the estimate at t_{k−1}, and step k
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -37,7 +36,7 @@ import jax.numpy as jnp
 from diffctrl.core import Component, ObserverOutput
 from diffctrl.observers import levant, levant_implicit, ndo
 from diffctrl.plants.common import RigidBodyModel, solve_spd
-from diffctrl.spec import Field, Kind
+from diffctrl.spec import Field, Kind, static_config
 
 
 DISCRETIZATIONS = ("explicit", "implicit")  # the state observer's time stepping
@@ -54,22 +53,36 @@ class HybridState(NamedTuple):
     ndo: ndo.NDOState
 
 
-@dataclasses.dataclass(frozen=True)
-class HybridConfig:
-    dt: float
-    smooth: bool = False  # tanh(x/eps) instead of sign(x) (gradient work)
-    use_ndo: bool = True  # False: state observer only, d̂ = 0
-    model_input: bool = True  # state observer driven by f + d̂ (False: the plain (52) form)
-    sample_every: int = 1
-    aligned: bool = True  # output the estimate at t_k (True) or the one-step prediction for t_{k+1}
-    discretization: str = "explicit"  # state observer: "explicit" (Livne-Levant Euler) or "implicit"
-    ndo_discretization: str = "euler"  # NDO Eq. (19): "euler", "implicit" or "exact"
+# ----------------------------------------------------------------------------------------------
+# Config section ``[observer]`` (registered in diffctrl.config.kinds): each field declared once, here;
+# the static ones are also the attributes of HybridConfig.
 
-    def __post_init__(self):
-        if self.discretization not in DISCRETIZATIONS:
-            raise ValueError(f"discretization={self.discretization!r} (known: {DISCRETIZATIONS})")
-        if self.ndo_discretization not in ndo.DISCRETIZATIONS:
-            raise ValueError(f"ndo_discretization={self.ndo_discretization!r} (known: {ndo.DISCRETIZATIONS})")
+FIELDS = {
+    "l1": Field("vec", 10.0, gt=0, tunable=True, param="levant.l1", doc="Eq. (52)"),
+    "l2": Field("vec", 15.0, gt=0, tunable=True, param="levant.l2"),
+    "l3": Field("vec", 15.0, gt=0, tunable=True, param="levant.l3"),
+    "lipschitz": Field("vec", 100.0, gt=0, param="levant.lipschitz", unit="rad/s³",
+                       doc="L of the Lipschitz scaling"),
+    "ndo_c1": Field("vec", 40.0, gt=0, tunable=True, param="ndo.c1", doc="Eq. (53)"),
+    "ndo_c2": Field("vec", 400.0, gt=0, tunable=True, param="ndo.c2"),
+    "use_ndo": Field("bool", True, doc="false: state observer only, d̂ = 0"),
+    "model_input": Field("bool", True, doc="state observer driven by f + d̂ (false: the plain (52) form)"),
+    "smooth": Field("bool", False, doc="tanh(x/eps) instead of sign(x) (gradient work)"),
+    "eps": Field("float", 1e-2, gt=0, param="levant.eps", unit="s", doc="smoothing time scale, smooth = true only"),
+    "aligned": Field("bool", True, doc="controller gets the estimate at t_k (false: the prediction for t_k+1)"),
+    "discretization": Field("str", "explicit", choices=DISCRETIZATIONS,
+                            doc="state observer: explicit (Livne-Levant Euler) or implicit (chattering-free; smooth ignored)"),
+    "ndo_discretization": Field("str", "euler", choices=ndo.DISCRETIZATIONS, doc="NDO Eq. (19) step"),
+}
+
+
+@static_config(FIELDS)
+class HybridConfig:
+    """The observer's static config: the loop's rates plus the static fields of FIELDS (smooth,
+    use_ndo, model_input, aligned, discretization, ndo_discretization), declared there once."""
+
+    dt: float
+    sample_every: int = 1
 
 
 def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
@@ -132,33 +145,5 @@ def _make_implicit(cfg: HybridConfig, model: RigidBodyModel) -> Component:
     return Component(init, step)
 
 
-# ----------------------------------------------------------------------------------------------
-# Config section ``[observer]`` (registered in diffctrl.config.kinds).
-
-FIELDS = {
-    "l1": Field("vec", 10.0, gt=0, tunable=True, param="levant.l1", doc="Eq. (52)"),
-    "l2": Field("vec", 15.0, gt=0, tunable=True, param="levant.l2"),
-    "l3": Field("vec", 15.0, gt=0, tunable=True, param="levant.l3"),
-    "lipschitz": Field("vec", 100.0, gt=0, param="levant.lipschitz", unit="rad/s³",
-                       doc="L of the Lipschitz scaling"),
-    "ndo_c1": Field("vec", 40.0, gt=0, tunable=True, param="ndo.c1", doc="Eq. (53)"),
-    "ndo_c2": Field("vec", 400.0, gt=0, tunable=True, param="ndo.c2"),
-    "use_ndo": Field("bool", True, doc="false: state observer only, d̂ = 0"),
-    "model_input": Field("bool", True, doc="state observer driven by f + d̂ (false: the plain (52) form)"),
-    "smooth": Field("bool", False, doc="tanh(x/eps) instead of sign(x) (gradient work)"),
-    "eps": Field("float", 1e-2, gt=0, param="levant.eps", unit="s", doc="smoothing time scale, smooth = true only"),
-    "aligned": Field("bool", True, doc="controller gets the estimate at t_k (false: the prediction for t_k+1)"),
-    "discretization": Field("str", "explicit", choices=DISCRETIZATIONS,
-                            doc="state observer: explicit (Livne-Levant Euler) or implicit (chattering-free; smooth ignored)"),
-    "ndo_discretization": Field("str", "euler", choices=ndo.DISCRETIZATIONS, doc="NDO Eq. (19) step"),
-}
-
-
-def _make(sec: dict, ctx) -> Component:
-    return make_hybrid_observer(HybridConfig(dt=ctx.dt, smooth=sec["smooth"], use_ndo=sec["use_ndo"],
-                                             model_input=sec["model_input"], sample_every=ctx.sample_every,
-                                             aligned=sec["aligned"], discretization=sec["discretization"],
-                                             ndo_discretization=sec["ndo_discretization"]), ctx.model)
-
-
-KIND = Kind(fields=FIELDS, params_type=HybridParams, derive=lambda v, ctx: {"model": ctx.nominal}, make=_make)
+KIND = Kind(fields=FIELDS, params_type=HybridParams, derive=lambda v, ctx: {"model": ctx.nominal}, config=HybridConfig,
+            make=lambda sec, ctx: make_hybrid_observer(HybridConfig.from_section(sec, ctx), ctx.model))

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import dataclasses
 import functools
 import importlib.resources
 import io
@@ -49,7 +48,7 @@ from diffctrl.core import Component, PlantOutput
 from diffctrl.disturbances import DisturbanceParams, external_torque
 from diffctrl.errors import ConfigError
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import BuildContext, Field, PlantKind
+from diffctrl.spec import BuildContext, Field, PlantKind, static_config
 
 N_JOINTS = 6
 MODEL_FILE = "jaka_zu7.xml"
@@ -152,14 +151,33 @@ def make_model(m: mjx.Model, d0: mjx.Data) -> RigidBodyModel:
 
 
 # ----------------------------------------------------------------------------------------------
+# Config section ``[plant]`` with kind = "jaka" (registered, imported lazily, in diffctrl.config.kinds): each field
+# declared once, here; the static one (joint_limits) is also PlantConfig's attribute.
+
+FIELDS = {
+    "kind": Field("str", "jaka"),
+    "total_mass": Field("float", 22.0, gt=0, unit="kg", doc="the URDF's masses and inertias are scaled uniformly to this total"),
+    "mass_error": Field("vec", 0.0, gt=-1, doc="true link masses = (1 + mass_error) nominal, per moving link"),
+    "inertia_error": Field("vec", 0.0, gt=-1, doc="true link inertias = (1 + inertia_error) nominal"),
+    "viscous": Field("vec", 0.0, ge=0, unit="N·m·s/rad"),
+    "coulomb": Field("vec", 0.0, ge=0, unit="N·m"),
+    "coulomb_vel": Field("float", 0.01, gt=0, unit="rad/s", doc="width of the tanh Coulomb term"),
+    "joint_limits": Field("bool", True, doc="MuJoCo joint-limit constraints in the true plant"),
+    "q0": Field("vec", 0.0, unit="rad"), "qd0": Field("vec", 0.0, unit="rad/s"),
+}
+
+
+# ----------------------------------------------------------------------------------------------
 # The plant component.
 
 
-@dataclasses.dataclass(frozen=True)
+@static_config(FIELDS)
 class PlantConfig:
+    """The plant's static config: the loop's rates plus joint_limits (FIELDS: MuJoCo joint-limit
+    constraints, one Newton solver iteration), declared there once."""
+
     dt: float  # control period: the plant advances this much per step
     substeps: int = 1  # physics steps per control period (timestep dt / substeps)
-    joint_limits: bool = True  # MuJoCo joint-limit constraints (one Newton solver iteration)
 
 
 class PlantParams(NamedTuple):
@@ -231,22 +249,6 @@ def make_plant(cfg: PlantConfig, dtype) -> Component:
     return Component(init, step)
 
 
-# ----------------------------------------------------------------------------------------------
-# Config section ``[plant]`` with kind = "jaka" (registered, imported lazily, in diffctrl.config.kinds).
-
-FIELDS = {
-    "kind": Field("str", "jaka"),
-    "total_mass": Field("float", 22.0, gt=0, unit="kg", doc="the URDF's masses and inertias are scaled uniformly to this total"),
-    "mass_error": Field("vec", 0.0, gt=-1, doc="true link masses = (1 + mass_error) nominal, per moving link"),
-    "inertia_error": Field("vec", 0.0, gt=-1, doc="true link inertias = (1 + inertia_error) nominal"),
-    "viscous": Field("vec", 0.0, ge=0, unit="N·m·s/rad"),
-    "coulomb": Field("vec", 0.0, ge=0, unit="N·m"),
-    "coulomb_vel": Field("float", 0.01, gt=0, unit="rad/s", doc="width of the tanh Coulomb term"),
-    "joint_limits": Field("bool", True, doc="MuJoCo joint-limit constraints in the true plant"),
-    "q0": Field("vec", 0.0, unit="rad"), "qd0": Field("vec", 0.0, unit="rad/s"),
-}
-
-
 def _make(sec: dict, ctx: BuildContext):
     act, limit = ctx.cfg["actuator"], effort_limits()  # the model's motors clamp at these limits
     if not act["saturation"]:
@@ -255,7 +257,7 @@ def _make(sec: dict, ctx: BuildContext):
     if np.any(np.asarray(act["tau_max"]) > limit):
         raise ConfigError(f"actuator.tau_max must not exceed the JAKA motors' effort limits "
                           f"{limit.tolist()} N·m, got {act['tau_max']}")
-    plant = make_plant(PlantConfig(dt=ctx.dt, substeps=ctx.substeps, joint_limits=sec["joint_limits"]), ctx.dtype)
+    plant = make_plant(PlantConfig.from_section(sec, ctx), ctx.dtype)
     return plant, make_model(*put(load_mj_model(), ctx.dtype))
 
 
@@ -270,7 +272,7 @@ def kind_params(v: dict, ctx: BuildContext):
     return params, nominal
 
 
-KIND = PlantKind(fields=FIELDS, n_joints=lambda sec: N_JOINTS, make=_make, params=kind_params)
+KIND = PlantKind(fields=FIELDS, n_joints=lambda sec: N_JOINTS, make=_make, params=kind_params, config=PlantConfig)
 
 
 def rate_overrides(f_ctrl: int, f_samp: int, physics_dt: float = PHYSICS_DT) -> list[str]:

@@ -14,7 +14,6 @@ Controllers and observers only see the nominal model (δ = 0, no τ_d, no fricti
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -23,7 +22,7 @@ import jax.numpy as jnp
 from diffctrl.core import Component, PlantOutput
 from diffctrl.disturbances import DisturbanceParams, external_torque
 from diffctrl.plants.common import RigidBodyModel, rk4_step, solve_spd
-from diffctrl.spec import BuildContext, Field, PlantKind
+from diffctrl.spec import BuildContext, Field, PlantKind, static_config
 
 N_JOINTS = 2
 
@@ -150,11 +149,30 @@ MODEL = RigidBodyModel(
 
 
 # ----------------------------------------------------------------------------------------------
+# Config section ``[plant]`` with kind = "two_link" (registered in diffctrl.config.kinds): each field
+# declared once, here.
+
+FIELDS = {
+    "kind": Field("str", "two_link"),
+    "m1": Field("float", 1.950, gt=0, unit="kg", doc="Table 1"), "m2": Field("float", 1.835, gt=0, unit="kg"),
+    "l1": Field("float", 0.3035, gt=0, unit="m"), "l2": Field("float", 0.208, gt=0, unit="m"),
+    "g": Field("float", 9.81, ge=0, unit="m/s²"),
+    "delta": Field("float", 0.2, gt=-1, doc="true = (1 + delta) nominal, Eq. (47)"),
+    "err_m1": Field("float", 0.0, gt=-1, doc="relative error of the true m1 against the nominal"),
+    "err_m2": Field("float", 0.0, gt=-1), "err_l1": Field("float", 0.0, gt=-1), "err_l2": Field("float", 0.0, gt=-1),
+    "viscous": Field("vec", 0.0, ge=0, unit="N·m·s/rad"),
+    "q0": Field("vec", 0.0, unit="rad"), "qd0": Field("vec", 0.0, unit="rad/s"),
+}
+
+
+# ----------------------------------------------------------------------------------------------
 # The plant component.
 
 
-@dataclasses.dataclass(frozen=True)
+@static_config(FIELDS)
 class PlantConfig:
+    """The plant's static config: the loop's rates (the section has no static field of its own)."""
+
     dt: float  # control period: the plant advances this much per step
     substeps: int = 1  # RK4 steps per control period
 
@@ -258,22 +276,6 @@ def regressor(q, qd, v, a) -> jax.Array:
                       jnp.stack([zero, a12, y23, zero, c12])])
 
 
-# ----------------------------------------------------------------------------------------------
-# Config section ``[plant]`` with kind = "two_link" (registered in diffctrl.config.kinds).
-
-FIELDS = {
-    "kind": Field("str", "two_link"),
-    "m1": Field("float", 1.950, gt=0, unit="kg", doc="Table 1"), "m2": Field("float", 1.835, gt=0, unit="kg"),
-    "l1": Field("float", 0.3035, gt=0, unit="m"), "l2": Field("float", 0.208, gt=0, unit="m"),
-    "g": Field("float", 9.81, ge=0, unit="m/s²"),
-    "delta": Field("float", 0.2, gt=-1, doc="true = (1 + delta) nominal, Eq. (47)"),
-    "err_m1": Field("float", 0.0, gt=-1, doc="relative error of the true m1 against the nominal"),
-    "err_m2": Field("float", 0.0, gt=-1), "err_l1": Field("float", 0.0, gt=-1), "err_l2": Field("float", 0.0, gt=-1),
-    "viscous": Field("vec", 0.0, ge=0, unit="N·m·s/rad"),
-    "q0": Field("vec", 0.0, unit="rad"), "qd0": Field("vec", 0.0, unit="rad/s"),
-}
-
-
 def kind_params(v: dict, ctx: BuildContext) -> tuple[PlantParams, TwoLinkParams]:
     """(true plant params, nominal model params) from the section's values (traceable)."""
     nominal = TwoLinkParams(m1=v["m1"], m2=v["m2"], l1=v["l1"], l2=v["l2"], g=v["g"])
@@ -285,4 +287,4 @@ def kind_params(v: dict, ctx: BuildContext) -> tuple[PlantParams, TwoLinkParams]
 
 
 KIND = PlantKind(fields=FIELDS, n_joints=lambda sec: N_JOINTS, params=kind_params, regressor=(theta, regressor),
-                 make=lambda sec, ctx: (make_plant(PlantConfig(dt=ctx.dt, substeps=ctx.substeps)), MODEL))
+                 config=PlantConfig, make=lambda sec, ctx: (make_plant(PlantConfig.from_section(sec, ctx)), MODEL))
