@@ -34,9 +34,7 @@ Batching is ``vmap`` outside: nothing inside a component knows it is batched.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
-import math
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -44,9 +42,9 @@ import jax.numpy as jnp
 
 from diffctrl import metrics as metrics_lib, timebase
 from diffctrl.loopcheck import check_rollout_args
+from diffctrl.loopconfig import MAX_STEPS, LoopConfig  # noqa: F401  (declared with the [run] fields; re-exported)
 from diffctrl.memory import RECORD_FIELDS, check_rollout_memory
 
-MAX_STEPS = 2 ** 31  # k0 + n_steps of one run stay below this: the step counter is int32
 
 
 class Component(NamedTuple):
@@ -110,44 +108,6 @@ class PlantOutput(NamedTuple):
 
 # ----------------------------------------------------------------------------------------------
 # The closed loop.
-
-
-@dataclasses.dataclass(frozen=True)
-class LoopConfig:
-    """How the loop is run (static): control period, horizon, rates, what is recorded."""
-
-    n_joints: int
-    dt: float  # control period (s)
-    n_steps: int  # horizon / dt
-    sample_every: int = 1  # position sampled every this many control steps (zero-order hold)
-    steady_start: float = 5.0  # start of the steady-state metrics window (s)
-    save_every: int = 1  # trajectory decimation (trajectory mode only)
-    noise: bool = False  # add Gaussian position-measurement noise (needs a key)
-    unroll: int = 1  # lax.scan unroll factor of the time loop
-    checkpoint: bool = False  # jax.checkpoint the scan body (bounded reverse-mode memory)
-    # checkpoint=True (metrics mode): 0 or 1 remats every step (memory ∝ n_steps); S > 1 segments of
-    # S steps (one carry per segment plus one segment's residuals: ∝ n_steps/S + S, least at √n_steps)
-    checkpoint_segment: int = 0
-    k0: int = 0  # first step: the run covers [k0 dt, (k0 + n_steps) dt) from the initial state
-    track_fail_deg: float = metrics_lib.TRACK_FAIL_DEG  # status "tracking lost" when a steady |e_i| exceeds it
-    track_tol_deg: float = metrics_lib.TRACK_TOL_DEG  # status "not tracking" when a steady mean |e_i| exceeds it
-    delay: int = 0  # timing model (module docstring): periods from y_k to its torque (0 or 1)
-    reference_lead: int = 0  # ... and the step offset of the controller's reference x_d(t_{k+lead})
-
-    def __post_init__(self):
-        if not (0 < self.n_steps and 0 <= self.k0 < MAX_STEPS - self.n_steps - 1):
-            raise ValueError(f"n_steps={self.n_steps}, k0={self.k0}: need n_steps > 0 and 0 <= k0 < 2^31 - n_steps - 1 "
-                             f"(the step counter is int32)")
-        for name in ("delay", "reference_lead"):
-            if getattr(self, name) not in (0, 1):
-                raise ValueError(f"{name}={getattr(self, name)!r}: 0 or 1 control steps")
-        if self.n_steps % self.save_every:
-            raise ValueError(f"n_steps={self.n_steps} is not a multiple of save_every={self.save_every}")
-
-    @property
-    def steady_step(self) -> int:
-        """First step of the steady window: the smallest k >= 0 with k dt >= steady_start - 1e-9 dt; n_steps if none."""
-        return min(self.n_steps, max(0, math.ceil(self.steady_start / self.dt - 1e-9)))
 
 
 class LoopParams(NamedTuple):

@@ -154,3 +154,24 @@ def test_the_loop_builds_from_the_declared_static_config():
         return np.asarray(obs.step(p.observer, obs.init(p.observer, z + 0.1), inputs)[1].q_hat)
 
     assert not np.array_equal(q_hat(a), q_hat(b))  # t_k's estimate vs the prediction for t_k+1
+
+
+def test_the_loop_config_is_declared_by_the_run_noise_and_task_fields():
+    """core.LoopConfig's rates and flags are the [run] / noise.enabled / [task] Fields themselves;
+    the other static [run] fields shape only the build (horizon -> n_steps, ...)."""
+    from diffctrl import loopconfig
+
+    declared = spec.config_fields(core.LoopConfig)
+    assert all(f is loopconfig.LOOP_FIELDS[k] for k, f in declared.items())
+    assert declared["noise"] is config.NOISE["enabled"] and declared["delay"] is config.RUN["delay"]
+    statics = {k for k, f in config.RUN.items() if spec.in_static_config(k, f)}
+    assert statics - set(declared) == set(loopconfig.BUILD_ONLY)
+    defaults = {a.name: a.default for a in dataclasses.fields(core.LoopConfig)}
+    assert {k: defaults[k] for k in declared} == {k: f.default for k, f in declared.items()}
+    sim = config.load(overrides=["run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=5",
+                                 "run.delay=1", "run.unroll=2", "noise.enabled=true", "task.track_tol_deg=3.0"])
+    section = {"noise": lambda c: c["noise"]["enabled"]}
+    for key in declared:
+        want = section.get(key, lambda c: c["task" if key.startswith("track_") else "run"][key])(sim.config)
+        assert getattr(sim.loop.config, key) == want, key
+    assert sim.loop.config.save_every == 5 and sim.loop.config.n_steps == 500

@@ -11,7 +11,8 @@ from those declarations:
 * :mod:`~diffctrl.config.schema`: checking values and sections against their fields;
 * :mod:`~diffctrl.config.kinds`: the registry of component kinds (the only importer of
   components; plant and controller modules are imported on first use);
-* :mod:`~diffctrl.config.sections`: the loop's own sections (run, noise, task);
+* :mod:`~diffctrl.config.sections`: the loop's own sections (run, noise, task; declared with
+  :class:`~diffctrl.core.LoopConfig` in :mod:`diffctrl.loopconfig`);
 * :mod:`~diffctrl.config.validate`: a raw dict -> the validated config;
 * :mod:`~diffctrl.config.build`: validated config -> Loop + LoopParams, the traceable
   :func:`param_builder`, :func:`tunable_fields`;

@@ -67,13 +67,9 @@ def build_loop(cfg: dict) -> core.Loop:
     plant, model = kinds.plant_kind(cfg["plant"]["kind"]).make(cfg["plant"], ctx)
     ctx = ctx._replace(model=model)
     make = lambda name: kinds.SECTIONS[name].make(cfg[name], ctx)
-    loop_cfg = core.LoopConfig(n_joints=ctx.n, dt=ctx.dt, n_steps=int(round(run["horizon"] / ctx.dt)),
-                               sample_every=run["sample_every"], steady_start=run["steady_start"],
-                               save_every=run["save_every"], noise=cfg["noise"]["enabled"], unroll=run["unroll"],
-                               track_fail_deg=cfg["task"]["track_fail_deg"], track_tol_deg=cfg["task"]["track_tol_deg"],
-                               checkpoint=run["checkpoint"],
-                               checkpoint_segment=run["checkpoint_segment"],
-                               delay=run["delay"], reference_lead=reference_lead(cfg))
+    loop_cfg = core.LoopConfig.from_section({**run, **cfg["task"], "noise": cfg["noise"]["enabled"]}, n_joints=ctx.n,
+                                            n_steps=int(round(run["horizon"] / ctx.dt)), save_every=run["save_every"],
+                                            reference_lead=reference_lead(cfg))
     return core.make_loop(loop_cfg, plant=plant, actuator=make("actuator"), observer=make("observer"),
                           controller=kinds.controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx),
                           reference=make("reference"))
