@@ -35,7 +35,7 @@ import jax.numpy as jnp
 
 from diffctrl.core import ActuatorOutput, Component
 from diffctrl.errors import ConfigError
-from diffctrl.spec import AUTO, Field, Kind, static_config
+from diffctrl.spec import AUTO, Field, Kind, config_class
 
 DEADZONE_FORMS = ("none", "paper", "linear")
 # stated tolerance of the paper-form inverse, relative to max(1, |w|) (see _paper_right_inverse)
@@ -98,7 +98,7 @@ FIELDS = {
 }
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class ActuatorConfig:
     """The chain's static config: the static fields of FIELDS (deadzone, compensate, saturation,
     hysteresis), declared there once, plus the paper-form inverse's table size and iterations."""

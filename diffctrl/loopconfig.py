@@ -1,7 +1,7 @@
 """How the loop is run, declared once: the fields of the loop-level sections ``[run]``, ``[noise]``
 (position-measurement noise) and ``[task]`` (the output constraint the metrics judge), which
 belong to no component, and :class:`LoopConfig`, the loop's static config built from them
-(:func:`diffctrl.spec.static_config`: no second default, no hand mapping).  The config layer
+(:func:`diffctrl.spec.config_class`: no second default, no hand mapping).  The config layer
 re-exports the sections (:mod:`diffctrl.config.sections`); :mod:`diffctrl.core` re-exports
 :class:`LoopConfig`.  Imports only :mod:`diffctrl.metrics` and :mod:`diffctrl.spec`.
 """
@@ -11,7 +11,7 @@ import dataclasses
 import math
 
 from diffctrl.metrics import TRACK_FAIL_DEG, TRACK_TOL_DEG
-from diffctrl.spec import AUTO, Field, static_config
+from diffctrl.spec import AUTO, Field, config_class
 
 MAX_STEPS = 2 ** 31  # k0 + n_steps of one run stay below this: the step counter is int32
 REFERENCE_TIMES = ("sample", "estimate")
@@ -59,7 +59,7 @@ LOOP_FIELDS = {**{k: f for k, f in RUN.items() if k not in BUILD_ONLY}, "noise":
                "track_fail_deg": TASK["track_fail_deg"], "track_tol_deg": TASK["track_tol_deg"]}
 
 
-@static_config(LOOP_FIELDS)
+@config_class(LOOP_FIELDS)
 class LoopConfig:
     """How the loop is run (static): control period, horizon, rates, what is recorded.
 

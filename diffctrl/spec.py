@@ -5,8 +5,9 @@ next to its params NamedTuple, as a :class:`Kind`: the fields (type, default, bo
 whether the field is static or tunable and where its value goes in the params pytree), the
 factory of the component and the assembly of its params.  The config layer
 (:mod:`diffctrl.config`) derives from that one declaration the section's validation, the
-traceable params builder and the tuner's default field list.  This module imports nothing from
-diffctrl, so components depend only on it, on :mod:`diffctrl.core` and on
+traceable params builder and the tuner's default field list; :func:`config_class` makes the
+component's frozen config dataclass from the same Fields (its static ones: no second default, no
+hand mapping in ``make``).  This module imports nothing from diffctrl, so components depend only on it, on :mod:`diffctrl.core` and on
 :mod:`diffctrl.errors`.
 """
 from __future__ import annotations
@@ -138,14 +139,14 @@ class BuildContext(NamedTuple):
 _PY_TYPES = {"float": float, "int": int, "bool": bool, "str": str}
 
 
-def in_static_config(key: str, f: Field) -> bool:
+def in_config_class(key: str, f: Field) -> bool:
     """Whether a static field is an attribute of its component's config dataclass: every static
     scalar field but ``kind`` (the registry's) and those the section's ``finish`` fills (AUTO)."""
     return f.static and key != "kind" and f.kind in _PY_TYPES and f.default is not None and not (
         isinstance(f.default, str) and f.default == AUTO)
 
 
-def static_config(fields: dict[str, Field]):
+def config_class(fields: dict[str, Field]):
     """Class decorator: a component's frozen config dataclass whose static fields come from its
     section's ``fields`` (its FIELDS), so each is declared once, as a :class:`Field`.
 
@@ -165,7 +166,7 @@ def static_config(fields: dict[str, Field]):
         if twice:
             raise TypeError(f"{cls.__name__}: {', '.join(twice)} declared twice, in the class body and as a Field "
                             f"of its section: declare it once, as the Field")
-        keys = tuple(k for k, f in fields.items() if in_static_config(k, f))
+        keys = tuple(k for k, f in fields.items() if in_config_class(k, f))
         for key in keys:
             own[key] = _PY_TYPES[fields[key].kind]
             setattr(cls, key, dataclasses.field(default=fields[key].default, kw_only=True,
@@ -199,7 +200,7 @@ def static_config(fields: dict[str, Field]):
 
 
 def config_fields(cls) -> dict[str, Field]:
-    """The attributes of a :func:`static_config` class that are fields of its section."""
+    """The attributes of a :func:`config_class` class that are fields of its section."""
     return {a.name: a.metadata["field"] for a in dataclasses.fields(cls) if "field" in a.metadata}
 
 
@@ -212,7 +213,7 @@ class Kind(NamedTuple):
     array.  ``make(sec, ctx)`` builds the component from the validated section (static values
     only).  ``finish(sec)`` runs after the section's fields are checked: cross-field checks and
     AUTO defaults (raise :class:`diffctrl.errors.ConfigError`).  ``config``: the component's
-    :func:`static_config` class, if it has one (what ``make`` builds from the section).
+    :func:`config_class` class, if it has one (what ``make`` builds from the section).
     """
 
     fields: dict

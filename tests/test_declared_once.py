@@ -48,7 +48,7 @@ def resolve(section, name, kind):
 
 
 @pytest.mark.parametrize("section,name,kind", every_kind(), ids=lambda x: x if isinstance(x, str) else "")
-def test_schema_static_config_params_and_toml_derive_from_one_field(section, name, kind):
+def test_schema_config_class_params_and_toml_derive_from_one_field(section, name, kind):
     kind = resolve(section, name, kind)
     cfg = config.validate(raw_for(section, name))
     sec = cfg[section]
@@ -63,7 +63,7 @@ def test_schema_static_config_params_and_toml_derive_from_one_field(section, nam
 
     # the static config: every static scalar field (kind and AUTO ones aside) is an attribute of
     # the component's config class, whose default *is* the Field's (the same Field object)
-    statics = {k for k, f in kind.fields.items() if spec.in_static_config(k, f) and (section, k) not in VALIDATION_ONLY}
+    statics = {k for k, f in kind.fields.items() if spec.in_config_class(k, f) and (section, k) not in VALIDATION_ONLY}
     if kind.config is None:
         assert not statics, f"{section} kind {name!r} has static fields {sorted(statics)} but no config class"
     else:
@@ -98,12 +98,12 @@ def test_schema_static_config_params_and_toml_derive_from_one_field(section, nam
 def test_a_field_cannot_be_declared_twice_in_a_config_class():
     fields = {"aligned": spec.Field("bool", True), "gain": spec.Field("vec", 1.0, gt=0)}
     with pytest.raises(TypeError, match="aligned declared twice"):
-        @spec.static_config(fields)
+        @spec.config_class(fields)
         class Twice:  # noqa: F841
             dt: float
             aligned: bool = True
 
-    @spec.static_config(fields)
+    @spec.config_class(fields)
     class Once:
         dt: float
 
@@ -118,7 +118,7 @@ def test_a_config_class_checks_choices_and_bounds_of_its_fields():
     with pytest.raises(ValueError, match="HybridConfig.discretization must be one of explicit, implicit, got 'x'"):
         hybrid.HybridConfig(dt=1e-3, discretization="x")
     fields = {"rows": spec.Field("int", 4, gt=0)}
-    Rows = spec.static_config(fields)(type("Rows", (), {}))
+    Rows = spec.config_class(fields)(type("Rows", (), {}))
     with pytest.raises(ValueError, match="Rows.rows must be > 0, got 0"):
         Rows(rows=0)
 
@@ -141,7 +141,7 @@ def test_no_key_declared_twice_in_one_section(path):
         assert not twice, f"{path.relative_to(PKG)}: {name} declares {twice} twice"
 
 
-def test_the_loop_builds_from_the_declared_static_config():
+def test_the_loop_builds_from_the_declared_config_class():
     """The built observer follows observer.aligned through HybridConfig alone (no hand mapping)."""
     short = ["run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"]
     a = config.load(overrides=short)
@@ -164,7 +164,7 @@ def test_the_loop_config_is_declared_by_the_run_noise_and_task_fields():
     declared = spec.config_fields(core.LoopConfig)
     assert all(f is loopconfig.LOOP_FIELDS[k] for k, f in declared.items())
     assert declared["noise"] is config.NOISE["enabled"] and declared["delay"] is config.RUN["delay"]
-    statics = {k for k, f in config.RUN.items() if spec.in_static_config(k, f)}
+    statics = {k for k, f in config.RUN.items() if spec.in_config_class(k, f)}
     assert statics - set(declared) == set(loopconfig.BUILD_ONLY)
     defaults = {a.name: a.default for a in dataclasses.fields(core.LoopConfig)}
     assert {k: defaults[k] for k in declared} == {k: f.default for k, f in declared.items()}

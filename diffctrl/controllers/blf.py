@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from diffctrl.controllers.common import nominal_model
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import ControllerKind, Field, static_config
+from diffctrl.spec import ControllerKind, Field, config_class
 
 _TINY = 1e-6  # barrier guards: keep 1 − x1²/k² and 1 − |w| at least this (finite past a breach)
 
@@ -51,7 +51,7 @@ FIELDS = {
 }
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class BLFConfig:
     """The controller's static config: compensate_disturbance (FIELDS), declared there once."""
 

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from diffctrl.controllers.common import GAIN_ON_S, LAM, grid_centers, grid_spacing, model_torque, tracking
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import ControllerKind, Field, static_config
+from diffctrl.spec import ControllerKind, Field, config_class
 
 
 class FuzzyParams(NamedTuple):
@@ -71,7 +71,7 @@ FIELDS = {
 }
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class FuzzyConfig:
     """The controller's static config: the control period plus memberships (FIELDS), declared
     there once."""

@@ -36,7 +36,7 @@ from diffctrl.controllers.common import (GAIN_ON_S, LAM, gaussian, grid_centers,
                                          project_ball, tracking)
 from diffctrl.core import Component
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import ControllerKind, Field, static_config
+from diffctrl.spec import ControllerKind, Field, config_class
 
 MODIFICATIONS = ("e", "sigma")
 
@@ -74,7 +74,7 @@ FIELDS = {
 }
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class NNConfig:
     """The controller's static config: the control period and joints plus the static fields of
     FIELDS (modification, centers, model_feedforward), declared there once."""

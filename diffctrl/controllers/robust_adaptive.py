@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from diffctrl.controllers.common import GAIN_ON_S, LAM, sat, tracking
 from diffctrl.core import Component
 from diffctrl.errors import ConfigError
-from diffctrl.spec import ControllerKind, Field, static_config
+from diffctrl.spec import ControllerKind, Field, config_class
 
 
 class RobustAdaptiveParams(NamedTuple):
@@ -65,7 +65,7 @@ FIELDS = {
 }
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class RobustAdaptiveConfig:
     """The controller's static config (it has no static field of its own)."""
 

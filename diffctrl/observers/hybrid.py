@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from diffctrl.core import Component, ObserverOutput
 from diffctrl.observers import levant, levant_implicit, ndo
 from diffctrl.plants.common import RigidBodyModel, solve_spd
-from diffctrl.spec import Field, Kind, static_config
+from diffctrl.spec import Field, Kind, config_class
 
 
 DISCRETIZATIONS = ("explicit", "implicit")  # the state observer's time stepping
@@ -76,7 +76,7 @@ FIELDS = {
 }
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class HybridConfig:
     """The observer's static config: the loop's rates plus the static fields of FIELDS (smooth,
     use_ndo, model_input, aligned, discretization, ndo_discretization), declared there once."""

@@ -48,7 +48,7 @@ from diffctrl.core import Component, PlantOutput
 from diffctrl.disturbances import DisturbanceParams, external_torque
 from diffctrl.errors import ConfigError
 from diffctrl.plants.common import RigidBodyModel
-from diffctrl.spec import BuildContext, Field, PlantKind, static_config
+from diffctrl.spec import BuildContext, Field, PlantKind, config_class
 
 N_JOINTS = 6
 MODEL_FILE = "jaka_zu7.xml"
@@ -171,7 +171,7 @@ FIELDS = {
 # The plant component.
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class PlantConfig:
     """The plant's static config: the loop's rates plus joint_limits (FIELDS: MuJoCo joint-limit
     constraints, one Newton solver iteration), declared there once."""

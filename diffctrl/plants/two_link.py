@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from diffctrl.core import Component, PlantOutput
 from diffctrl.disturbances import DisturbanceParams, external_torque
 from diffctrl.plants.common import RigidBodyModel, rk4_step, solve_spd
-from diffctrl.spec import BuildContext, Field, PlantKind, static_config
+from diffctrl.spec import BuildContext, Field, PlantKind, config_class
 
 N_JOINTS = 2
 
@@ -169,7 +169,7 @@ FIELDS = {
 # The plant component.
 
 
-@static_config(FIELDS)
+@config_class(FIELDS)
 class PlantConfig:
     """The plant's static config: the loop's rates (the section has no static field of its own)."""
 
