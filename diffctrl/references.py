@@ -22,7 +22,7 @@ import numpy as np
 from diffctrl import timebase
 from diffctrl.core import Reference
 from diffctrl.errors import ConfigError
-from diffctrl.spec import Field, Kind
+from diffctrl.spec import Field, Kind, config_class
 
 
 class SumOfSinesParams(NamedTuple):
@@ -167,10 +167,17 @@ def _start(v, ctx) -> dict:
     return {"start": jnp.stack([q0, qd0])}
 
 
+@config_class(FIELDS)
+class ReferenceConfig:
+    """The reference's static config: ``blend_time`` (its Field in :data:`FIELDS`)."""
+
+
 def _make(sec: dict, ctx):
-    if sec["blend_time"] == 0:
+    cfg = ReferenceConfig.from_section(sec, ctx)
+    if cfg.blend_time == 0:
         return sum_of_sines
-    return functools.partial(blended, blend_time=float(sec["blend_time"]))
+    return functools.partial(blended, blend_time=float(cfg.blend_time))
 
 
-KIND = Kind(fields=FIELDS, params_type=SumOfSinesParams, derive=_start, make=_make, finish=_finish)
+KIND = Kind(fields=FIELDS, params_type=SumOfSinesParams, derive=_start, make=_make, finish=_finish,
+            config=ReferenceConfig)

@@ -18,7 +18,7 @@ from diffctrl.config.build import _context as build_context
 PKG = Path(__file__).resolve().parents[1] / "diffctrl"
 HAS_MUJOCO = importlib.util.find_spec("mujoco") is not None
 # static fields that no component is built from: the section's ``finish`` consumes them
-VALIDATION_ONLY = {("reference", "preset")}  # fills offset, amplitude, omega, phase
+VALIDATION_ONLY: set = set()  # static fields only validation reads (reference.preset is in ReferenceConfig with blend_time)
 
 
 def raw_for(section: str, name: str) -> dict:
