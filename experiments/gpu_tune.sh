@@ -8,7 +8,8 @@
 #   two_link_cmaes  the packaged tune (configs/tune_two_link.toml, CMA-ES, 11,520 rollouts), end to end
 #   two_link_lm     the same with tune.method = "lm" at 3,840 rollouts
 #   jaka_1khz       the JAKA Zu 7 at 1 kHz (jaka_1khz.toml's loop and gains), 6 x 8 = 48 per-joint
-#                   gains (the 7 shared fields of tune_jaka.toml and K), CMA-ES
+#                   gains (the 7 shared fields of tune_jaka.toml and K), CMA-ES, each joint's error over
+#                   its own start (tune.normalize = "joint": the wrist's error is 3-10x below the others')
 set -u
 OUT=${OUT:-/tmp/gpu_tune}; mkdir -p "$OUT"
 for w in .whl/*.whl; do python -m pip install -q --no-deps "$w" > /dev/null 2>&1 || echo "pip could not install $w" | tee -a "$OUT/install.txt"; done
@@ -31,6 +32,6 @@ J=(--set run.dt=0.001 --set run.substeps=1 --set run.sample_every=1 --set run.sa
    --set observer.ndo_c1=40.0 --set observer.ndo_c2=400.0 --set 'observer.discretization="implicit"' --set observer.aligned=true
    --set controller.k1=50.0 --set 'controller.K=[174.0, 161.0, 25.8, 1.68, 0.437, 0.0465]'
    --set 'tune.fields=["observer.l1", "observer.l2", "observer.l3", "observer.lipschitz", "observer.ndo_c1", "observer.ndo_c2", "controller.k1", "controller.K"]'
-   --set tune.per_joint=true --set 'tune.method="cmaes"')
+   --set tune.per_joint=true --set 'tune.method="cmaes"' --set tune.normalize=joint)
 part jaka_1khz 560 python -m diffctrl.cli tune --config diffctrl/configs/tune_jaka.toml --out "$OUT/jaka_1khz" "$MODE" "${J[@]}" "${S[@]}" "${BJ[@]}" "${X[@]}"
 for d in $PARTS; do tail -4 "$OUT/$d.log"; done
