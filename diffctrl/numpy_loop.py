@@ -21,6 +21,7 @@ class Paper:
     def __init__(self, cfg: dict):
         p, d, a, o, c, r = (cfg[k] for k in ("plant", "disturbance", "actuator", "observer", "controller", "reference"))
         assert a["deadzone"] == "paper" and a["compensate"] and a["saturation"] and not a["hysteresis"]
+        assert r.get("blend_time", 0.0) == 0.0, "the paper-style loop runs the paper's reference (no blended start)"
         self.m1, self.m2, self.l1, self.l2, self.g = p["m1"], p["m2"], p["l1"], p["l2"], p["g"]
         self.delta, self.visc = p["delta"], np.array(p["viscous"])
         self.q0, self.qd0 = np.array(p["q0"]), np.array(p["qd0"])

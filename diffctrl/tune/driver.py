@@ -81,7 +81,7 @@ def tune(problem: Problem, *, out: str | Path | io.RunFolder | None = None, resu
 def full_validation(problem: Problem, thetas: list[dict], scales: dict) -> list[float]:
     """The batch loss (tracking and other weighted terms, fail penalty; no limit hinge) of each θ on
     the validation scenarios, run on the evaluation's loop (its horizon, steady window and dtype)."""
-    sc = {k: jnp.asarray(v, problem.dtype) for k in problem.weights for v in [scales[k]]}
+    sc = {k: jnp.asarray(scales[k], problem.dtype) for k in problem.weights}  # the limits' references are not used
     build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes))
     vals, keys = problem.sets["val"]
 
