@@ -13,7 +13,7 @@ w = 0 is the packaged ``pd_gravity``).  It is a ``Component(init, step)`` plus a
 * ``diffctrl.load_config`` + ``diffctrl.rollout``  (``diffctrl simulate``),
 * ``diffctrl.sweep``                                (``diffctrl sweep``),
 * ``diffctrl.tune``                                 (``diffctrl tune``),
-* ``diffctrl.compare_tuned``                        (``diffctrl compare --tuned``).
+* ``diffctrl.compare.tuned``                        (``diffctrl compare --tuned``).
 
 From the command line the same module is loaded with ``--plugin``:
 ``diffctrl --plugin examples/own_controller.py simulate --set "controller.kind='pd_dob'"``
@@ -34,7 +34,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffctrl  # noqa: E402
-from diffctrl import compare_tuned  # noqa: E402
+from diffctrl.compare import tuned  # noqa: E402
 from diffctrl.spec import ControllerKind, Field  # noqa: E402
 
 
@@ -123,7 +123,7 @@ def main(argv=None):
             'compare.tune.run.dtype="float32"', *smoke]
     raw = diffctrl.config.load_raw(diffctrl.compare.default_config_path(), sets)
     with tempfile.TemporaryDirectory() as out:
-        report = compare_tuned.compare_tuned(raw, out, progress=False, log=lambda msg: None)
+        report = tuned.compare_tuned(raw, out, progress=False, log=lambda msg: None)
     print(report.markdown)
     return m, res, result, report
 

@@ -9,8 +9,9 @@ import jax
 import numpy as np
 import pytest
 
-from diffctrl import cli, compare, compare_tuned, config, runner
-from diffctrl import compare_tuned_table as table_lib
+from diffctrl import cli, compare, config, runner
+from diffctrl.compare import table as table_lib
+from diffctrl.compare import tuned as compare_tuned
 
 # Two methods, a tiny budget on a short horizon (the default loop: implicit observer, dt = 2e-3).
 TINY = ["run.horizon=0.6", "run.steady_start=0.2",

@@ -55,7 +55,8 @@ def test_jobs_import_no_cli(path):
     assert hits(path, ("diffctrl.cli",)) == []
 
 
-@pytest.mark.parametrize("path", [PKG / "io.py", PKG / "provenance.py", PKG / "errors.py", PKG / "runner.py", PKG / "compare.py",
+@pytest.mark.parametrize("path", [PKG / "io.py", PKG / "provenance.py", PKG / "errors.py", PKG / "runner.py",
+                                  *sorted((PKG / "compare").glob("*.py")),
                                   *sorted((PKG / "tune").glob("*.py")), *sorted((PKG / "sweep").glob("*.py"))],
                          ids=lambda p: str(p.relative_to(PKG)))
 def test_library_imports_no_job_or_cli_and_stays_small(path):

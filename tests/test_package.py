@@ -83,7 +83,7 @@ def test_help_and_version_import_no_jax_and_no_other_job(argv):
 def test_help_texts_read_without_import_equal_the_imported_values():
     """``diffctrl.jobs.literal.literal`` (how --help avoids jax) gives what importing would."""
     names = [(path, "HELP") for path in cli.JOBS.values()] + [
-        ("diffctrl.compare", "DEFAULT_CONFIG"), ("diffctrl.compare_tuned", "DEFAULT_OUT"), ("diffctrl.analysis", "GAINS")]
+        ("diffctrl.compare.run", "DEFAULT_CONFIG"), ("diffctrl.compare.tuned", "DEFAULT_OUT"), ("diffctrl.analysis", "GAINS")]
     out = run_py("""
         import importlib, json, sys
         from diffctrl.jobs.literal import literal

@@ -1,6 +1,6 @@
 """``diffctrl compare``: the proposed controller against the baselines on one case (the paper's
 Table 3 and Figures 7–8 by default; library: :mod:`diffctrl.compare`).  ``--tuned``: every method
-tuned by the same tuner at the same budget first (library: :mod:`diffctrl.compare_tuned`)."""
+tuned by the same tuner at the same budget first (library: :mod:`diffctrl.compare.tuned`)."""
 from __future__ import annotations
 
 import logging
@@ -14,7 +14,8 @@ HELP = "Compare the proposed controller with the baselines (paper Table 3, Figur
 
 def add_arguments(p) -> None:
     # the library's defaults, read without importing it: --help loads no jax
-    default_config, tuned_out = literal("diffctrl.compare", "DEFAULT_CONFIG"), literal("diffctrl.compare_tuned", "DEFAULT_OUT")
+    default_config = literal("diffctrl.compare.run", "DEFAULT_CONFIG")  # the module that assigns it
+    tuned_out = literal("diffctrl.compare.tuned", "DEFAULT_OUT")
     p.add_argument("--config", default=None,
                    help=f"compare config (TOML); default: the packaged {default_config}")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -29,15 +30,16 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
-    from diffctrl import compare, compare_tuned, config
+    from diffctrl import compare, config
 
     path = args.config if args.config is not None else compare.default_config_path()
     raw = config.load_raw(path, args.set)
     if args.tuned:
-        compare_tuned.enable_float64_if_asked(raw)
-        out = args.out if args.out is not None else compare_tuned.DEFAULT_OUT
-        report = compare_tuned.compare_tuned(raw, out, fresh=args.fresh, config_file=path,
-                                             progress=not args.no_progress)
+        from diffctrl.compare import tuned
+
+        tuned.enable_float64_if_asked(raw)
+        out = args.out if args.out is not None else tuned.DEFAULT_OUT
+        report = tuned.compare_tuned(raw, out, fresh=args.fresh, config_file=path, progress=not args.no_progress)
         files = report.files
     else:
         out = args.out if args.out is not None else "results/compare"

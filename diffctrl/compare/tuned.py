@@ -226,7 +226,7 @@ def compare_tuned(raw: dict, out, *, fresh: bool = False, config_file=None, prog
                   log=None, callback: Callable[[str, int, dict], None] | None = None) -> Report:
     """Validate, tune every method (resuming what ``out`` holds), evaluate, and write table.md,
     table.csv and table.json.  ``callback(method, step, row)`` after every tuning step."""
-    from diffctrl import compare_tuned_table as tables
+    from diffctrl.compare import table as tables
 
     log = log or _log.info
     plan = load(raw)

@@ -1,4 +1,4 @@
-"""Tables of ``diffctrl compare --tuned`` (:mod:`diffctrl.compare_tuned`): per method its given
+"""Tables of ``diffctrl compare --tuned`` (:mod:`diffctrl.compare.tuned`): per method its given
 ("paper") gains' and its tuned gains' held-out error, the paper's Table 3 row, and the torque
 chatter and peak torque beside the errors, so that no method wins by chattering."""
 from __future__ import annotations

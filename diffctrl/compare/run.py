@@ -14,7 +14,7 @@ order they are run and tabulated::
     gamma = 3000.0
 
 ``[compare.tune]`` (the tuner shared by all methods) and a method's ``tune_fields`` are read
-only by ``diffctrl compare --tuned`` (:mod:`diffctrl.compare_tuned`).
+only by ``diffctrl compare --tuned`` (:mod:`diffctrl.compare.tuned`).
 
 Methods may change only their controller and observer; run, plant, disturbance, noise, actuator,
 reference and task are the base case's for every method, so all of them meet the same plant,
@@ -56,7 +56,7 @@ DEFAULT_CONFIG = "compare_two_link.toml"
 PAPER_HORIZON, PAPER_STEADY_START = 20.0, 5.0  # s: the run behind the paper's Table 3
 SECTION = "compare"
 METHOD_KEYS = ("label", "paper_mae_deg", "controller", "observer", "tune_fields")  # tune_fields: --tuned
-TUNE_TABLE = "tune"  # [compare.tune]: the tuner shared by every method under --tuned (diffctrl.compare_tuned)
+TUNE_TABLE = "tune"  # [compare.tune]: the tuner shared by every method under --tuned (diffctrl.compare.tuned)
 METHOD_SECTIONS = ("controller", "observer")  # what a method may change; the rest is shared
 RUNS = "runs"
 REMEDY = "use --fresh to recompute"
@@ -98,7 +98,7 @@ def load_methods(raw: dict) -> tuple[config.Sim, list[Method]]:
     constraint = base.config["task"]["constraint"]
     methods = []
     for name, table in tables.items():
-        if name == TUNE_TABLE:  # not a method: read by diffctrl.compare_tuned
+        if name == TUNE_TABLE:  # not a method: read by diffctrl.compare.tuned
             continue
         where = f"{SECTION}.{name}"
         if not isinstance(table, dict):
