@@ -314,19 +314,19 @@ def test_rollout_refuses_params_that_do_not_fit_the_loop():
 
 def test_values_beyond_the_run_dtype_are_refused_and_no_tuned_config_is_written_that_would_be():
     """Issue 25, defect 3: 1e300 is a float64 but overflows float32: refused at validation in
-    float32, accepted in float64; the tune job checks the tuned.toml it would write the same way."""
-    from diffctrl.jobs import tune as tune_job
+    float32, accepted in float64; the tuner checks the tuned.toml it would write the same way."""
+    from diffctrl.tune.artefacts import refusal
 
     with pytest.raises(config.ConfigError, match=r"controller.k1 = \[1e\+300, 1e\+300\] is not finite in run.dtype = "
                                                  r"'float32'"):
         config.validate(config.load_raw(None, ["controller.k1=1e300"]))
     config.validate(config.load_raw(None, ["controller.k1=1e300", "run.dtype='float64'"]))  # finite there
     base = config.validate(config.load_raw(None, []))
-    assert tune_job._refused(config.to_toml(base)) is None
+    assert refusal(config.to_toml(base)) is None
     bad = {**base, "controller": {**base["controller"], "k1": [float("inf"), 1.0]}}
-    assert "controller.k1" in tune_job._refused(config.to_toml(bad))
+    assert "controller.k1" in refusal(config.to_toml(bad))
     bad["controller"]["k1"] = [1e39, 1.0]
-    assert "not finite in run.dtype" in tune_job._refused(config.to_toml(bad))
+    assert "not finite in run.dtype" in refusal(config.to_toml(bad))
 
 
 # ----------------------------------------------------------------------------------------------

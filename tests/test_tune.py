@@ -346,6 +346,27 @@ def test_bad_settings_give_one_line_errors(override, message):
     assert message in str(exc.value) and "\n" not in str(exc.value)
 
 
+def test_python_run_writes_the_jobs_files_through_one_run_folder(tmp_path):
+    """tune.run, the library call behind `diffctrl tune`: a Python user gets the same files, the
+    figures callback draws into the folder with both evaluations, the default record carries the
+    settings as its tune table, and a second run into the same folder is refused."""
+    p = make("tune.steps=2", 'tune.fields=["controller.k1", "controller.K"]')
+    seen = {}
+    done = tuning.run(p, tmp_path, progress=False,
+                      figures=lambda out, pr, res, before, after: seen.update(out=out, before=before, after=after))
+    assert done.refused is None and Path(done.out).resolve() == tmp_path.resolve() == Path(seen["out"]).resolve()
+    for name in ("tuned.toml", "history.json", "result.json", "checkpoint.npz"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["config"]["tune"]["steps"] == 2 and result["rollouts"] == done.result.rollouts
+    assert result["after"] == json.loads(json.dumps(done.report["after"], default=float))
+    assert seen["after"]["trajectory"].q.shape[-1] == 2
+    sim = config.load(tmp_path / "tuned.toml")
+    assert sim.config["controller"]["k1"] == pytest.approx(result["tuned_gains"]["controller.k1"])
+    with pytest.raises(errors.RunFolderError, match="already holds this tune run"):
+        tuning.run(p, tmp_path, progress=False)
+
+
 def test_cli_tune_writes_loadable_outputs_and_reports_errors(tmp_path, capsys):
     from diffctrl import cli
 

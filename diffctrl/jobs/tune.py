@@ -30,68 +30,32 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     from diffctrl import config
     from diffctrl import tune as tuning
-    from diffctrl.plots import tune as plots
-    from diffctrl.tune.checkpoint import CHECKPOINT
 
     cfg = config.validate(config.load_raw_for_cli(args.config, args.set), extra_sections=("tune",))
     problem = tuning.make_problem(cfg)
-    with tuning.open_folder(problem, args.out, resume=args.resume, fresh=args.fresh) as folder:
-        out = folder.path
-        if args.resume and not (folder.resumed and (out / CHECKPOINT).exists()):
-            log.warning("nothing to resume in %s (no %s of this run): starting from step 0",
-                                                  out, CHECKPOINT)
-        s = problem.settings
-        how = {"cmaes": "CMA-ES", "lm": "Levenberg-Marquardt, forward-mode Jacobians",
-               "cmaes_lm": "CMA-ES, then Levenberg-Marquardt"}.get(s.method, f"gradient, {problem.grad_mode} mode")
-        log.info(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by tune.method = "
-                 f"{s.method!r} ({how}) on {s.batch} scenarios, budget {s.total_budget()} rollouts; output in {out}")
-        result = tuning.tune(problem, out=folder, progress=not args.no_progress)
-        if result.selected_step == 0:
-            log.warning("no point the tuner reached beat the starting values on the validation scenarios%s: "
-                        "the result is the starting values", " with the evaluation's loop" if result.final_check else "")
-
-        log.info("evaluating initial and tuned gains on the evaluation config (exact observer) ...")
-        before, after = tuning.evaluate(problem, [result.initial_gains, result.gains], trajectory=True)
-        prov = io.provenance(cfg, cfg["run"]["seed"])
-        report = {**prov, "method": result.method, "grad_mode": problem.grad_mode, "n_params": problem.n_params,
-                  "scales": result.scales, "rollouts": result.rollouts, "skipped_steps": result.skipped,
-                  "backtracked_steps": result.backtracked, "selected_step": result.selected_step,
-                  "method_report": result.method_report, "final_check": result.final_check,
-                  "initial_gains": result.initial_gains, "tuned_gains": result.gains,
-                  "before": tuning.report(problem, before), "after": tuning.report(problem, after)}
-        io.write_json(out / "history.json", {**prov, "rows": result.history.rows, "gains": result.history.gains,
-                                             "scales": result.scales})
-        io.write_json(out / "result.json", report)
-        header = (f"Tuned by `{prov['command']}` ({result.method}, {len(result.history.rows['step'])} steps, "
-                  f"{result.rollouts} training rollouts); "
-                  f"run it with `diffctrl simulate --config tuned.toml`.")
-        tuned_text = config.to_toml(tuning.tuned_config(problem, result.gains), header)
-        refused = _refused(tuned_text)
-        if refused is None:  # a tuner never writes a tuned.toml that the project refuses
-            io.write_text(out / "tuned.toml", tuned_text)
-        plots.loss_curves(out / "loss.png", result.history.rows, smoothing=problem.cfg_train["observer"]["smooth"],
-                          method=result.method)
-        act = problem.cfg["actuator"]
-        plots.tracking(out / "tracking.png", before["trajectory"], after["trajectory"],
-                       problem.cfg["run"]["steady_start"], tau_max=act["tau_max"] if act["saturation"] else None)
-    print_report(report)
-    if refused is not None:
-        raise config.ConfigError(f"tuned.toml not written: the tuned gains give a config diffctrl refuses ({refused}); "
-                                 f"result.json and history.json in {out} hold the run")
+    s = problem.settings
+    how = {"cmaes": "CMA-ES", "lm": "Levenberg-Marquardt, forward-mode Jacobians",
+           "cmaes_lm": "CMA-ES, then Levenberg-Marquardt"}.get(s.method, f"gradient, {problem.grad_mode} mode")
+    log.info(f"tuning {problem.n_params} parameters ({', '.join(problem.shapes)}) by tune.method = "
+             f"{s.method!r} ({how}) on {s.batch} scenarios, budget {s.total_budget()} rollouts; output in {args.out}")
+    done = tuning.run(problem, args.out, config=cfg, resume=args.resume, fresh=args.fresh,
+                      progress=not args.no_progress, figures=figures)
+    print_report(done.report)
+    if done.refused is not None:
+        raise config.ConfigError(f"tuned.toml not written: the tuned gains give a config diffctrl refuses "
+                                 f"({done.refused}); result.json and history.json in {done.out} hold the run")
     return 0
 
 
-def _refused(text: str) -> str | None:
-    """Why ``diffctrl simulate --config`` would refuse this tuned config (None: it would not)."""
-    import tomllib
+def figures(out, problem, result, before, after) -> None:
+    """loss.png and tracking.png (diffctrl.plots.tune), drawn inside the run folder."""
+    from diffctrl.plots import tune as plots
 
-    from diffctrl import config
-
-    try:
-        config.validate(tomllib.loads(text))
-    except config.ConfigError as exc:
-        return str(exc)
-    return None
+    plots.loss_curves(out / "loss.png", result.history.rows, smoothing=problem.cfg_train["observer"]["smooth"],
+                      method=result.method)
+    act = problem.cfg["actuator"]
+    plots.tracking(out / "tracking.png", before["trajectory"], after["trajectory"],
+                   problem.cfg["run"]["steady_start"], tau_max=act["tau_max"] if act["saturation"] else None)
 
 
 def print_report(report: dict) -> None:

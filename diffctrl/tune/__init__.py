@@ -66,13 +66,15 @@ The package, one module per job: :mod:`~diffctrl.tune.settings` (the ``[tune]`` 
 :mod:`~diffctrl.tune.params` (parametrisation), :mod:`~diffctrl.tune.problem`,
 :mod:`~diffctrl.tune.loss`, :mod:`~diffctrl.tune.optim` (optax chain + the backtracking
 transformation), :mod:`~diffctrl.tune.methods` and :mod:`~diffctrl.tune.cmaes` (the tuners),
-:mod:`~diffctrl.tune.checkpoint`, :mod:`~diffctrl.tune.driver` (:func:`tune`) and
-:mod:`~diffctrl.tune.evaluate`.
+:mod:`~diffctrl.tune.checkpoint`, :mod:`~diffctrl.tune.driver` (:func:`tune`),
+:mod:`~diffctrl.tune.evaluate` and :mod:`~diffctrl.tune.artefacts` (:func:`run`: tune into a run
+folder and write what ``diffctrl tune`` writes, for the CLI and a Python user alike).
 """
 from __future__ import annotations
 
 from diffctrl.tune.checkpoint import HISTORY_KEYS, TIMING_KEYS, History, fingerprint, load_checkpoint, save_checkpoint
 from diffctrl.tune.driver import TuneResult, gains_report, open_folder, tune
+from diffctrl.tune.artefacts import TuneRun, run
 from diffctrl.tune.evaluate import evaluate, held_out_summary, report, tuned_config
 from diffctrl.tune.loss import batch_loss, initial_scales, rollout_loss, smoothing, value_and_grad
 from diffctrl.tune.optim import (BacktrackState, StepInfo, TuneState, backtrack_on_failure, eps_schedule,
@@ -94,5 +96,5 @@ __all__ = [
     "StepInfo", "TRANSFORMS", "TRUST_GROWTH", "LOSS_JUMP", "TuneResult", "TuneState", "backtrack_on_failure", "batch_loss",
     "eps_schedule", "evaluate", "fingerprint", "gains_report", "held_out_summary", "init_state", "initial_scales", "load_checkpoint",
     "make_optimizer", "make_problem", "make_schedule", "open_folder", "parse_settings", "report", "rollout_loss",
-    "save_checkpoint", "smoothing", "train_step", "tune", "tuned_config", "value_and_grad",
+    "save_checkpoint", "smoothing", "train_step", "tune", "tuned_config", "value_and_grad", "TuneRun", "run",
 ]
