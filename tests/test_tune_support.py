@@ -1,12 +1,9 @@
 """The small shared additions the tuner relies on: the observer's output timing
-(``observer.aligned``), the homogeneous smoothing of the Levant observer, segment
-checkpointing of the rollout scan, and ``config.to_toml``."""
+(``observer.aligned``), the homogeneous smoothing of the Levant observer, and ``config.to_toml``
+(segment checkpointing of the rollout scan: tests/test_remat_config.py)."""
 from __future__ import annotations
 
-import dataclasses
-
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -50,25 +47,6 @@ def test_smoothed_observer_tends_to_the_exact_one_as_tau_shrinks():
     errs = [float(np.abs(np.asarray(_traj(*fine, "observer.smooth=true", f"observer.eps={tau}").q - exact.q)).max())
             for tau in (0.05, 0.02, 0.005)]
     assert errs[0] > errs[1] > errs[2]
-
-
-def test_segment_checkpointing_gives_the_same_rollout_and_gradient(x64):
-    sim = config.load(None, SHORT + ['run.dtype="float64"', "observer.smooth=true", "observer.eps=0.05"])
-    build = config.param_builder(sim.config, ["controller.k1", "observer.ndo_c1"])
-
-    def loss(loop, v):
-        return core.rollout(loop, build(v), jax.random.PRNGKey(0)).metrics["mse_steady"]
-
-    v = {"controller.k1": jnp.asarray([100.0, 100.0]), "observer.ndo_c1": jnp.asarray([40.0, 40.0])}
-    out = []
-    for ckpt, seg in ((False, 0), (True, 0), (True, 23), (True, 500)):  # 23 does not divide 500
-        loop = sim.loop._replace(config=dataclasses.replace(sim.loop.config, checkpoint=ckpt,
-                                                            checkpoint_segment=seg))
-        out.append(jax.jit(jax.value_and_grad(lambda v_: loss(loop, v_)))(v))
-    for val, grad in out[1:]:
-        assert float(val) == pytest.approx(float(out[0][0]), rel=1e-12)
-        for k in grad:
-            np.testing.assert_allclose(grad[k], out[0][1][k], rtol=1e-9)
 
 
 def test_to_toml_round_trips_a_validated_config(tmp_path):
