@@ -1,6 +1,7 @@
 """JAKA Zu 7: MJCF kinematics vs the paper's Table 2, MJX dynamics vs plain MuJoCo, the MJX
 plant (and reverse mode through its step), and the closed loop (tracking, vmap) on short horizons."""
 import copy
+import functools
 from pathlib import Path
 
 import jax
@@ -223,10 +224,30 @@ def test_plant_friction_and_disturbance_enter_the_acceleration(nominal):
     np.testing.assert_allclose(M @ out.qdd, rhs, atol=1e-3 * float(jnp.abs(rhs).max()))
 
 
+TRACK = ["run.horizon=0.5", "run.steady_start=0.2", "run.save_every=1"]
+SCENARIO = ["plant.mass_error", "controller.k1"]  # the fields the vmap test varies
+
+
+@functools.cache
+def closed_loop(path):
+    """The closed loop of ``path`` on 0.5 s as a function of (plant.mass_error, controller.k1),
+    and that function compiled: the tracking test runs the config's own values through it and
+    the vmap test's single run is the same call, so the MJX loop of 1 kHz compiles once for
+    both (each compile of it costs ~20-40 s on the 2 shared cores)."""
+    cfg = config.validate(config.load_raw(path, TRACK))
+    loop, make = config.build_loop(cfg), config.param_builder(cfg, SCENARIO)
+    run = lambda v: core.rollout(loop, make(v)).metrics
+    start = {k: jnp.float32(config.get_field(cfg, k)[0]) for k in SCENARIO}  # per joint, one value for all
+    return run, jax.jit(run), start
+
+
 @pytest.mark.parametrize("path, tol_deg", [(CONFIG_1KHZ, 0.03), (CONFIG_PAPER, 0.6)], ids=["1kHz", "100Hz-20Hz"])
 def test_closed_loop_tracks_reference(path, tol_deg):
-    sim = config.load(path, ["run.horizon=0.5", "run.steady_start=0.2", "run.save_every=1"])
-    m = jax.jit(lambda p: core.rollout(sim.loop, p).metrics)(sim.params)
+    _, jitted, start = closed_loop(path)
+    cfg = config.load(path, TRACK).config
+    for k, v in start.items():
+        assert config.get_field(cfg, k) == pytest.approx([float(v)] * 6, rel=1e-7)
+    m = jitted(start)  # the config's own case
     assert int(m["status"]) == 0
     assert np.all(np.asarray(m["mae_steady_deg"]) < tol_deg), m["mae_steady_deg"]
     assert np.all(np.asarray(m["constraint_ratio"]) < 1.0)
@@ -237,15 +258,15 @@ SHORT = ["run.horizon=0.2", "run.steady_start=0.05", "run.save_every=1"]
 
 
 def test_vmap_over_scenarios_matches_single_runs():
-    cfg = config.validate(config.load_raw(CONFIG_1KHZ, SHORT))
-    loop = config.build_loop(cfg)
-    make = config.param_builder(cfg, ["plant.mass_error", "controller.k1"])
+    """Three scenarios vmapped on the 1 kHz loop against the middle one run alone (the config's
+    own case: the tracking test's compiled call, shared)."""
+    run, jitted, start = closed_loop(CONFIG_1KHZ)
     values = {"plant.mass_error": jnp.asarray([0.0, 0.1, 0.2]), "controller.k1": jnp.asarray([30.0, 50.0, 80.0])}
-    run = lambda v: core.rollout(loop, make(v)).metrics["mae_steady_deg"]
-    batch = np.asarray(jax.jit(jax.vmap(run))(values))
+    assert {k: float(v[1]) for k, v in values.items()} == {k: float(v) for k, v in start.items()}  # the config's case
+    batch = np.asarray(jax.jit(jax.vmap(lambda v: run(v)["mae_steady_deg"]))(values))
     assert batch.shape == (3, 6) and np.all(np.isfinite(batch))
     assert np.abs(batch[0] - batch[2]).max() > 1e-6  # the scenarios differ
-    single = np.asarray(jax.jit(run)({k: v[1] for k, v in values.items()}))
+    single = np.asarray(jitted({k: v[1] for k, v in values.items()})["mae_steady_deg"])
     # the sign-driven observer turns float32 round-off (different fusion under vmap) into
     # differences of ~1e-4 deg, an order below the errors themselves
     np.testing.assert_allclose(batch[1], single, atol=3e-4)
