@@ -203,32 +203,49 @@ GAINS = ["observer.l1", "observer.l2", "observer.l3", "observer.ndo_c1", "observ
          "controller.k1", "controller.K"]
 
 
+CLOSED_LOOP = ["run.horizon=0.4", "run.dt=1e-3", "run.steady_start=0.0", "run.save_every=1",
+               "observer.discretization='implicit'", "observer.ndo_discretization='exact'", "plant.q0=[0.3, -0.2]"]
+
+
+def closed_loop_mse(dt_name, checkpoint=False):
+    """The exact implicit loop's mse as a jitted function of the gains (first entries), and their
+    config values."""
+    sim = short_sim(f"run.dtype='{dt_name}'", base=CLOSED_LOOP)
+    loop = sim.loop._replace(config=dataclasses.replace(sim.loop.config, checkpoint=checkpoint))
+    build = config.param_builder(sim.config, GAINS)
+    x0 = np.array([float(np.ravel(config.get_field(sim.config, g))[0]) for g in GAINS])
+    return jax.jit(lambda x: core.rollout(loop, build(dict(zip(GAINS, x)))).metrics["mse"]), x0
+
+
+@pytest.fixture(scope="module")
+def central_differences():
+    """float64 central differences of the loop's mse in every gain, the mse, and the gains:
+    the reference of both dtypes' test (computed once, not once per dtype)."""
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    try:
+        f64, x0 = closed_loop_mse("float64")
+        xd = jnp.asarray(x0, jnp.float64)
+        fd = np.array([(f64(xd.at[i].mul(1 + 1e-5)) - f64(xd.at[i].mul(1 - 1e-5))) / (2e-5 * x0[i])
+                       for i in range(len(GAINS))])
+        return fd, float(f64(xd)), x0
+    finally:
+        jax.config.update("jax_enable_x64", old)
+
+
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_closed_loop_gradient_matches_central_differences(x64, dtype):
+def test_closed_loop_gradient_matches_central_differences(x64, dtype, central_differences):
     """Exact (unsmoothed) implicit loop: d mse / d gain by reverse mode (checkpointed scan) and
     forward mode equals float64 central differences, for every observer/NDO/controller gain."""
-    base = ["run.horizon=0.4", "run.dt=1e-3", "run.steady_start=0.0", "run.save_every=1",
-            "observer.discretization='implicit'", "observer.ndo_discretization='exact'", "plant.q0=[0.3, -0.2]"]
-
-    def loss_fn(dt_name, checkpoint=False):
-        sim = short_sim(f"run.dtype='{dt_name}'", base=base)
-        loop = sim.loop._replace(config=dataclasses.replace(sim.loop.config, checkpoint=checkpoint))
-        build = config.param_builder(sim.config, GAINS)
-        x0 = np.array([float(np.ravel(config.get_field(sim.config, g))[0]) for g in GAINS])
-        return jax.jit(lambda x: core.rollout(loop, build(dict(zip(GAINS, x)))).metrics["mse"]), x0
-
-    f64, x0 = loss_fn("float64")
-    xd = jnp.asarray(x0, jnp.float64)
-    fd = np.array([(f64(xd.at[i].mul(1 + 1e-5)) - f64(xd.at[i].mul(1 - 1e-5))) / (2e-5 * x0[i])
-                   for i in range(len(GAINS))])
-    f, _ = loss_fn(dtype, checkpoint=True)
+    fd, mse, x0 = central_differences
+    f, _ = closed_loop_mse(dtype, checkpoint=True)
     x = jnp.asarray(x0, jnp.float32 if dtype == "float32" else jnp.float64)
     rtol = 2e-2 if dtype == "float32" else 1e-4
     for g in (jax.grad(f)(x), jax.jacfwd(f)(x)):
         g = np.asarray(g, np.float64)
         assert np.all(np.isfinite(g)), g
         np.testing.assert_allclose(g, fd, rtol=rtol, err_msg=str(dict(zip(GAINS, g / fd))))
-    assert np.all(np.abs(fd) > 1e-6 * float(f64(xd)))  # every gain really matters here
+    assert np.all(np.abs(fd) > 1e-6 * mse)  # every gain really matters here
 
 
 def test_explicit_path_is_unchanged_by_default():
