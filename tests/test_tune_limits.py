@@ -32,6 +32,27 @@ def make(*overrides) -> tuning.Problem:
     return tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
 
 
+class Free:
+    """The problem without limits (the same scales, no hinge), its initial scales, and its batch
+    loss at eps 0.05 compiled once for the module's tests (made anew in each test, it was traced
+    and compiled anew in each): ``loss(theta, scales, which)`` with the scales of the weighted
+    terms only (a limited problem's scales hold its limit references as well)."""
+
+    def __init__(self):
+        self.problem = make()
+        self.scales = tuning.initial_scales(self.problem)
+        self._loss = jax.jit(lambda th, sc, which: tuning.batch_loss(self.problem, th, 0.05, sc, which),
+                             static_argnums=2)
+
+    def loss(self, theta, scales, which="train"):
+        return self._loss(theta, {k: jnp.asarray(scales[k], self.problem.dtype) for k in self.problem.weights}, which)
+
+
+@pytest.fixture(scope="module")
+def free(x64_module):
+    return Free()
+
+
 def test_hinge_is_zero_at_or_below_the_limit_and_the_relative_excess_above():
     ref = jnp.asarray([10.0, 20.0])
     h = lambda v, r=1.0: float(loss_lib.limit_hinge(jnp.asarray(v), ref, r))
@@ -58,46 +79,45 @@ def test_references_batch_max_or_each_rollout_own():
 
 
 @pytest.mark.parametrize("how", ["batch", "rollout"])
-def test_the_start_is_within_its_limits_and_validation_has_its_own_references(how):
+def test_the_start_is_within_its_limits_and_validation_has_its_own_references(how, free):
     p = make("tune.limits={tau_cmd_peak_steady = 1.0}", f'tune.limit_ref="{how}"', "tune.limit_penalty=1000.0")
     sc = tuning.initial_scales(p)
-    free = make()  # the same problem without limits: the same scales, no hinge
-    assert {k: sc[k] for k in free.weights} == pytest.approx(tuning.initial_scales(free))
+    assert {k: sc[k] for k in free.problem.weights} == pytest.approx(free.scales)  # the same problem without limits
     for which in ("train", "val"):
         ref = sc[loss_lib.limit_key("tau_cmd_peak_steady", which)]
         assert ref.shape == (p.sets[which][1].shape[0], 2) and np.all(ref > 0)
         th = p.initial_theta()
         a = float(tuning.batch_loss(p, th, 0.05, sc, which)[0])
-        b = float(tuning.batch_loss(free, th, 0.05, sc, which)[0])
+        b = float(free.loss(th, sc, which)[0])
         assert a == pytest.approx(b, rel=1e-9)  # at their limit: hinge 0 (to rounding x the penalty)
     if how == "batch":
         assert np.ptp(ref, axis=0).max() == 0.0
 
 
-def test_slow_time_limit_is_free_at_the_start_and_fences_a_slower_loop():
+def test_slow_time_limit_is_free_at_the_start_and_fences_a_slower_loop(free):
     """``slow_time_steady`` = 1 / (−λ), λ the steady window's finite-time Lyapunov exponent: a
     positive time constant at the stable start (NaN, never read, when nothing names it); the
     limit's hinge is zero at the start and positive for a loop made slower (K × 0.5)."""
     lim = make("tune.limits={slow_time_steady = 1.0}", "tune.limit_penalty=10.0")
-    free = make()
     sc = tuning.initial_scales(lim)
     th = lim.initial_theta()
-    loss_l, (ok, m) = tuning.batch_loss(lim, th, 0.05, sc, "train")
-    loss_f, (_, m_free) = tuning.batch_loss(free, th, 0.05, sc, "train")
+    lim_loss = jax.jit(lambda t: tuning.batch_loss(lim, t, 0.05, sc, "train"))  # one compile for both points
+    loss_l, (ok, m) = lim_loss(th)
+    loss_f, (_, m_free) = free.loss(th, sc)
     t = np.asarray(m["slow_time_steady"])
     assert np.all(np.asarray(ok)) and np.all((t > 0) & (t < 1.0 / loss_lib.SLOW_RATE_FLOOR)), t
     assert np.all(np.isnan(np.asarray(m_free["slow_time_steady"])))
     assert float(loss_l) == pytest.approx(float(loss_f), rel=1e-9)
     g = lim.gains(th)
     slow = lim.theta(dict(g, **{"controller.K": np.asarray(g["controller.K"]) * 0.5}))
-    loss_ls, (ok_s, ms) = tuning.batch_loss(lim, slow, 0.05, sc, "train")
-    loss_fs = tuning.batch_loss(free, slow, 0.05, sc, "train")[0]
+    loss_ls, (ok_s, ms) = lim_loss(slow)
+    loss_fs = free.loss(slow, sc)[0]
     assert np.all(np.asarray(ok_s))  # still tracking: the hinge, not the failure penalty, separates them
     assert np.all(np.asarray(ms["slow_time_steady"]) > t.max())  # weaker feedback, slower decay
     assert float(loss_ls) > float(loss_fs) + 1e-3  # the hinge
 
 
-def test_hinge_gradient_through_the_rollouts_matches_central_differences():
+def test_hinge_gradient_through_the_rollouts_matches_central_differences(free):
     """With the limit at half the start's peak the hinge is active in every rollout: the tuner's
     loss and forward-mode gradient against central differences of the forward batch loss."""
     p = make("tune.limits={tau_cmd_peak_steady = 0.5}", 'tune.limit_ref="rollout"', "tune.limit_penalty=3.0")
@@ -105,11 +125,10 @@ def test_hinge_gradient_through_the_rollouts_matches_central_differences():
     th = p.initial_theta()
     loss, grad, (ok, m) = jax.jit(lambda t: tuning.value_and_grad(p, t, 0.05, sc, "forward"))(th)
     assert bool(np.all(ok))
-    free = make()
-    loss_free = float(tuning.batch_loss(free, th, 0.05, sc)[0])
+    loss_free = float(free.loss(th, sc)[0])
     # every rollout at twice its limit on both joints: the hinge is 1 per joint, 2 per rollout
     assert float(loss) == pytest.approx(loss_free + 3.0 * 2.0, rel=1e-9)
-    _, g_free, _ = jax.jit(lambda t: tuning.value_and_grad(free, t, 0.05, sc, "forward"))(th)
+    _, g_free, _ = jax.jit(lambda t: tuning.value_and_grad(free.problem, t, 0.05, sc, "forward"))(th)
     assert any(abs(float(grad[k]) - float(g_free[k])) > 1e-3 * abs(float(g_free[k])) for k in p.shapes)
     f = jax.jit(lambda t: tuning.batch_loss(p, t, 0.05, sc)[0])
     assert float(f(th)) == pytest.approx(float(loss), rel=1e-12)
