@@ -149,8 +149,17 @@ def short():
                 'tune.fields=["observer.ndo_c1", "observer.ndo_c2", "controller.k1", "controller.K"]')
 
 
-def test_tiny_run_lowers_loss_and_validation_is_reported(short):
-    res = tuning.tune(short, progress=False)
+@pytest.fixture(scope="module")
+def short_run(short, tmp_path_factory):
+    """The uninterrupted run of ``short``, checkpointing to its folder: the tiny-run test reads
+    its result and the resume test compares a killed and resumed run with it (one run for both:
+    each tune() call traces its loops anew)."""
+    out = tmp_path_factory.mktemp("short_run")
+    return tuning.tune(short, out=out, progress=False)
+
+
+def test_tiny_run_lowers_loss_and_validation_is_reported(short, short_run):
+    res = short_run
     sc, loss = as_scales(short, res.scales), jitted_loss(short)
     before = float(loss(short.initial_theta(), 0.05, sc)[0])
     after = float(loss(res.theta, 0.05, sc)[0])
@@ -186,8 +195,8 @@ def kill_and_resume(problem, out, full):
     return resumed
 
 
-def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, tmp_path):
-    full = tuning.tune(short, out=tmp_path / "a", progress=False)
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(short, short_run, tmp_path):
+    full = short_run
     resumed = kill_and_resume(short, tmp_path / "b", full)
     for p in short.shapes:
         np.testing.assert_array_equal(resumed.theta[p], full.theta[p])
