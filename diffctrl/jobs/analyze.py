@@ -28,7 +28,7 @@ def add_arguments(p):
                    help="equilibrium joint angles (rad; default: the reference at the steady start)")
     p.add_argument("--slices", metavar="FIELD", nargs="*", default=None,
                    help=f"margin along x{{0.25 .. 16}} slices of these gains (no FIELD: {', '.join(gains)}; "
-                        "about 10 s each per gain value on 2 cores)")
+                        "all eight: 55 s end to end on 2 quiet cores, minutes on busy ones)")
     p.add_argument("--factors", metavar="X", type=float, nargs="+", default=None,
                    help="--slices: the gain factors (default 0.25 0.5 1 2 4 8 16)")
 
