@@ -149,8 +149,12 @@ def main():
     tracebacks = sum("Traceback" in r["message"] for r in rows)
     print(f"\n{len(rows)} cases: {counts['ok']} ok, {counts['FAIL']} FAIL, {counts['skip']} skip; "
           f"{tracebacks} tracebacks")
-    if a.json:
-        Path(a.json).write_text(json.dumps(rows, indent=1))
+    if a.json:  # the rows with provenance (versions, command line, commit), written atomically
+        sys.path.insert(0, str(ROOT))
+        from diffctrl import io
+        from diffctrl.provenance import provenance
+
+        io.write_json(Path(a.json), {**provenance(None, None), "rows": rows})
     return 0 if counts["FAIL"] == 0 else 1
 
 
