@@ -23,15 +23,19 @@ sys.path.insert(0, str(ROOT))
 
 
 def curve(rows: dict) -> dict:
-    """(rollouts, wall, best validation loss so far) at every validated step."""
-    best, out = math.inf, {"rollouts": [], "wall_s": [], "val_loss_best": []}
-    for r, w, v in zip(rows["rollouts"], rows["wall"], rows["val_loss"]):
+    """(history row, rollouts, wall, best validation loss so far, the row of that best point) at
+    every validated step."""
+    best, at, out = math.inf, -1, {"row": [], "rollouts": [], "wall_s": [], "val_loss_best": [], "best_row": []}
+    for i, (r, w, v) in enumerate(zip(rows["rollouts"], rows["wall"], rows["val_loss"])):
         if v is None or not math.isfinite(v):
             continue
-        best = min(best, v)
+        if v < best:
+            best, at = v, i
+        out["row"].append(i)
         out["rollouts"].append(r)
         out["wall_s"].append(w)
         out["val_loss_best"].append(best)
+        out["best_row"].append(at)
     return out
 
 

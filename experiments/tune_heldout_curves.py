@@ -16,25 +16,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+from tune_curves import curve  # noqa: E402  (the best-validated-so-far walk of a history)
 
 
 def points(h: dict) -> list[dict]:
-    """(step, rollouts, wall, values) of the best validated point so far at each validated step."""
-    rows, best, out = h["rows"], math.inf, []
-    for i, v in enumerate(rows["val_loss"]):
-        if v is None or not math.isfinite(v):
-            continue
-        if v < best:
-            best, values = v, {p: g[i] for p, g in h["gains"].items()}
-        out.append({"step": rows["step"][i], "rollouts": rows["rollouts"][i], "wall_s": rows["wall"][i],
-                    "val_loss_best": best, "values": values})
-    return out
+    """(step, rollouts, wall, values) of the best validated point so far at each validated step
+    (:func:`tune_curves.curve`)."""
+    c, step = curve(h["rows"]), h["rows"]["step"]
+    return [{"step": step[j], "rollouts": r, "wall_s": w, "val_loss_best": v,
+             "values": {p: g[i] for p, g in h["gains"].items()}}
+            for j, r, w, v, i in zip(c["row"], c["rollouts"], c["wall_s"], c["val_loss_best"], c["best_row"])]
 
 
 def main(argv=None) -> int:

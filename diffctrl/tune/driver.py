@@ -17,7 +17,7 @@ from diffctrl import config as config_lib
 from diffctrl import core, io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
-from diffctrl.tune.loss import batch_loss, combine, initial_scales, term, tracking
+from diffctrl.tune.loss import batch_loss, combine, initial_scales, loss_terms, tracking
 from diffctrl.tune.methods import Method, make_method, take
 from diffctrl.tune.problem import Problem
 
@@ -87,8 +87,7 @@ def full_validation(problem: Problem, thetas: list[dict], scales: dict) -> list[
 
     def one(th, v, k):
         m = core.rollout(problem.loop_eval, build({**v, **problem.gains(th)}), k).metrics
-        m = tracking(problem, m)
-        loss = sum(term(w, m[n], sc[n]) for n, w in problem.weights.items())
+        loss = sum(loss_terms(problem, tracking(problem, m), sc, None).values())
         return loss, (m["status"] == 0) & jnp.isfinite(loss)
 
     f = jax.jit(lambda th: combine(problem, *jax.vmap(one, in_axes=(None, 0, 0))(th, vals, keys)))

@@ -96,7 +96,7 @@ def tracking(problem: Problem, metrics: dict) -> dict:
     return dict(metrics, rmse_steady=jnp.sqrt(metrics["mse_steady"]))
 
 
-def term(weight: float, value, scale):
+def _term(weight: float, value, scale):
     """One weighted, scaled loss term: a per-joint metric's mean over joints over a scalar scale,
     or (``tune.normalize = "joint"``) the joints' mean of value / scale with a per-joint scale."""
     if jnp.ndim(scale) == 0:
@@ -115,10 +115,10 @@ def _run(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, ke
     return m, res.trajectory
 
 
-def _terms(problem: Problem, m: dict, scales: dict, refs: dict | None) -> dict:
+def loss_terms(problem: Problem, m: dict, scales: dict, refs: dict | None) -> dict:
     """The rollout's loss terms {metric: w·metric/scale (per-joint metrics: their mean over joints)}
     and, with ``refs``, {"limit/<metric>": limit_penalty·hinge}; ℓ is their sum."""
-    out = {name: term(w, m[name], scales[name]) for name, w in problem.weights.items()}
+    out = {name: _term(w, m[name], scales[name]) for name, w in problem.weights.items()}
     if refs is not None:
         s = problem.settings
         out.update({f"limit/{name}": s.limit_penalty * limit_hinge(m[name], refs[name], r) for name, r in s.limits})
@@ -132,7 +132,7 @@ def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: 
     ``refs``: {metric: this rollout's reference (joints,)} of ``tune.limits`` (None: no hinge,
     as for the initial scales)."""
     m, _ = _run(problem, loop, theta, eps, scenario, key)
-    loss = sum(_terms(problem, m, scales, refs).values())
+    loss = sum(loss_terms(problem, m, scales, refs).values())
     ok = (m["status"] == 0) & jnp.isfinite(loss)
     return loss, (loss, ok, {k: m[k] for k in LOSS_METRICS + REPORTED})
 
@@ -147,10 +147,10 @@ def rollout_residuals(problem: Problem, loop: core.Loop, theta: dict, eps, scena
                       refs: dict | None = None):
     """The pieces of one rollout's least-squares form (:mod:`diffctrl.tune.lm`), all functions of θ:
     ``e``, the tracking errors q − x_d of the steady window every ``loop.config.save_every``
-    steps (flat, rad), and ``terms``, the loss terms of :func:`_terms` other than the tracking
+    steps (flat, rad), and ``terms``, the loss terms of :func:`loss_terms` other than the tracking
     ones (a vector in a fixed order).  Returns ((e, terms), (ℓ, ok, rmse_steady))."""
     m, traj = _run(problem, loop, theta, eps, scenario, key, trajectory=True)
-    parts = _terms(problem, m, scales, refs)
+    parts = loss_terms(problem, m, scales, refs)
     cfg = loop.config
     first = -(-cfg.steady_step // cfg.save_every)  # the first record at or after the window's start
     e = (traj.q - traj.xd)[first:].reshape(-1)
