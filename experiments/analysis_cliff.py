@@ -4,7 +4,7 @@ case (disturbance (48), 2 rad start-up, dt = 2e-3), float64.  Per value: the exp
 start-up window (steps 0-1000) and of the steady window (steps 2500-7500) by
 diffctrl.stability.lyapunov_exponent, beside the rollout's status and steady MAE.
 
-    python experiments/analysis_cliff.py [--out experiments/results/analysis_cliff.json]
+    python experiments/analysis_cliff.py [--out experiments/results/analysis_cliff/analysis_cliff.json]
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ SLICES = {"observer.ndo_c2": (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0), "controller.K"
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="experiments/results/analysis_cliff.json")
+    p.add_argument("--out", default="experiments/results/analysis_cliff/analysis_cliff.json")
     args = p.parse_args(argv)
     sim = config.load(None, ["run.dtype=float64"])
     rows = []

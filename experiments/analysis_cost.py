@@ -3,7 +3,7 @@
 float64, forward mode: one jax.jacfwd of the step per step, d tangents (d = the state
 dimension of diffctrl.linear.layout).
 
-    python experiments/analysis_cost.py [--smoke] [--out experiments/results/analysis_cost.json]
+    python experiments/analysis_cost.py [--smoke] [--out experiments/results/analysis_cost/analysis_cost.json]
 
 Prints one row per loop (observer discretization, dt, steps N, d, seconds with the compile and
 seconds of a second, compiled call) and writes the rows with provenance.  ``--smoke``: a coarse
@@ -48,7 +48,7 @@ def measure(overrides: list[str]) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--smoke", action="store_true", help="coarse dt, short start (seconds)")
-    p.add_argument("--out", default=None, help="JSON of the rows (default experiments/results/analysis_cost.json; "
+    p.add_argument("--out", default=None, help="JSON of the rows (default experiments/results/analysis_cost/analysis_cost.json; "
                                                  "none with --smoke)")
     args = p.parse_args(argv)
     smoke = ["run.dt=5e-3", "run.steady_start=1.0"] if args.smoke else []
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
         rows.append(r)
         print(f"{name:46s}{r['dt']:12.6g}{r['steps']:7d}{r['state_dim']:4d}{r['seconds_first']:9.2f}"
               f"{r['seconds_compiled']:9.2f}{r['margin_step']:13.5f}")
-    out = args.out or (None if args.smoke else "experiments/results/analysis_cost.json")
+    out = args.out or (None if args.smoke else "experiments/results/analysis_cost/analysis_cost.json")
     if out:
         io.write_json(out, io.to_jsonable({"rows": rows, "smoke": args.smoke, **io.provenance({}, 0)}))
         print(f"wrote {out}")

@@ -1,7 +1,7 @@
 """diffctrl throughput against the hardware limit: one script, one table printed last, JSON.
 
     python experiments/bench.py [--parts two_link,numpy,grad,jaka] [--max-batch-log2 16]
-                                [--steps 1000] [--out experiments/results/bench_<backend>.json]
+                                [--steps 1000] [--out experiments/results/bench/<backend>.json]
 
 Parts (each measured in the same run, on whatever backend JAX uses):
   two_link  2-DOF closed loop (observer + BLF + actuator + plant), metrics-only and
@@ -223,7 +223,7 @@ def main():
     meta = {"backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
             "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "args": vars(args),
             "versions": io.versions()}
-    out = Path(args.out or Path(__file__).parent / "results" / f"bench_{meta['backend']}.json")
+    out = Path(args.out or Path(__file__).parent / "results" / "bench" / f"{meta['backend']}.json")
     io.write_json(out, {"meta": meta, "rows": rows})
     print_table(rows, meta)
     print(f"wrote {out}")

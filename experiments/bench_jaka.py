@@ -7,7 +7,7 @@ process, before anything else is traced.
 
     PYTHONPATH=. python3 experiments/bench_jaka.py
 
-Writes a table to stdout and JSON to experiments/results/bench_jaka.json (or --out).
+Writes a table to stdout and JSON to experiments/results/bench_jaka/bench_jaka.json (or --out).
 """
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def main():
     ap.add_argument("--horizon", type=float, default=0.1, help="simulated seconds per rollout")
     ap.add_argument("--batches", default="1,4,16,64,256,1024")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per batch (best is reported)")
-    ap.add_argument("--out", default=str(ROOT / "experiments/results/bench_jaka.json"))
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/bench_jaka/bench_jaka.json"))
     args = ap.parse_args()
 
     cfg = config.validate(config.load_raw(args.config, [f"run.horizon={args.horizon}", "run.steady_start=0.0",

@@ -74,7 +74,7 @@ def main():
     p.add_argument("--repeat", type=int, default=1, help="interleaved runs per device count")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--progress", action="store_true")
-    p.add_argument("--json", default=str(ROOT / "experiments" / "results" / "bench_sweep.json"))
+    p.add_argument("--json", default=str(ROOT / "experiments" / "results" / "bench_sweep" / "bench_sweep.json"))
     p.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.out and args.repeat > 1:

@@ -9,7 +9,7 @@ time loop vectorised over a batch of 1024.  The loop timed is the config's (``--
 the packaged paper case, with ``--set``): its observer and run.dt, ``--steps`` control steps per
 rollout (run.horizon = steps x run.dt); the NumPy loop (diffctrl.numpy_loop) runs the explicit
 observer at the same run.dt.  Both loops are printed and written to the JSON with a table of both
-ratios (default experiments/results/bench_two_link.json).
+ratios (default experiments/results/bench_two_link/bench_two_link.json).
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ def main():
     ap.add_argument("--batches", default="1,8,64,512,1024,4096,8192")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--numpy-batch", type=int, default=1024)
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_two_link.json"))
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_two_link" / "bench_two_link.json"))
     args = ap.parse_args()
     batches = [int(b) for b in args.batches.split(",")]
     dt = config.load(args.config, args.set).config["run"]["dt"]

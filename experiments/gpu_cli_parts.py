@@ -112,7 +112,7 @@ def part_tune(rec, smoke):
         r.update(grad_mode=d.get("grad_mode"), n_params=d.get("n_params"), selected_step=d.get("selected_step"),
                  held_out_mae_steady_deg_mean=ho.get("mae_steady_deg_mean"), held_out_ok=ho.get("n_ok"),
                  tuned_gains=d.get("tuned_gains"))
-        ref = ROOT / "experiments/results/tune_two_link_result.json"
+        ref = ROOT / "experiments/results/diffctrl_tune/two_link_result.json"
         if ref.exists() and not smoke:
             cpu = json.loads(ref.read_text())["after"]["held_out"]["mae_steady_deg_mean"]
             r["cpu_held_out_mae_steady_deg_mean"] = cpu

@@ -20,7 +20,7 @@ after every measurement, so a part killed at its limit keeps what it had measure
             batch at the tuner's batch size (configs/tune_two_link.toml)
   sweep     (e) ``diffctrl sweep`` default config, 1e6 rollouts, end to end (subprocess)
   tune      (e) ``diffctrl tune`` default config end to end (subprocess), held-out result
-            against the CPU one in experiments/results/tune_two_link_result.json
+            against the CPU one in experiments/results/diffctrl_tune/two_link_result.json
 
 Time: each part gets budget_left × weight / (weights of the parts not yet run), so time a part
 leaves unused goes to the next ones.  --smoke: tiny sizes, runs on CPU in ~3 minutes.

@@ -29,7 +29,7 @@ CONFIGS = {"1kHz": ROOT / "diffctrl/configs/jaka_1khz.toml", "100Hz/20Hz": ROOT 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(ROOT / "experiments/results"), help="output folder")
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_accuracy"), help="output folder")
     ap.add_argument("--set", action="append", default=[], help="config override key=value (both configs)")
     args = ap.parse_args()
     out = Path(args.out)

@@ -16,7 +16,7 @@ sampling period h = 1/f_s:
 * lag        h_c mean_t |dx_d/dt| (h_c = 1/f_ctrl): the error of a loop that regulates its
   one-step prediction for t_k + h_c against x_d(t_k) (observer.aligned = false), e = -h_c x_d'.
 
-    PYTHONPATH=. python experiments/jaka_rates.py [--quick] [--out experiments/results/jaka_rates.json]
+    PYTHONPATH=. python experiments/jaka_rates.py [--quick] [--out experiments/results/jaka_rates/jaka_rates.json]
 """
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ def main():
     ap.add_argument("--aligned", default="false", help="observer.aligned values, comma-separated (false: the "
                     "config's one-step prediction; true: the estimate for t_k)")
     ap.add_argument("--grid", action="store_true", help="also a 32-point gain grid (grid_sets), best ok one printed")
-    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_rates.json"))
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_rates/jaka_rates.json"))
     args = ap.parse_args()
     sets = gain_sets(args.gains.split(","))
     if args.grid:

@@ -28,7 +28,7 @@ point (sgn'(0) = 0, the double-where |x|^p), which leaves an open-loop model pre
 multipliers 1, a statement about the linearisation, not the loop.
 
     PYTHONPATH=. python experiments/jaka_stability.py [--case NAME=OVERRIDE;OVERRIDE ...]
-        [--scale FIELD=F1,F2,...] [--out experiments/results/jaka_stability.json] [--bounds]
+        [--scale FIELD=F1,F2,...] [--out experiments/results/jaka_stability/jaka_stability.json] [--bounds]
 
 ``--bounds`` prints the reduced per-joint numbers the multipliers are read against (from the
 config's k1, K and rates, no JAX): M_ii, the e–z design pole k1 + 1/sqrt(M_ii) and its floor
@@ -194,7 +194,7 @@ def main():
                     help="NAME=OVERRIDE;OVERRIDE... (default: the CASES of this script)")
     ap.add_argument("--scale", action="append", default=[],
                     help="FIELD=F1,F2,... : also the multipliers with FIELD x each factor (one compile per case)")
-    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_stability.json"))
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_stability/jaka_stability.json"))
     ap.add_argument("--bounds", action="store_true", help="only the reduced per-joint numbers (no JAX, instant)")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)  # the analysis runs in float64 (run.dtype below)

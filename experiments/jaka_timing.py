@@ -7,7 +7,7 @@ Each row is one rollout with its trajectory recorded, as `diffctrl reproduce jak
 runs it (float32; the 20 Hz loop's per-joint figures move by up to ~20 % with rounding alone,
 docs/jaka.md).
 
-    PYTHONPATH=. python experiments/jaka_timing.py [--rows NAME,...] [--out experiments/results/jaka_timing.json]
+    PYTHONPATH=. python experiments/jaka_timing.py [--rows NAME,...] [--out experiments/results/jaka_timing/jaka_timing.json]
 """
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def fmt(v):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", default=",".join(ROWS), help="comma-separated row names")
-    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_timing.json"))
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_timing/jaka_timing.json"))
     args = ap.parse_args()
     rows = {}
     for name in args.rows.split(","):

@@ -14,7 +14,7 @@ mean_j(MAE_steady_j / MAE0_j) + chatter_weight x chatter / chatter0 + 10 x faile
 (MAE0, chatter0: the config's gains on the same scenarios), so every joint counts alike.
 
     PYTHONPATH=. python experiments/jaka_tune.py [--config tune_jaka.toml] [--gens 20] [--popsize 16]
-        [--set observer.discretization=\\"implicit\\"] [--out experiments/results/jaka_tune.json]
+        [--set observer.discretization=\\"implicit\\"] [--out experiments/results/jaka_tune/jaka_tune.json]
 """
 from __future__ import annotations
 
@@ -108,7 +108,7 @@ def main():
     ap.add_argument("--sigma", type=float, default=0.3, help="initial step in log-gain")
     ap.add_argument("--chatter", type=float, default=0.01, help="weight of the normalised chatter")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_tune.json"))
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_tune/jaka_tune.json"))
     args = ap.parse_args()
 
     cfg = config.validate(config.load_raw_for_cli(args.config, args.set), extra_sections=("tune",))

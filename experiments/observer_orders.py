@@ -2,7 +2,7 @@
 input a = 0) on joint 1 of the reference (51), x_d = sin(t/2) + 2 cos t (|x_d'''| <= 2.125),
 explicit (Livne–Levant Euler) vs implicit (Eq. (I1)–(I4), diffctrl.observers.levant_implicit).
 
-    python experiments/observer_orders.py [--out experiments/results/observer_orders.png]
+    python experiments/observer_orders.py [--out experiments/results/observer_orders/observer_orders.png]
 
 Prints the max errors of position, velocity and acceleration over t in [T/2, T] against the
 step h (noise-free) and against the amplitude ε of uniform measurement noise (h fixed), with the
@@ -81,7 +81,7 @@ def slope(xs, ys):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", default="experiments/results/observer_orders.png")
+    ap.add_argument("--out", default="experiments/results/observer_orders/observer_orders.png")
     args = ap.parse_args(argv)
     names = ("position", "velocity", "acceleration")
     res_h = {d: np.array([errors(d, h) for h in HS]) for d in ("explicit", "implicit")}

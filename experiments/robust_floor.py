@@ -3,7 +3,7 @@ reference within 1 deg physically possible inside the actuator limits?  One tabl
 written.
 
     PYTHONPATH=. python experiments/robust_floor.py [--config diffctrl/configs/tune_two_link_robust.toml] \
-        [--n 1024] [--omega 10 20 40 80] [--json experiments/results/robust_floor.json]
+        [--n 1024] [--omega 10 20 40 80] [--json experiments/results/robust_floor/robust_floor.json]
 
 The draws are those of ``experiments/robust_targets.py`` (the tune config's evaluation fold with
 ``tune.eval_batch = --n``), on the same components: the loop of the tune problem's evaluation

@@ -3,8 +3,8 @@ held-out draws of a tune config's envelope (``[tune.vary]``), one table printed.
 
     python experiments/robust_targets.py --tuned results/tune_robust/result.json \
         [--tuned default=/tmp/d4/result.json ...] [--config diffctrl/configs/tune_two_link_robust.toml] \
-        [--n 1024] [--set KEY=VALUE ...] [--floor experiments/results/robust_floor.json] \
-        [--recheck 8] [--json experiments/results/robust_targets.json]
+        [--n 1024] [--set KEY=VALUE ...] [--floor experiments/results/robust_floor/robust_floor.json] \
+        [--recheck 8] [--json experiments/results/robust_targets/robust_targets.json]
 
 The draws are the tune config's held-out evaluation set (fold 2 of run.seed: never seen by the
 tuner's training or validation batches) with ``tune.eval_batch = --n``, run on the config's

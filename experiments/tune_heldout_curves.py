@@ -5,7 +5,7 @@ on the worse joint, against training rollouts and wall-clock.  One curve per run
 evaluations of a run are one vmapped call (:func:`diffctrl.tune.evaluate`).
 
     PYTHONPATH=. python experiments/tune_heldout_curves.py NAME=RUN_DIR/history.json [...]
-        [--out experiments/results/tune_curves/tune_heldout_curves]
+        [--out experiments/results/tune_heldout_curves/tune_heldout_curves]
 
 The loop: each run's evaluation case (its config's ``[run]``; the packaged 2-link tune: the
 implicit observer at dt = 2e-3, 20 s, steady window t >= 5 s), ``tune.eval_batch`` held-out
@@ -37,7 +37,7 @@ def points(h: dict) -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", metavar="NAME=HISTORY", help="a label and a run's history.json")
-    ap.add_argument("--out", default=str(ROOT / "experiments/results/tune_curves/tune_heldout_curves"))
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/tune_heldout_curves/tune_heldout_curves"))
     args = ap.parse_args(argv)
     runs = []
     for entry in args.runs:

@@ -5,7 +5,7 @@ held-out max steady commanded torque per joint (``held_out.tau_cmd_peak_steady_m
 statistic `diffctrl tune` prints) <= the paper gains' on the same rollouts.
 
     diffctrl tune --config diffctrl/configs/tune_two_link.toml --out /tmp/pk/NAME --no-progress --set ...
-    PYTHONPATH=. python experiments/tune_limits.py NAME=/tmp/pk/NAME ... [--out experiments/results/tune_limits.json]
+    PYTHONPATH=. python experiments/tune_limits.py NAME=/tmp/pk/NAME ... [--out experiments/results/tune_limits/tune_limits.json]
 
 Reads each folder's result.json and history.json (run.json for the overrides); prints a markdown
 table and writes the rows as JSON (atomically).
@@ -44,7 +44,7 @@ def row(name: str, folder: Path) -> dict:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", metavar="NAME=FOLDER")
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "tune_limits.json"))
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "tune_limits/tune_limits.json"))
     args = ap.parse_args()
     rows = []
     for spec in args.runs:

@@ -4,7 +4,7 @@ through the CLI; one table printed (held-out mean steady MAE ratio below the see
 per joint, ok count, selected step, backtracks, wall-clock), JSON written.
 
     PYTHONPATH=. python experiments/tune_seeds.py [--config diffctrl/configs/tune_two_link.toml] \
-        [--seeds 0 1 2 3] [--jobs 2] [--set K=V ...] [--json experiments/results/tune_seeds.json]
+        [--seeds 0 1 2 3] [--jobs 2] [--set K=V ...] [--json experiments/results/tune_seeds/tune_seeds.json]
 
 A single gradient descent next to a stability cliff is decided by rounding and by the draw:
 the spread across seeds is what a user of the default config should expect (docs/tuning.md).
@@ -57,7 +57,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
     ap.add_argument("--jobs", type=int, default=2, help="tunes run at once")
     ap.add_argument("--set", action="append", default=[], metavar="K=V", help="passed to every run")
-    ap.add_argument("--json", default=str(ROOT / "experiments/results/tune_seeds.json"))
+    ap.add_argument("--json", default=str(ROOT / "experiments/results/tune_seeds/tune_seeds.json"))
     args = ap.parse_args()
     io.prepare_folder(Path(args.json).parent)  # before any compute
     with tempfile.TemporaryDirectory(prefix="tune_seeds_") as tmp, cf.ThreadPoolExecutor(args.jobs) as pool:

@@ -19,7 +19,7 @@ full 20 s case, exact loop); its held-out score is the larger of the two joints'
 (deg), or "fail" unless every held-out rollout is ok.  Target: the gradient-based methods reach
 CMA-ES's final held-out score with <= 1/3 of CMA-ES's rollouts.
 
-Prints a table; writes ``experiments/results/tune_vs_cmaes[_TAG].json`` and ``.png``.  Timings
+Prints a table; writes ``experiments/results/tune_vs_cmaes/{TAG,tune_vs_cmaes}.json`` and ``.png``.  Timings
 are as measured on the machine it ran on (say if it was loaded).
 """
 from __future__ import annotations
@@ -83,12 +83,12 @@ def main():
     ap.add_argument("--budget", type=int, default=0, help="training rollouts per method (0: the config's)")
     ap.add_argument("--cmaes-budget", type=int, default=0, help="CMA-ES's budget (0: --budget)")
     ap.add_argument("--methods", default="gradient,population,cmaes")
-    ap.add_argument("--tag", default="", help="suffix of the result files")
+    ap.add_argument("--tag", default="", help="name of the result files (default tune_vs_cmaes)")
     ap.add_argument("--x64", action="store_true", help="enable float64 (a float64 config; not the CLI's numerics)")
     ap.add_argument("--load-note", default="", help="recorded with the timings, e.g. 'loaded: 4 jobs on 2 cores'")
     args = ap.parse_args()
-    name = "tune_vs_cmaes" + (f"_{args.tag}" if args.tag else "")
-    out = ROOT / "experiments" / "results"
+    name = args.tag or "tune_vs_cmaes"
+    out = ROOT / "experiments" / "results" / "tune_vs_cmaes"
 
     curves, runs, t_all = {}, {}, time.perf_counter()
     problem = None

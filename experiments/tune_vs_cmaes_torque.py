@@ -29,8 +29,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
-    name = "tune_vs_cmaes" + (f"_{args.tag}" if args.tag else "")
-    d = io.read_json(ROOT / "experiments" / "results" / f"{name}.json")
+    d = io.read_json(ROOT / "experiments" / "results" / "tune_vs_cmaes" / f"{args.tag or 'tune_vs_cmaes'}.json")
     raw = config.load_raw(config.packaged_config("tune_two_link.toml"), d["tune"])
     problem = tuning.make_problem(config.validate(raw, extra_sections=("tune",)))
     names = ["initial"] + list(d["runs"])
@@ -48,7 +47,7 @@ def main():
         peak = rep["nominal_tau_cmd_peak_steady_sampled"]
         out[n] = dict(rms_dtau_steady=rms, mae_steady_deg_max=worst.tolist(), tau_cmd_peak_steady=peak)
         print(f"| {n} | {rms:.3g} | {' / '.join(f'{x:.3g}' for x in worst)} | {' / '.join(f'{x:.3g}' for x in peak)} |")
-    io.write_json(ROOT / "experiments" / "results" / f"{name}_torque.json", out)
+    io.write_json(ROOT / "experiments" / "results" / "tune_vs_cmaes_torque" / f"{args.tag or 'tune_vs_cmaes_torque'}.json", out)
 
 
 if __name__ == "__main__":

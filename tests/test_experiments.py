@@ -69,3 +69,50 @@ def test_no_test_imports_experiments():
         if found := sorted(names & scripts) + reach.findall(text):
             bad[path.name] = found
     assert not bad, bad
+
+
+RESULTS = ROOT / "experiments" / "results"
+CITED = re.compile(r"experiments/results/[\w./*{},+-]*")
+
+
+def _expand(path: str) -> list[str]:
+    """`a.{json,png}` -> [a.json, a.png] (one brace group, as the docs write them)."""
+    m = re.search(r"\{([^{}]*)\}", path)
+    return [path[:m.start()] + alt + path[m.end():] for alt in m.group(1).split(",")] if m else [path]
+
+
+def _index_results() -> set[str]:
+    """The results cells of experiments/README.md's tables, as paths under results/: "`a`, `b`"
+    or "`folder/`: `a`, `b`" (each under folder); "default ... (none kept)" and "—" name none."""
+    out = set()
+    for line in (ROOT / "experiments" / "README.md").read_text().splitlines():
+        cells = line.split(" | ")
+        if not line.startswith("| `") or len(cells) < 3:
+            continue
+        cell = cells[3] if len(cells) >= 5 else cells[0][2:]  # script tables: 4th column; CLI table: 1st
+        if "none kept" in cell or cell.strip() == "—":
+            continue
+        folder, _, rest = cell.partition("`: ") if re.match(r"`[\w.-]+/`: ", cell) else ("", "", cell)
+        folder = folder.strip("`")
+        for name in re.findall(r"`([^`]+)`", rest):
+            out.update(folder + p for p in _expand(name))
+    return out
+
+
+def test_cited_results_exist_and_results_holds_folders_only():
+    """Every experiments/results/... path cited in docs/, README.md and experiments/README.md
+    (globs and {a,b} included) and every file of the index's results column exists; results/ holds
+    folders only (results/<writer>/<name>, experiments/README.md)."""
+    loose = sorted(p.name for p in RESULTS.iterdir() if not p.is_dir())
+    assert loose == [], f"files directly in experiments/results/ (move them under results/<writer>/): {loose}"
+    texts = {p: p.read_text() for p in [ROOT / "README.md", ROOT / "experiments" / "README.md",
+                                        *sorted((ROOT / "docs").glob("*.md"))]}
+    cited = {(p.relative_to(ROOT).as_posix(), m.rstrip(".,;:")) for p, t in texts.items() for m in CITED.findall(t)}
+    assert len(cited) > 50
+    missing = sorted((doc, c) for doc, c in cited for path in _expand(c)
+                     if not (list(ROOT.glob(path)) if "*" in path else (ROOT / path).exists()))
+    assert missing == [], missing
+    indexed = _index_results()
+    assert len(indexed) > 30
+    missing = sorted(p for p in indexed if not (list(RESULTS.glob(p)) if "*" in p else (RESULTS / p).exists()))
+    assert missing == [], missing
