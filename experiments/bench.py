@@ -224,7 +224,7 @@ def main():
             "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "args": vars(args),
             "versions": io.versions()}
     out = Path(args.out or Path(__file__).parent / "results" / "bench" / f"{meta['backend']}.json")
-    io.write_json(out, {"meta": meta, "rows": rows})
+    io.write_json(out, {"meta": meta, "rows": rows, "provenance": io.provenance(None, None)})
     print_table(rows, meta)
     print(f"wrote {out}")
 

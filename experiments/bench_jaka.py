@@ -26,7 +26,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffctrl import config, core  # noqa: E402
+from diffctrl import config, core, io  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -90,6 +90,7 @@ def main():
         "machine": {"cpu_count": os.cpu_count(), "load_avg_at_end": os.getloadavg(), "platform": platform.platform(),
                     "jax": jax.__version__, "backend": jax.default_backend(),
                     "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")},
+        "provenance": io.provenance(cfg, cfg["run"]["seed"]),
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -113,7 +113,9 @@ def main():
               f"{b['rollouts_per_s'] / base:>8.2f} {b['total_s']:>8.1f} {max(r['peak_rss_mb'] for r in rs):>8.0f} "
               f"{min(loads):>4.1f}-{max(loads):<4.1f}")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"argv": sys.argv[1:], "cpu_count": os.cpu_count(), "rows": rows}, indent=2))
+    from diffctrl import provenance  # here: the parent imports no jax before its children ran
+    Path(args.json).write_text(json.dumps({"argv": sys.argv[1:], "cpu_count": os.cpu_count(), "rows": rows,
+                                           "provenance": provenance.provenance(None, None)}, indent=2))
     print(f"wrote {args.json}")
 
 

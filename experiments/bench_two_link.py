@@ -94,7 +94,7 @@ def main():
               f"numpy_batch{args.numpy_batch}_env_steps_per_s": np_vec,
               "ratio_best_jax_vs_numpy_single": best["env_steps_per_s"] / np_single,
               "ratio_jax_vs_numpy_same_batch": (at_1024["env_steps_per_s"] / np_vec) if at_1024 else None,
-              "versions": io.versions()}
+              "versions": io.versions(), "provenance": io.provenance(sim.config, sim.seed)}
     io.write_json(args.out, result)
 
     print(f"\n2-DOF closed loop, {steps} steps/rollout, dt = {dt:g} s, JAX observer {obs} (NumPy: explicit), "

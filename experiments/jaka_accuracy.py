@@ -20,7 +20,7 @@ xla_flags.apply_defaults()  # first, before jax is imported: the CLI's XLA flags
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffctrl import config, core, metrics  # noqa: E402
+from diffctrl import config, core, io, metrics  # noqa: E402
 from diffctrl.plots import jaka as plots_jaka  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +57,8 @@ def main():
             print(f"  MAE t>={sim.config['run']['steady_start']:g} s (deg)  ", m["mae_steady_deg"])
             print("  max|q|/k_a         ", m["constraint_ratio"])
             print("  peak |tau| (N.m)   ", m["tau_peak"], " limits", limits)
-    (out / "jaka_accuracy.json").write_text(json.dumps(report, indent=2))
+    report["provenance"] = io.provenance(None, None)  # each row names its config
+    (out / "jaka_accuracy.json").write_text(json.dumps(io.to_jsonable(report), indent=2))
     print(f"wrote {out / 'jaka_accuracy.json'}")
 
 

@@ -160,6 +160,7 @@ def main(argv=None) -> int:
         desc[name] = d
         print(f"{name}: " + "; ".join(f"{k}: {x}" for k, x in d.items()))
     out["failing"] = desc
+    out["provenance"] = io.provenance(cfg, cfg["run"]["seed"])
     if args.json:
         write_compact(args.json, out)
     return 0

@@ -64,7 +64,7 @@ def main():
         print(f"paper gains: held-out mean steady MAE {rows[0]['mae_paper_deg'][0]:.5f} / "
               f"{rows[0]['mae_paper_deg'][1]:.5f} deg, max steady τ_cmd {rows[0]['peak_paper'][0]:.4f} / "
               f"{rows[0]['peak_paper'][1]:.4f} N·m")
-    io.write_json(args.out, {"rows": rows})
+    io.write_json(args.out, {"rows": rows, "provenance": io.provenance(None, None)})
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ def main():
         peak = rep["nominal_tau_cmd_peak_steady_sampled"]
         out[n] = dict(rms_dtau_steady=rms, mae_steady_deg_max=worst.tolist(), tau_cmd_peak_steady=peak)
         print(f"| {n} | {rms:.3g} | {' / '.join(f'{x:.3g}' for x in worst)} | {' / '.join(f'{x:.3g}' for x in peak)} |")
+    out["provenance"] = io.provenance(problem.cfg, problem.cfg["run"]["seed"])
     io.write_json(ROOT / "experiments" / "results" / "tune_vs_cmaes_torque" / f"{args.tag or 'tune_vs_cmaes_torque'}.json", out)
 
 
