@@ -1,6 +1,6 @@
 """Every script under experiments/ runs and is indexed in experiments/README.md: each one's
 ``--help`` in one child process (the measurements take minutes to hours at full size; their smoke
-modes are tested next to the code they measure).  The modules the scripts import (the parts of the GPU suite) are named here and
+modes are tested next to the code they measure, bench_two_link.py's here).  The modules the scripts import (the parts of the GPU suite) are named here and
 must not be scripts; no test imports experiments/ (what a test needs lives in the library or in
 tests/)."""
 import ast
@@ -37,6 +37,25 @@ def test_every_experiment_script_has_a_working_help():
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert {Path(k).name: v for k, v in got.items() if v != "ok"} == {}
+
+
+def test_bench_two_link_table3_smoke(tmp_path):
+    """bench_two_link.py --table3 (docs/performance.md's CPU rows and simulated s per wall s at Table
+    3's accuracy, one run) at tiny sizes: each loop printed as its config builds it (the JAX loop
+    implicit at the packaged dt = 2e-3, the NumPy loop explicit at 1e-4), and the JSON's rows."""
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "experiments/bench_two_link.py", "--smoke", "--table3", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "observer implicit, dt = 0.002 s, 20 steps per rollout" in r.stdout
+    assert "--set run.dt=1e-4: observer explicit, dt = 0.0001 s, 20 steps (one rollout)" in r.stdout
+    assert "| JAX jit + vmap, metrics only | implicit, 0.002 | 4 |" in r.stdout
+    d = json.loads(out.read_text())
+    t3 = d["table3"]
+    assert t3["jax_loop"]["observer"] == "implicit" and t3["jax_loop"]["dt"] == 2e-3
+    assert t3["numpy_loop"]["observer"] == "explicit" and t3["numpy_loop"]["dt"] == 1e-4
+    assert [x["batch"] for x in t3["jax"]] == [1, 4] and all(x["sim_s_per_s"] > 0 for x in t3["jax"])
+    assert t3["numpy_single_sim_s_per_s"] > 0 and {"git", "command", "versions"} <= set(d["provenance"])
 
 
 def test_shell_scripts_parse():
