@@ -3,7 +3,6 @@ paper config, the tuned config changes only gains, the tuner runs on the MJX pla
 control steps, batch 2) with forward-mode gradients matching central differences, and the
 reference scales and rate overrides of experiments/jaka_rates.py (diffctrl.references.sampling_scales,
 diffctrl.plants.mjx_arm.rate_overrides) match their closed forms."""
-import functools
 import math
 
 import jax
@@ -62,14 +61,14 @@ def test_tuner_smoke_on_the_jaka(x64):
     assert row["n_ok"] == 2 and math.isfinite(row["loss"]) and row["grad_norm"] > 0
     (p,) = problem.shapes
     theta0 = problem.theta(result.initial_gains)
-    # the training loss as the tuner's initial_scales compiled it (the same function and argument
-    # types: the compile cache serves it, no third compile of the MJX loop), at the tuned scales
+    # the training loss through the program the tuner's loss scales' pass ran (its forward program
+    # at one row: no third compile of the MJX loop), at the tuned scales
     scales = {k: jax.numpy.asarray(v, problem.dtype) for k, v in result.scales.items()}
-    loss = jax.jit(functools.partial(tuning.batch_loss, problem))
-    f = lambda th: loss(th, problem.settings.eps_start, scales)[0]
-    assert float(f(theta0)) == pytest.approx(row["loss"], rel=1e-9)
+    f = lambda th: float(tuning.forward_batch(problem, np.asarray([[float(th[p])]]), problem.settings.eps_start,
+                                              scales, "train")[0][0])
+    assert f(theta0) == pytest.approx(row["loss"], rel=1e-9)
     h = 1e-4
-    fd = float(f({p: theta0[p] + h}) - f({p: theta0[p] - h})) / (2 * h)
+    fd = (f({p: theta0[p] + h}) - f({p: theta0[p] - h})) / (2 * h)
     assert row["grad_norm"] == pytest.approx(abs(fd), rel=1e-4)
     tuned = result.state.theta[p]
     assert float(tuned - theta0[p]) * fd < 0  # the step went downhill

@@ -7,7 +7,6 @@ gain has an effect from the first step.
 """
 from __future__ import annotations
 
-import functools
 import json
 import math
 from pathlib import Path
@@ -17,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from jax.flatten_util import ravel_pytree
 
 from diffctrl import config, errors
 from diffctrl import tune as tuning
@@ -58,11 +58,15 @@ def ones(p):
 
 
 def jitted_loss(problem: tuning.Problem, which: str = "train"):
-    """``batch_loss(theta, eps, scales)`` of ``problem`` compiled once for every call of a test
-    (called eagerly, each call traced and compiled its rollouts anew).  For the training set it
-    is the very function the tuner's initial_scales compiles: with scales as arrays of
-    problem.dtype and eps a float, the compile cache serves it."""
-    return jax.jit(functools.partial(tuning.batch_loss, problem, which=which))
+    """``batch_loss(theta, eps, scales)`` -> (loss, (ok, metrics)) of ``problem`` through the
+    tuner's own forward program (:func:`diffctrl.tune.forward_batch`, one row): compiled once per
+    problem and set shape for every call of a test, and the very program the loss scales' pass of
+    a one-candidate method (gradient) runs."""
+    def f(theta, eps, scales):
+        loss, _, ok, m = tuning.forward_batch(problem, ravel_pytree(theta)[0][None], eps, scales, which)
+        return loss[0], (ok[0], {k: v[0] for k, v in m.items()})
+
+    return f
 
 
 def as_scales(problem: tuning.Problem, scales: dict) -> dict:

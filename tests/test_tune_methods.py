@@ -76,6 +76,37 @@ def test_resume_after_a_kill_equals_the_uninterrupted_run(run, tmp_path):
         tuning.tune(problem(other, 32), out=tmp_path, resume=True, progress=False)
 
 
+def test_a_run_compiles_one_forward_and_one_evaluation_program_and_a_second_run_none(run):
+    """CMA-ES with a validation set of the training set's size: the loss scales' pass, every
+    generation and every validation run through one compiled forward program (the population's
+    width; the validation padded to it gives the unpadded losses), the final check and the report's
+    evaluation through one evaluation program (rows computed once), and a second run of the same
+    problem object compiles nothing and repeats the first exactly."""
+    if run[1].method != "cmaes":
+        pytest.skip("the width-sharing case is CMA-ES's")
+    p = problem("cmaes", 32)  # a problem object of its own: other tests call its programs at other widths
+    res = tuning.tune(p, progress=False)
+    assert p.settings.val_batch == p.settings.batch
+    for k in ("loss", "val_loss", "n_ok"):
+        np.testing.assert_array_equal(res.history.rows[k], run[1].history.rows[k])
+    program = tuning.metrics_program(p)
+    assert program._cache_size() == 1
+    ev = tuning.evaluate(p, [res.initial_gains, res.gains], trajectory=True)
+    again = tuning.evaluate(p, [res.gains])[0]
+    assert again["held_out"] is ev[1]["held_out"]  # served from the rows, not run again
+    second = tuning.tune(p, progress=False)
+    assert program._cache_size() == 1 and second.history.gains == res.history.gains
+    for k in ("loss", "val_loss"):
+        np.testing.assert_array_equal(second.history.rows[k], res.history.rows[k])
+    X = jnp.stack([jnp.concatenate([jnp.ravel(v) for v in (p.initial_theta()[k] for k in sorted(p.shapes))])] * 2)
+    X = X.at[1].multiply(1.05)
+    sc = as_scales(p, res.scales)
+    padded = tuning.forward_batch(p, X, p.settings.eps_end, sc, "val", width=4)
+    alone = tuning.forward_batch(p, X, p.settings.eps_end, sc, "val")
+    np.testing.assert_allclose(padded[0], alone[0], rtol=1e-12)
+    assert padded[0][0] != padded[0][1] and list(padded[1]) == list(alone[1])
+
+
 @pytest.mark.parametrize("library", ["cma", "evosax"])
 def test_cmaes_evaluates_each_generation_as_one_batch_and_replays_deterministically(library):
     p = problem("cmaes", 32, f'tune.cmaes.library="{library}"')

@@ -8,9 +8,10 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
-from diffctrl.tune.loss import batch_loss
-from diffctrl.tune.problem import Problem
+from diffctrl.tune.loss import limit_refs, metrics_program
+from diffctrl.tune.problem import Problem, memo
 
 
 def stack(thetas: list[dict]) -> dict:
@@ -27,6 +28,17 @@ class Method:
     name = ""
     cost = 0  # training rollouts per step
     _template = None  # a state pytree of the right structure (set by init), for from_arrays
+
+    @staticmethod
+    def fitness_width(problem: Problem) -> int:
+        """Candidates per forward training batch (CMA-ES: its population; LM: its trials; 1 for a
+        method without one): the loss scales' pass runs at this width, compiling nothing new."""
+        return 1
+
+    @staticmethod
+    def n_candidates(problem: Problem) -> int:
+        """The most candidates the method hands the driver to validate at once."""
+        return 1
 
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         self.problem, self.n_steps = problem, n_steps
@@ -67,18 +79,21 @@ class Method:
 
 
 def make_fitness(problem: Problem, scales: dict):
-    """Jitted (X (C, dim) flat θ) -> (training loss (C,), ok rollouts (C,)): C x batch rollouts
-    as one vmapped batch, forward only, at the final smoothing (unused by the exact loop)."""
-    from jax.flatten_util import ravel_pytree
-
+    """(X (C, dim) flat θ) -> (training loss (C,), ok rollouts (C,)): C x batch rollouts as one
+    vmapped batch of :func:`~diffctrl.tune.loss.metrics_program`, forward only, at the final
+    smoothing (unused by the exact loop); traceable (it may run inside a jitted search)."""
     _, unravel = ravel_pytree(problem.initial_theta())
-    eps = problem.settings.eps_end
+    eps = jnp.asarray(problem.settings.eps_end, problem.dtype)
+    vals, keys = problem.sets["train"]
+    refs = limit_refs(problem, scales, "train")
+    program = metrics_program(problem)
+    set_loss = memo(problem)["set_loss"]
 
-    def one(x):
-        loss, (ok, _) = batch_loss(problem, unravel(x), eps, scales, "train")
-        return loss, jnp.sum(ok)
+    def fitness(X):
+        loss, ok = set_loss(program(X, eps, vals, keys), scales, refs)
+        return loss, jnp.sum(ok, axis=1)
 
-    return jax.jit(jax.vmap(one)), unravel
+    return fitness, unravel
 
 
 def default_popsize(dim: int) -> int:

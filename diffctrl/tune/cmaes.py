@@ -116,8 +116,16 @@ class CMAES(Method):
 
     @staticmethod
     def step_cost(problem: Problem) -> int:
+        return CMAES.fitness_width(problem) * problem.settings.batch
+
+    @staticmethod
+    def fitness_width(problem: Problem) -> int:
         dim = ravel_pytree(problem.initial_theta())[0].size
-        return (dict(problem.settings.cmaes)["popsize"] or default_popsize(dim)) * problem.settings.batch
+        return dict(problem.settings.cmaes)["popsize"] or default_popsize(dim)
+
+    @staticmethod
+    def n_candidates(problem: Problem) -> int:
+        return 2  # the mean and the best so far
 
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         super().__init__(problem, scales, n_steps)

@@ -14,11 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import config as config_lib
-from diffctrl import core, io
+from diffctrl import io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
-from diffctrl.tune.loss import batch_loss, combine, initial_scales, loss_terms, tracking
-from diffctrl.tune.methods import Method, make_method, take
+from diffctrl.tune.evaluate import rows
+from diffctrl.tune.loss import combine, forward_batch, initial_scales, loss_terms, tracking
+from diffctrl.tune.methods import Method, make_method, method_class, take
 from diffctrl.tune.problem import Problem
 
 
@@ -80,25 +81,39 @@ def tune(problem: Problem, *, out: str | Path | io.RunFolder | None = None, resu
 
 def full_validation(problem: Problem, thetas: list[dict], scales: dict) -> list[float]:
     """The batch loss (tracking and other weighted terms, fail penalty; no limit hinge) of each θ on
-    the validation scenarios, run on the evaluation's loop (its horizon, steady window and dtype)."""
+    the validation scenarios, run on the evaluation's loop (its horizon, steady window and dtype),
+    in the evaluation's own pass (:func:`~diffctrl.tune.evaluate.rows`: the report's evaluation of
+    the same gains runs nothing again)."""
     sc = {k: jnp.asarray(scales[k], problem.dtype) for k in problem.weights}  # the limits' references are not used
-    build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes))
-    vals, keys = problem.sets["val"]
 
-    def one(th, v, k):
-        m = core.rollout(problem.loop_eval, build({**v, **problem.gains(th)}), k).metrics
+    def one(m):
         loss = sum(loss_terms(problem, tracking(problem, m), sc, None).values())
         return loss, (m["status"] == 0) & jnp.isfinite(loss)
 
-    f = jax.jit(lambda th: combine(problem, *jax.vmap(one, in_axes=(None, 0, 0))(th, vals, keys)))
-    return [float(f(th)) for th in thetas]
+    f = jax.jit(lambda m: combine(problem, *jax.vmap(one)(m)))
+    gains = jax.device_get([problem.gains(th) for th in thetas])
+    return [float(f(r["val"])) for r in rows(problem, gains)]
 
 
-def _validator(problem: Problem, scales: dict):
-    s = problem.settings
-    sc = {k: jax.numpy.asarray(v, problem.dtype) for k, v in scales.items()}
-    f = jax.jit(jax.vmap(lambda th: batch_loss(problem, th, s.eps_end, sc, "val")[0]))
-    return lambda cands: np.asarray(f(cands), np.float64)
+def validation_width(problem: Problem, method_cls) -> int:
+    """Candidates per validation batch: the method's training width where the validation set has
+    the training set's size (the training program serves it: a compile saved for at most one
+    generation's rollouts per validation), else the most candidates it validates at once."""
+    w, n = method_cls.fitness_width(problem), method_cls.n_candidates(problem)
+    same = problem.sets["val"][1].shape[0] == problem.sets["train"][1].shape[0]
+    return w if same and w >= n else n
+
+
+def _validator(problem: Problem, scales: dict, width: int):
+    eps = problem.settings.eps_end
+    sc = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items()}
+
+    def validate(cands):
+        leaves = jax.tree.leaves(cands)
+        X = jnp.concatenate([jnp.reshape(x, (x.shape[0], -1)) for x in leaves], axis=1)  # ravel_pytree's order
+        return np.asarray(forward_batch(problem, X, eps, sc, "val", width)[0], np.float64)
+
+    return validate
 
 
 def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callback) -> TuneResult:
@@ -107,14 +122,16 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
     ckpt = folder.path / CHECKPOINT if folder is not None else None
     resumed = folder is not None and folder.resumed and ckpt.exists()
     # the scales live in the checkpoint: read them first (the method is built with them)
-    scales = read_scales(ckpt) if resumed else initial_scales(problem)
+    cls = method_class(s.method)
+    width = (cls.fitness_width(problem), validation_width(problem, cls))
+    scales = read_scales(ckpt) if resumed else initial_scales(problem, width)
     method: Method = make_method(problem, scales)
     state = method.init(theta0)
     if resumed:
         state, scales, history = load_checkpoint(ckpt, problem, method)
     else:
         history = History(problem)
-    validate = _validator(problem, scales)
+    validate = _validator(problem, scales, width[1])
     gains_fn = jax.jit(problem.gains)
     # the starting point is a candidate too: a run that only got worse returns it (step 0)
     val0 = float(validate(jax.tree.map(lambda x: jnp.asarray(x)[None], theta0))[0]) if s.val_batch else math.nan

@@ -10,40 +10,87 @@ import numpy as np
 
 from diffctrl import config as config_lib
 from diffctrl import core, io, metrics as metrics_lib
-from diffctrl.tune.problem import Problem
+from diffctrl.tune.problem import Problem, memo
+
+
+EVAL_WIDTH = 2  # gain sets per pass of the evaluation program: the start and the result
+
+
+def _program(problem: Problem):
+    """The evaluation program (one per problem object): jitted (V, K, G) -> rollouts of every gain
+    set of G (EVAL_WIDTH) on every scenario of V / K, with trajectories; and its rows so far."""
+    store = memo(problem)
+    if "eval" not in store:
+        build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes), partial=True)
+        loop = problem.loop_eval
+        one = lambda v, k, gv: core.rollout(loop, build({**v, **gv}), k, trajectory=True)
+        store["eval"] = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0)))
+        store["eval_rows"] = {}
+    return store["eval"], store["eval_rows"]
+
+
+def _scenarios(problem: Problem):
+    """(values, keys, n held-out, n validation): the nominal case (the config's own scenario fields
+    and ``run.seed``'s key), the held-out batch, then the validation batch."""
+    (vals, keys), (vv, kv) = problem.sets["eval"], problem.sets["val"]
+    nominal = {p: jnp.broadcast_to(jnp.asarray(config_lib.get_field(problem.cfg, p), v.dtype), v.shape[1:])
+               for p, v in vals.items()}
+    V = {p: jnp.concatenate([nominal[p][None], v, vv[p]]) for p, v in vals.items()}
+    K = jnp.concatenate([jax.random.PRNGKey(problem.cfg["run"]["seed"])[None], keys, kv])
+    return V, K, keys.shape[0], kv.shape[0]
+
+
+def _shape(problem: Problem, path: str) -> tuple:
+    """A gain's shape as the config holds it: (joints,) for a per-joint field (a shared tuned value
+    broadcast, as tuned.toml writes it), else ()."""
+    base = config_lib.get_field(problem.cfg, path)
+    return (len(base),) if isinstance(base, list) else ()
+
+
+def rows(problem: Problem, gains_list: list[dict]) -> list[dict]:
+    """Each gain set's rollouts on the evaluation config: {"nominal": metrics, "held_out" and
+    "val": batched metrics, "trajectory": StepRecord of the nominal case}.  Every gain set and
+    scenario (the nominal case, the held-out batch, the validation batch) runs in one vmapped
+    call of the evaluation program, EVAL_WIDTH gain sets at a time: one compile per problem, and
+    one pass of the scan for the driver's final check on the validation scenarios and the
+    report's evaluation together (the scan's steps are sequential, so on a GPU a pass costs about
+    the same for 1 or 100 rollouts).  Rows already computed for this problem are not run again."""
+    run, done = _program(problem)
+    G = [{p: jnp.broadcast_to(jnp.asarray(v, problem.dtype), _shape(problem, p)) for p, v in g.items()}
+         for g in gains_list]
+    key = lambda g: tuple((p, np.asarray(v).tobytes()) for p, v in sorted(g.items()))
+    todo = list({key(g): g for g in G if key(g) not in done}.items())
+    if todo:
+        V, K, n_eval, n_val = _scenarios(problem)
+    for i in range(0, len(todo), EVAL_WIDTH):
+        chunk = todo[i:i + EVAL_WIDTH]
+        sets = [g for _, g in chunk] + [chunk[0][1]] * (EVAL_WIDTH - len(chunk))
+        res = jax.device_get(run(V, K, jax.tree.map(lambda *x: jnp.stack(x), *sets)))
+        for j, (k, _) in enumerate(chunk):
+            m = jax.tree.map(lambda x: x[j], res.metrics)
+            done[k] = {"nominal": jax.tree.map(lambda x: x[0], m),
+                       "held_out": jax.tree.map(lambda x: x[1:1 + n_eval], m),
+                       "val": jax.tree.map(lambda x: x[1 + n_eval:], m),
+                       "trajectory": jax.tree.map(lambda x: x[j, 0], res.trajectory)}
+    return [done[key(g)] for g in G]
 
 
 def evaluate(problem: Problem, gains_list: list[dict], *, trajectory: bool = False) -> list[dict]:
     """For each set of gains: metrics of the nominal evaluation case and of the held-out batch.
 
     Each result is {"nominal": metrics, "held_out": batched metrics (if eval_batch > 0),
-    "trajectory": StepRecord of the nominal case (with ``trajectory=True``)}.  Every gain set and
-    scenario (the nominal case, i.e. the config's own scenario fields and ``run.seed``'s key, then
-    the held-out batch) runs in one vmapped call: one compile, and one pass of the scan instead of
-    two per gain set (the scan's steps are sequential, so on a GPU a pass costs about the same for
-    1 or 100 rollouts).
+    "trajectory": StepRecord of the nominal case (with ``trajectory=True``)}, from :func:`rows`
+    (gain sets the tuner's final check ran are not run again).
     """
-    vals, keys = problem.sets["eval"]
-    build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes), partial=True)
-    loop = problem.loop_eval
-    nominal = {p: jnp.broadcast_to(jnp.asarray(config_lib.get_field(problem.cfg, p), v.dtype), v.shape[1:])
-               for p, v in vals.items()}
-    V = {p: jnp.concatenate([nominal[p][None], v]) for p, v in vals.items()}
-    K = jnp.concatenate([jax.random.PRNGKey(problem.cfg["run"]["seed"])[None], keys])
-    one = lambda v, k, gv: core.rollout(loop, build({**v, **gv}), k, trajectory=trajectory)
-    run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0)))
-    G = jax.tree.map(lambda *x: jnp.stack(x), *[{p: jnp.asarray(v, problem.dtype) for p, v in g.items()}
-                                                for g in gains_list])
-    res = jax.block_until_ready(run(V, K, G))
-    results = []
-    for i in range(len(gains_list)):
-        r = {"nominal": jax.tree.map(lambda x: x[i, 0], res.metrics)}
+    out = []
+    for r in rows(problem, gains_list):
+        e = {"nominal": r["nominal"]}
         if trajectory:
-            r["trajectory"] = jax.tree.map(lambda x: x[i, 0], res.trajectory)
-        if keys.shape[0]:
-            r["held_out"] = jax.tree.map(lambda x: x[i, 1:], res.metrics)
-        results.append(r)
-    return results
+            e["trajectory"] = r["trajectory"]
+        if problem.sets["eval"][1].shape[0]:
+            e["held_out"] = r["held_out"]
+        out.append(e)
+    return out
 
 
 def tuned_config(problem: Problem, gains: dict) -> dict:

@@ -130,7 +130,11 @@ class LM(Method):
     @staticmethod
     def step_cost(problem: Problem) -> int:
         """The smallest step (trials only, Jacobian reused): what ``tune.budget`` is checked against."""
-        return dict(problem.settings.lm)["trials"] * problem.settings.batch
+        return LM.fitness_width(problem) * problem.settings.batch
+
+    @staticmethod
+    def fitness_width(problem: Problem) -> int:
+        return dict(problem.settings.lm)["trials"]
 
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         super().__init__(problem, scales, n_steps)
@@ -288,6 +292,15 @@ class CMAESLM(Method):
     def step_cost(problem: Problem) -> int:
         from diffctrl.tune.cmaes import CMAES
         return max(CMAES.step_cost(problem), LM.step_cost(problem))
+
+    @staticmethod
+    def fitness_width(problem: Problem) -> int:
+        from diffctrl.tune.cmaes import CMAES
+        return CMAES.fitness_width(problem)  # its share runs first
+
+    @staticmethod
+    def n_candidates(problem: Problem) -> int:
+        return 2  # CMA-ES's mean and best, then LM's current point
 
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         from diffctrl.tune.cmaes import CMAES

@@ -30,12 +30,13 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from diffctrl import config as config_lib
 from diffctrl import core, stability
 from diffctrl.metrics import RAD2DEG
 from diffctrl.numerics import global_norm
-from diffctrl.tune.problem import Problem
+from diffctrl.tune.problem import Problem, memo
 from diffctrl.tune.settings import EPS_FLOOR, LOSS_METRICS, REPORTED
 
 
@@ -216,6 +217,57 @@ def batch_loss(problem: Problem, theta: dict, eps, scales: dict, which: str = "t
     return combine(problem, losses, ok), (ok, m)
 
 
+def _set_loss(problem: Problem, m: dict, scales: dict, refs):
+    """(batch loss, ok (B,)) of one candidate's metrics on a set ({metric: (B, ...)}), as
+    :func:`batch_loss` forms them from the same metrics."""
+    def one(mr, r):
+        loss = sum(loss_terms(problem, mr, scales, r).values())
+        return loss, (mr["status"] == 0) & jnp.isfinite(loss)
+
+    losses, ok = jax.vmap(one)(m, refs)
+    return combine(problem, losses, ok), ok
+
+
+def metrics_program(problem: Problem):
+    """The tuner's one forward program: jitted (X (C, dim) flat θ, eps, vals, keys) -> the loss
+    metrics {metric: (C, B, ...)} of C candidates on a scenario set (B scenario values and rollout
+    keys), on the tuning rollouts' loop.  The set and eps are arguments and the loss scales do not
+    enter, so the loss scales' pass, every CMA-ES generation or LM trial batch and the validation
+    run through the same compiled program wherever their shapes agree (:func:`forward_batch`).
+    One per problem object (:func:`~diffctrl.tune.problem.memo`)."""
+    store = memo(problem)
+    if "metrics" not in store:
+        _, unravel = ravel_pytree(problem.initial_theta())
+        names = LOSS_METRICS + REPORTED
+
+        def one(x, eps, vals, keys):
+            def f(v, k):
+                m, _ = _run(problem, problem.loop_forward, unravel(x), eps, v, k)
+                return {n: m[n] for n in names}
+            return jax.vmap(f)(vals, keys)
+
+        store["metrics"] = jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
+        store["set_loss"] = jax.jit(jax.vmap(functools.partial(_set_loss, problem), in_axes=(0, None, None)))
+    return store["metrics"]
+
+
+def forward_batch(problem: Problem, X, eps, scales: dict, which: str, width: int = 0):
+    """C candidates X (C, dim, flat θ) on scenario set ``which``, forward only, as one batch of
+    :func:`metrics_program`, padded with copies of X[0] to ``width`` rows (a program of that width
+    compiled before serves it; padding costs rollouts, not a compile).  Returns NumPy
+    (batch loss (C,), n_ok (C,), ok (C, B), metrics {metric: (C, B, ...)}) of the C rows."""
+    vals, keys = problem.sets[which]
+    X = jnp.asarray(X, problem.dtype)
+    n = X.shape[0]
+    if width > n:
+        X = jnp.concatenate([X, jnp.broadcast_to(X[:1], (width - n,) + X.shape[1:])])
+    m = metrics_program(problem)(X, jnp.asarray(eps, problem.dtype), vals, keys)
+    loss, ok = memo(problem)["set_loss"](m, scales, limit_refs(problem, scales, which))
+    loss, ok, m = jax.device_get((loss, ok, m))
+    ok = np.asarray(ok)[:n]
+    return np.asarray(loss)[:n], ok.sum(axis=1), ok, {k: np.asarray(v)[:n] for k, v in m.items()}
+
+
 def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str | None = None):
     """Training-batch loss and its gradient in θ, by forward or reverse mode.
 
@@ -252,18 +304,19 @@ def value_and_grad(problem: Problem, theta: dict, eps, scales: dict, mode: str |
     return value, grad, (ok, m)
 
 
-def initial_scales(problem: Problem) -> dict:
+def initial_scales(problem: Problem, widths: tuple[int, int] = (1, 1)) -> dict:
     """Per-metric normalisation: batch mean over ok rollouts at the initial gains and eps_start
     (1 where that mean is zero or undefined, e.g. no saturation at the start; with
     ``tune.normalize = "joint"`` a per-joint metric's mean per joint, an array (n,)); with
     ``tune.limits``, each limit's references on the training and validation sets
-    (:func:`limit_references`, arrays under :func:`limit_key`)."""
-    theta0 = problem.initial_theta()
+    (:func:`limit_references`, arrays under :func:`limit_key`).  ``widths``: the rows of the
+    forward batches on the training and validation sets (:func:`forward_batch`; the method's, so
+    that this pass compiles nothing the run does not compile anyway)."""
     s = problem.settings
+    x0 = ravel_pytree(problem.initial_theta())[0][None]
     ones = {k: jnp.ones((), problem.dtype) for k in problem.weights}
-    run = jax.jit(functools.partial(batch_loss, problem), static_argnums=3)
-    _, (ok, m) = run(theta0, s.eps_start, ones, "train")
-    ok = np.asarray(ok)
+    _, _, ok, m = forward_batch(problem, x0, s.eps_start, ones, "train", widths[0])
+    ok, m = ok[0], {k: v[0] for k, v in m.items()}
     out = {}
     for k in problem.weights:
         v = np.asarray(m[k], np.float64)[ok]
@@ -273,11 +326,12 @@ def initial_scales(problem: Problem) -> dict:
             continue
         mean = float(v.mean()) if v.size else 0.0
         out[k] = mean if (math.isfinite(mean) and mean > 0) else 1.0
-    for which in ("train", "val"):
+    for which, width in (("train", widths[0]), ("val", widths[1])):
         if not s.limits or not problem.sets[which][1].shape[0]:
             continue
         if which != "train":  # the references are taken where the loss is used: the validation at eps_end
-            _, (ok, m) = run(theta0, s.eps_end, ones, which)
+            _, _, ok, m = forward_batch(problem, x0, s.eps_end, ones, which, width)
+            ok, m = ok[0], {k: v[0] for k, v in m.items()}
         for name, _ in s.limits:
             out[limit_key(name, which)] = limit_references(np.asarray(m[name]), np.asarray(ok), s.limit_ref)
     return out

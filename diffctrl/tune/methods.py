@@ -88,6 +88,10 @@ class Population(Method):
     def step_cost(problem: Problem) -> int:
         return dict(problem.settings.population)["size"] * problem.settings.batch
 
+    @staticmethod
+    def n_candidates(problem: Problem) -> int:
+        return dict(problem.settings.population)["size"]  # every member
+
     def __init__(self, problem: Problem, scales: dict, n_steps: int):
         super().__init__(problem, scales, n_steps)
         self.opts = dict(problem.settings.population)

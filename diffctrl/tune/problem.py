@@ -2,6 +2,7 @@
 parametrisation, the scenario batches (train / val / eval) and the loss weights."""
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import math
@@ -119,3 +120,24 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
                    spec=spec, sets=sets,
                    weights=dict(settings.weights), grad_mode=mode, dtype=dtype, maps=maps)
 
+
+
+# The programs jitted for a problem object (and the evaluation rows they gave), kept for the last
+# MEMO_PROBLEMS problems: a tuning run traces and compiles each of its loops once, a second run of
+# the same problem object (a resume, a notebook cell run again, compare --tuned) none.  Keyed by the
+# object (a problem ``_replace``d into another is another problem).
+MEMO_PROBLEMS = 4
+_MEMO: collections.OrderedDict = collections.OrderedDict()
+
+
+def memo(problem: Problem) -> dict:
+    """The memo (a dict) of this problem object: :mod:`diffctrl.tune.loss` and
+    :mod:`diffctrl.tune.evaluate` keep their jitted programs there."""
+    key = id(problem)
+    hit = _MEMO.get(key)
+    if hit is None or hit[0] is not problem:
+        hit = _MEMO[key] = (problem, {})
+        while len(_MEMO) > MEMO_PROBLEMS:
+            _MEMO.popitem(last=False)
+    _MEMO.move_to_end(key)
+    return hit[1]
