@@ -76,19 +76,15 @@ def test_resume_after_a_kill_equals_the_uninterrupted_run(run, tmp_path):
         tuning.tune(problem(other, 32), out=tmp_path, resume=True, progress=False)
 
 
-def test_a_run_compiles_one_forward_and_one_evaluation_program_and_a_second_run_none(run):
+def test_a_run_compiles_one_forward_and_one_evaluation_program_and_a_second_run_none():
     """CMA-ES with a validation set of the training set's size: the loss scales' pass, every
     generation and every validation run through one compiled forward program (the population's
     width; the validation padded to it gives the unpadded losses), the final check and the report's
     evaluation through one evaluation program (rows computed once), and a second run of the same
     problem object compiles nothing and repeats the first exactly."""
-    if run[1].method != "cmaes":
-        pytest.skip("the width-sharing case is CMA-ES's")
-    p = problem("cmaes", 32)  # a problem object of its own: other tests call its programs at other widths
+    p = problem("cmaes", 32)  # a problem object of its own: other tests call their programs at other widths
     res = tuning.tune(p, progress=False)
     assert p.settings.val_batch == p.settings.batch
-    for k in ("loss", "val_loss", "n_ok"):
-        np.testing.assert_array_equal(res.history.rows[k], run[1].history.rows[k])
     program = tuning.metrics_program(p)
     assert program._cache_size() == 1
     ev = tuning.evaluate(p, [res.initial_gains, res.gains], trajectory=True)

@@ -96,6 +96,20 @@ def make_fitness(problem: Problem, scales: dict):
     return fitness, unravel
 
 
+def memo_jit(problem: Problem, key: tuple, make):
+    """The jitted function ``make()`` of this problem object under ``key`` (made once: a second run
+    of the same problem, a resume, traces nothing again)."""
+    store = memo(problem)
+    if key not in store:
+        store[key] = make()
+    return store[key]
+
+
+def scales_key(scales: dict) -> tuple:
+    """The loss scales as a hashable key (a program that closes over them is kept per value)."""
+    return tuple((k, np.asarray(v).tobytes()) for k, v in sorted(scales.items()))
+
+
 def default_popsize(dim: int) -> int:
     """CMA-ES's default population, 4 + floor(3 ln dim)."""
     return 4 + int(math.floor(3 * math.log(dim)))

@@ -50,7 +50,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from diffctrl.config import ConfigError
-from diffctrl.tune.base import Method, make_fitness
+from diffctrl.tune.base import Method, make_fitness, memo_jit, scales_key
 from diffctrl.tune.loss import TRACKING, combine, limit_refs, rollout_residuals
 from diffctrl.tune.problem import Problem
 from diffctrl.tune.settings import LOSS_JUMP
@@ -142,7 +142,8 @@ class LM(Method):
         self.opts = o
         self.batch = problem.settings.batch
         self.cost = self.step_cost(problem)
-        self.normal = make_normal_equations(problem, self.scales, o["stride"])
+        self.normal = memo_jit(problem, ("lm", o["stride"], scales_key(self.scales)),
+                               lambda: make_normal_equations(problem, self.scales, o["stride"]))
         self.fitness, self.unravel = make_fitness(problem, self.scales)
         self.x0 = np.asarray(ravel_pytree(problem.initial_theta())[0], np.float64)
         self.dim = self.x0.size

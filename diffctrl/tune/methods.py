@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl.config import ConfigError
-from diffctrl.tune.base import Method, default_popsize, make_fitness, stack, take  # noqa: F401 (re-exported)
+from diffctrl.tune.base import Method, default_popsize, make_fitness, memo_jit, scales_key, stack, take  # noqa: F401 (re-exported)
 from diffctrl.tune.cmaes import CMAES
 from diffctrl.tune.lm import LM, CMAESLM
 from diffctrl.tune.optim import TuneState, init_state, make_optimizer, train_step
@@ -54,7 +54,8 @@ class Gradient(Method):
         super().__init__(problem, scales, n_steps)
         self.cost = self.step_cost(problem)
         self.p_eff, self.opt = _descent(problem, n_steps)  # the schedules (lr, eps) span the budget's steps
-        self._step = jax.jit(functools.partial(train_step, self.p_eff, self.opt, self.scales))
+        self._step = memo_jit(problem, ("gradient", n_steps, scales_key(self.scales)),
+                              lambda: jax.jit(functools.partial(train_step, self.p_eff, self.opt, self.scales)))
 
     def init(self, theta0: dict):
         self._template = init_state(self.opt, theta0)
@@ -98,7 +99,8 @@ class Population(Method):
         self.size = self.opts["size"]
         self.cost = self.step_cost(problem)
         self.p_eff, self.opt = _descent(problem, n_steps)
-        self._step = jax.jit(jax.vmap(functools.partial(train_step, self.p_eff, self.opt, self.scales)))
+        self._step = memo_jit(problem, ("population", n_steps, scales_key(self.scales)),
+                              lambda: jax.jit(jax.vmap(functools.partial(train_step, self.p_eff, self.opt, self.scales))))
 
     def init(self, theta0: dict):
         rng = np.random.default_rng(self.opts["seed"])
