@@ -66,6 +66,15 @@ class Floquet:
         """1 − max |μ|^(1/N) (> 0: stable), comparable with an equilibrium's margin."""
         return float(-np.expm1(self.log_abs[0] / self.n_steps))
 
+    @classmethod
+    def from_matrix(cls, phi, *, start: int, n_steps: int, dt: float, names, log_scale: float = 0.0) -> "Floquet":
+        """The multipliers of a monodromy matrix ``phi`` (times e^log_scale) over ``n_steps``
+        steps of ``dt`` from step ``start``, e.g. :func:`period_jacobian`'s; a non-finite ``phi``
+        (a diverged run) gives ln |μ| = +inf, margin −inf."""
+        log_abs, angle = _spectrum(np.asarray(phi), float(log_scale))
+        return cls(start=start, n_steps=n_steps, period=n_steps * dt, log_abs=log_abs, angle=angle,
+                   names=tuple(names))
+
 
 def _spectrum(M: np.ndarray, log_scale: float = 0.0):
     """(ln |λ_i| + log_scale, arg λ_i), largest first; a non-finite M (the run diverged) gives
@@ -94,6 +103,34 @@ def monodromy(loop: core.Loop, params: core.LoopParams, start: int, n_steps: int
     log_abs, angle = _spectrum(np.asarray(phi), float(log_scale))
     return Floquet(start=start, n_steps=n_steps, period=n_steps * loop.config.dt, log_abs=log_abs,
                    angle=angle, names=lay.names)
+
+
+def period_jacobian(loop: core.Loop, params: core.LoopParams, carry, start, n_steps: int, *,
+                    lay: linear.StateLayout | None = None, key=None):
+    """``(Phi, carry_end)``: the Jacobian Phi = ∂x_{start+n}/∂x_start of the loop's map over the
+    ``n_steps`` steps start .. start + n − 1 from ``carry`` (x: the state vector of
+    :func:`diffctrl.linear.layout`; the leaves outside x, constants and clocks, come from
+    ``carry``), and the carry after those steps.
+
+    Where the loop is n-periodic about ``carry`` (a multi-rate loop's sampling period,
+    n = ``run.sample_every``, about a state at rest on a held reference, or n steps of a periodic
+    orbit) Phi is the monodromy and its eigenvalues the multipliers
+    (:meth:`Floquet.from_matrix`).  One ``jax.jacfwd`` of the n-step scan (d tangents, the
+    primal carried once, no rescaling: for short periods; :func:`monodromy` rescales every
+    step for long ones).  Pure and traceable in ``params``, ``carry`` and ``start``: jit and
+    vmap apply (e.g. over gain values: one compile for all).  ``lay``: the layout, when the
+    caller has it (``layout`` traces the step once)."""
+    lay = linear.layout(loop, params) if lay is None else lay
+    start = jnp.asarray(start, jnp.int32)
+
+    def G(x):
+        c = lay.unpack(x, carry)
+        c = jax.lax.scan(lambda c, k: (core.step(loop, params, c, k, key=key)[0], None), c,
+                         start + jnp.arange(n_steps, dtype=jnp.int32))[0]
+        return lay.pack(c), c
+
+    phi, end = jax.jacfwd(G, has_aux=True)(lay.pack(carry))
+    return phi, end
 
 
 @functools.lru_cache(maxsize=16)

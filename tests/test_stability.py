@@ -138,3 +138,33 @@ def test_lyapunov_exponent_is_the_floquet_exponent_and_differentiable():
     assert abs(float(value) / fl.exponents[0] - 1) <= 0.01, (float(value), fl.exponents[0])
     fd = (float(dlyap(K + h, 0.0)[0]) - float(dlyap(K - h, 0.0)[0])) / (2 * h)
     assert abs(float(slope) / fd - 1) <= 0.01, (float(slope), fd)
+
+
+def test_period_jacobian_of_a_multi_rate_loop_is_the_product_of_its_step_jacobians():
+    """The paper loop sampled every 4th step (implicit observer, float64): the Jacobian of the
+    4-step map from a sample step is A_{k+3} A_{k+2} A_{k+1} A_k of diffctrl.linear (each step's
+    own jacfwd), its carry is the rollout's, and vmap over a gain gives each gain's own Jacobian."""
+    from diffctrl import linear
+
+    S, k = 4, 40
+    sim = config.load(None, RUN + ["run.sample_every=4", "run.horizon=0.2", "run.steady_start=0.1"])
+    loop, lay = sim.loop, linear.layout(sim.loop, sim.params)
+    carry = linear.run_to(loop, sim.params, k)
+    phi, end = jax.jit(lambda p, c: stability.period_jacobian(loop, p, c, k, S, lay=lay))(sim.params, carry)
+    lin = linear.linearize(loop, sim.params, list(range(k, k + S)), inputs=())
+    prod = lin.A[3] @ lin.A[2] @ lin.A[1] @ lin.A[0]
+    assert np.linalg.norm(prod) > 1.0  # a real product, not a zero matrix
+    np.testing.assert_allclose(np.asarray(phi), prod, rtol=0, atol=1e-9 * np.abs(prod).max())
+    np.testing.assert_allclose(np.asarray(lay.pack(end)), np.asarray(lay.pack(linear.run_to(loop, sim.params, k + S))),
+                               rtol=1e-12, atol=1e-12)
+    build = config.param_builder(sim.config, ["controller.K"])
+    Ks = jnp.asarray([[5.0, 5.0], [20.0, 10.0]])
+    batch = jax.jit(jax.vmap(lambda K: stability.period_jacobian(
+        loop, build({"controller.K": K}), linear.run_to(loop, build({"controller.K": K}), k), k, S, lay=lay)[0]))(Ks)
+    for K, phi_K in zip(Ks, np.asarray(batch)):
+        p = build({"controller.K": K})
+        one = stability.period_jacobian(loop, p, linear.run_to(loop, p, k), k, S, lay=lay)[0]
+        np.testing.assert_allclose(phi_K, np.asarray(one), rtol=1e-10, atol=1e-12)
+    assert not np.allclose(np.asarray(batch[0]), np.asarray(batch[1]))  # the gain moves the map
+    fl = stability.Floquet.from_matrix(phi, start=k, n_steps=S, dt=loop.config.dt, names=lay.names)
+    assert np.exp(fl.log_abs[0]) == pytest.approx(np.abs(np.linalg.eigvals(prod)).max(), rel=1e-8)
