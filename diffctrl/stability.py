@@ -135,23 +135,30 @@ def period_jacobian(loop: core.Loop, params: core.LoopParams, carry, start, n_st
 
 @functools.lru_cache(maxsize=16)
 def _monodromy_jit(loop, lay, start, n_steps):
+    """One scan over steps 0 .. start + n − 1 whose body is the jacfwd'd step (the carry its
+    primal): the start-up runs through the same body, its Jacobians left out of the product.
+    This compiles the step once, in its Jacobian form; a separate scan of the plain step to
+    ``start`` (a third of the compile on the 2-DOF paper case) cost more compile than the
+    start-up's unused Jacobians cost run time (docs/analysis.md, "Cost")."""
     def run(params, key):
-        f = linear.step_map(loop, params, lay, (), key)
-        carry = linear.run_to(loop, params, start, key=key)
+        carry = core.init_carry(loop, params)
         x = lay.pack(carry)
-        w = jnp.zeros((0,), x.dtype)
+
+        def step(c, k, x_):  # the next state vector, and the next carry as the aux (its primal)
+            new, _ = core.step(loop, params, lay.unpack(x_, c), k, key=key)
+            return lay.pack(new), new
 
         def body(state, k):
             c, phi, log_scale = state
-            J = jax.jacfwd(lambda x_: f(c, k, x_, w)[0])(lay.pack(c))
-            phi = J @ phi
+            J, new = jax.jacfwd(lambda x_: step(c, k, x_), has_aux=True)(lay.pack(c))
+            on = k >= start  # before the window: the start-up, phi stays I
+            phi = jnp.where(on, J @ phi, phi)
             s = jnp.max(jnp.abs(phi))
-            s = jnp.where(s > 0, s, 1.0)
-            new, _ = core.step(loop, params, c, k, key=key)
+            s = jnp.where(on & (s > 0), s, 1.0)
             return (new, phi / s, log_scale + jnp.log(s)), None
 
         init = (carry, jnp.eye(x.size, dtype=x.dtype), jnp.zeros((), x.dtype))
-        (_, phi, log_scale), _ = jax.lax.scan(body, init, jnp.arange(start, start + n_steps, dtype=jnp.int32))
+        (_, phi, log_scale), _ = jax.lax.scan(body, init, jnp.arange(0, start + n_steps, dtype=jnp.int32))
         return phi, log_scale
 
     return jax.jit(run)

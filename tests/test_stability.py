@@ -168,3 +168,24 @@ def test_period_jacobian_of_a_multi_rate_loop_is_the_product_of_its_step_jacobia
     assert not np.allclose(np.asarray(batch[0]), np.asarray(batch[1]))  # the gain moves the map
     fl = stability.Floquet.from_matrix(phi, start=k, n_steps=S, dt=loop.config.dt, names=lay.names)
     assert np.exp(fl.log_abs[0]) == pytest.approx(np.abs(np.linalg.eigvals(prod)).max(), rel=1e-8)
+
+
+def test_monodromy_is_the_product_of_the_step_jacobians_along_the_moving_loop():
+    """The paper loop (moving reference, disturbance, implicit observer; float64) over 40 steps of
+    its transient: monodromy's rescaled product (one jacfwd per step, the carry its primal) has
+    the multipliers of the product of linearize's A_k (each step's own jacfwd from the rollout's
+    carries)."""
+    from diffctrl import linear
+
+    k, n = 300, 40
+    sim = config.load(None, RUN + ["run.horizon=1.0", "run.steady_start=0.5"])
+    fl = stability.monodromy(sim.loop, sim.params, k, n)
+    A = linear.linearize(sim.loop, sim.params, list(range(k, k + n)), inputs=()).A
+    prod = np.eye(A.shape[1])
+    for a in A:
+        prod = a @ prod
+    lam = np.linalg.eigvals(prod)
+    lam = lam[np.argsort(-np.abs(lam), kind="stable")]
+    assert 1e-3 < abs(lam[0]) < 1  # a contracting, non-trivial product
+    np.testing.assert_allclose(fl.log_abs[:4], np.log(np.abs(lam[:4])), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.abs(fl.angle[:4]), np.abs(np.angle(lam[:4])), rtol=0, atol=1e-6)
