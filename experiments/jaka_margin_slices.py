@@ -19,8 +19,10 @@ K) times each factor (the others at diffctrl/configs/jaka_paper.toml's values, 1
 
 Cases (--cases): ``implicit`` (observer.discretization = "implicit", the configs' timing,
 aligned = false), ``smooth`` (the explicit observer with sgn -> tanh(x/eps), eps = 0.2 s: the
-form the gradient tuner trains the JAKA on, diffctrl.tune.loss.smoothing's floor), ``paper``
-(rollout only).
+value docs/jaka.md gives for the tuner's training loop), ``paper`` (rollout only), and
+``smooth_tuner`` (not in the default: the smoothed observer with the eps the tuner actually
+uses, per variant: max(0.2 s, EPS_FLOOR dt S max(l1, l2, l3)) = 0.335 s at the config's
+l2 = 3.354, diffctrl.tune.loss.smoothing).
 
     PYTHONPATH=. python experiments/jaka_margin_slices.py [--cases implicit,smooth,paper]
         [--fields F,...] [--factors 0.25 0.5 2 4] [--out experiments/results/jaka_margin_slices] [--smoke]
@@ -61,7 +63,22 @@ CASES = {  # name -> (overrides of jaka_paper.toml, linearised?)
     "implicit": (["observer.discretization='implicit'"], True),
     "smooth": (["observer.smooth=true", "observer.eps=0.2"], True),
     "paper": ([], False),
+    "smooth_tuner": (["observer.smooth=true"], True),  # eps per variant: tuner_eps
 }
+TUNER_EPS = {"smooth_tuner"}  # observer.eps = the tuner's: max(eps_start 0.2 s, EPS_FLOOR dt S max(l1, l2, l3))
+
+
+def tuner_eps(sim_config, values):
+    """diffctrl.tune.loss.smoothing's eps for each variant's l1, l2, l3 (tune_jaka.toml: eps_start =
+    eps_end = 0.2 s; the floor EPS_FLOOR dt S max(l) is 0.335 s at jaka_paper.toml's l2 = 3.354)."""
+    from diffctrl.tune.settings import EPS_FLOOR
+
+    run = sim_config["run"]
+    ls = [np.max(np.reshape(values[f"observer.{k}"], (len(values[f"observer.{k}"]), -1)), axis=1)
+          if f"observer.{k}" in values else np.full(len(next(iter(values.values()))),
+                                                     np.max(config.get_field(sim_config, f"observer.{k}")))
+          for k in ("l1", "l2", "l3")]
+    return np.maximum(0.2, EPS_FLOOR * run["dt"] * run["sample_every"] * np.max(np.stack(ls), axis=0))
 
 
 def variants(sim_config, fields, factors):
@@ -72,15 +89,17 @@ def variants(sim_config, fields, factors):
     return rows, values
 
 
-def margins(overrides, fields, factors):
+def margins(overrides, fields, factors, eps=False):
     """Per variant: max|mu| over one sampling period, the per-step radius, the residual of the
     rest state and the three states with the largest share of the top mode."""
     from jaka_stability import fixed_point, held_case
 
     sim, S, q_star = held_case(overrides)
     lay = linear.layout(sim.loop, sim.params)
-    build = config.param_builder(sim.config, list(fields))
     rows, values = variants(sim.config, fields, factors)
+    if eps:
+        values = {**values, "observer.eps": tuner_eps(sim.config, values)}
+    build = config.param_builder(sim.config, list(values))
     use_ndo = sim.config["observer"]["use_ndo"]
 
     def one(g):
@@ -106,21 +125,25 @@ def margins(overrides, fields, factors):
     return out, {"state_dim": lay.dim, "sample_every": S, "q_star": q_star, "seconds_with_compile": wall}
 
 
-def rollouts(overrides, fields, factors, horizon=None):
+def rollouts(overrides, fields, factors, horizon=None, eps=False):
     """Per variant: the full case's status and steady mean |e| (deg) per joint."""
     extra = [f"run.horizon={horizon!r}", f"run.steady_start={horizon / 2!r}"] if horizon else []
     sim = config.load(config.packaged_config("jaka_paper.toml"), overrides + extra)
-    build = config.param_builder(sim.config, list(fields))
     rows, values = variants(sim.config, fields, factors)
+    if eps:
+        values = {**values, "observer.eps": tuner_eps(sim.config, values)}
+    build = config.param_builder(sim.config, list(values))
     dtype = jnp.dtype(sim.config["run"]["dtype"])
     t0 = time.perf_counter()
     m = jax.block_until_ready(jax.jit(jax.vmap(lambda g: core.rollout(sim.loop, build(g)).metrics))(
         {f: jnp.asarray(v, dtype) for f, v in values.items()}))
     wall = time.perf_counter() - t0
     status, mae = np.asarray(m["status"]), np.asarray(m["mae_steady_deg"])
+    eps_v = np.asarray(values["observer.eps"]) if eps else [None] * len(rows)
     return [{"field": f, "factor": x, "status": metrics.STATUS_NAMES[int(s)], "mae_steady_deg": e.tolist(),
-             "worst_deg": float(np.max(e)) if np.all(np.isfinite(e)) else None}
-            for (f, x), s, e in zip(rows, status, mae)], {"seconds_with_compile": wall,
+             "worst_deg": float(np.max(e)) if np.all(np.isfinite(e)) else None,
+             **({"eps": float(ev)} if ev is not None else {})}
+            for (f, x), s, e, ev in zip(rows, status, mae, eps_v)], {"seconds_with_compile": wall,
                                                           "horizon": sim.config["run"]["horizon"]}
 
 
@@ -194,7 +217,7 @@ def figure(results, fields, factors, path):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of {list(CASES)}")
+    ap.add_argument("--cases", default="implicit,smooth,paper", help=f"comma-separated, of {list(CASES)}")
     ap.add_argument("--fields", default=",".join(FIELDS), help="comma-separated config fields (tuned gains)")
     ap.add_argument("--factors", type=float, nargs="+", default=list(FACTORS), help="factors besides 1")
     ap.add_argument("--out", default=None, help="folder (default experiments/results/jaka_margin_slices)")
@@ -217,14 +240,14 @@ def main(argv=None) -> int:
     out = Path(args.out or ("/tmp/jaka_margin_slices_smoke" if args.smoke else ROOT / "experiments/results/jaka_margin_slices"))
     rows, info = [], {}
     for case in cases:  # the rollouts first, in the configs' float32 (x64 off)
-        r, info[f"{case}/rollout"] = rollouts(CASES[case][0], fields, factors, horizon)
+        r, info[f"{case}/rollout"] = rollouts(CASES[case][0], fields, factors, horizon, case in TUNER_EPS)
         rows += [{"case": case, "overrides": CASES[case][0], **x} for x in r]
         print(f"{case}: rollouts in {info[f'{case}/rollout']['seconds_with_compile']:.0f} s", flush=True)
     jax.config.update("jax_enable_x64", True)  # the margins in float64 (held_case)
     margin_rows = {}
     for case in cases:
         if CASES[case][1]:
-            m, info[f"{case}/margin"] = margins(CASES[case][0], fields, factors)
+            m, info[f"{case}/margin"] = margins(CASES[case][0], fields, factors, case in TUNER_EPS)
             margin_rows.update({(case, x["field"], x["factor"]): x for x in m})
             print(f"{case}: margins of {len(m)} variants in {info[f'{case}/margin']['seconds_with_compile']:.0f} s "
                   f"(d = {info[f'{case}/margin']['state_dim']})", flush=True)
