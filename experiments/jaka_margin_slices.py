@@ -151,7 +151,8 @@ def cell(row) -> str:
     """One table cell: max|mu| (margin sign) / the rollout's status and worst steady error."""
     parts = []
     if "max_abs_mu" in row:
-        parts.append(f"{row['max_abs_mu']:.3g}")
+        mu = row["max_abs_mu"]
+        parts.append(f"{mu:.4f}" if abs(mu - 1) < 0.05 else f"{mu:.3g}")  # near 1: the margin's digits
     if "status" in row:
         st = row["status"]
         parts.append(f"{row['worst_deg']:.3g}°" if st == "ok" else ("div." if st == "non-finite" else st))
@@ -181,9 +182,10 @@ def figure(results, fields, factors, path):
     import matplotlib.pyplot as plt
 
     lin = [c for c in results if results[c]["margin"]]
-    fig, axes = plt.subplots(1, max(len(lin), 1), figsize=(6.2 * max(len(lin), 1), 4.6), squeeze=False)
+    only = [c for c in results if not results[c]["margin"]]  # rolled out only: a status grid
+    n = max(len(lin) + len(only), 1)
+    fig, axes = plt.subplots(1, n, figsize=(6.0 * n, 4.8), squeeze=False)
     cols = sorted(set(factors) | {1.0})
-    paper = results.get("paper", {"rollout": {}})["rollout"]
     for ax, case in zip(axes[0], lin):
         res = results[case]
         for i, f in enumerate(fields):
@@ -204,13 +206,26 @@ def figure(results, fields, factors, path):
         ax.set_yscale("log")
         ax.set_xlabel("gain × jaka_paper.toml's value")
         ax.set_ylabel("max |μ| over one 20 Hz sampling period")
-        ax.set_title(f"{case}: filled = rollout ok, × = diverges, □ other")
+        ax.set_title(f"{case}: ● rollout ok, × diverges, □ finite, not ok", fontsize=10)
         ax.legend(fontsize=7, ncol=2)
-    if paper:
-        bad = [f"{(k[0] or 'config').split('.')[-1]}×{k[1]:g}" for k, r in paper.items() if r["status"] != "ok"]
-        fig.text(0.01, 0.01, "paper config (sign-driven explicit observer, not linearisable): rollout not ok at "
-                 + (", ".join(bad) if bad else "none"), fontsize=7)
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    for ax, case in zip(axes[0][len(lin):], only):
+        res = results[case]["rollout"]
+        code = {"ok": 0, "non-finite": 2}
+        grid = np.full((len(fields), len(cols)), np.nan)
+        for i, f in enumerate(fields):
+            for j, x in enumerate(cols):
+                r = res.get((None if x == 1.0 else f, x))
+                if r:
+                    grid[i, j] = code.get(r["status"], 1)
+                    ax.text(j, i, f"{r['worst_deg']:.2f}°" if r["status"] == "ok" else
+                            ("div." if r["status"] == "non-finite" else r["status"].replace(" ", "\n")),
+                            ha="center", va="center", fontsize=7)
+        ax.imshow(grid, cmap=matplotlib.colors.ListedColormap(["#9fd89f", "#f4c67a", "#f08a8a"]), vmin=0, vmax=2,
+                  aspect="auto")
+        ax.set_xticks(range(len(cols)), [f"×{x:g}" for x in cols])
+        ax.set_yticks(range(len(fields)), [f.split(".")[1] for f in fields])
+        ax.set_title(f"{case} (sign-driven, no linearisation): rollout, worst steady mean |e|", fontsize=10)
+    fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
