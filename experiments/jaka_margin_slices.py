@@ -125,7 +125,7 @@ def margins(overrides, fields, factors, eps=False):
     return out, {"state_dim": lay.dim, "sample_every": S, "q_star": q_star, "seconds_with_compile": wall}
 
 
-def rollouts(overrides, fields, factors, horizon=None, eps=False):
+def rollouts(overrides, fields, factors, horizon=None, eps=False, lyapunov=False):
     """Per variant: the full case's status and steady mean |e| (deg) per joint."""
     extra = [f"run.horizon={horizon!r}", f"run.steady_start={horizon / 2!r}"] if horizon else []
     sim = config.load(config.packaged_config("jaka_paper.toml"), overrides + extra)
@@ -139,11 +139,20 @@ def rollouts(overrides, fields, factors, horizon=None, eps=False):
         {f: jnp.asarray(v, dtype) for f, v in values.items()}))
     wall = time.perf_counter() - t0
     status, mae = np.asarray(m["status"]), np.asarray(m["mae_steady_deg"])
+    lyap = [None] * len(rows)
+    if lyapunov:  # the moving loop's own local stability: the steady window's largest FTLE (1/s)
+        start = int(round(sim.config["run"]["steady_start"] / sim.loop.config.dt))
+        n = sim.loop.config.n_steps - start
+        lyap = np.asarray(jax.block_until_ready(jax.jit(jax.vmap(
+            lambda g: stability.lyapunov_exponent(sim.loop, build(g), start, n)))(
+            {f: jnp.asarray(v, dtype) for f, v in values.items()}))).tolist()
+        wall = time.perf_counter() - t0
     eps_v = np.asarray(values["observer.eps"]) if eps else [None] * len(rows)
     return [{"field": f, "factor": x, "status": metrics.STATUS_NAMES[int(s)], "mae_steady_deg": e.tolist(),
              "worst_deg": float(np.max(e)) if np.all(np.isfinite(e)) else None,
-             **({"eps": float(ev)} if ev is not None else {})}
-            for (f, x), s, e, ev in zip(rows, status, mae, eps_v)], {"seconds_with_compile": wall,
+             **({"eps": float(ev)} if ev is not None else {}),
+             **({"lyapunov_steady": ly} if lyapunov else {})}
+            for (f, x), s, e, ev, ly in zip(rows, status, mae, eps_v, lyap)], {"seconds_with_compile": wall,
                                                           "horizon": sim.config["run"]["horizon"]}
 
 
@@ -156,6 +165,9 @@ def cell(row) -> str:
     if "status" in row:
         st = row["status"]
         parts.append(f"{row['worst_deg']:.3g}°" if st == "ok" else ("div." if st == "non-finite" else st))
+    if row.get("lyapunov_steady", "-") != "-":  # null: the run diverged
+        ly = row["lyapunov_steady"]
+        parts.append("λ NaN" if ly is None else f"λ {ly:+.2f}/s")
     return " / ".join(parts)
 
 
@@ -237,6 +249,9 @@ def main(argv=None) -> int:
     ap.add_argument("--factors", type=float, nargs="+", default=list(FACTORS), help="factors besides 1")
     ap.add_argument("--out", default=None, help="folder (default experiments/results/jaka_margin_slices)")
     ap.add_argument("--smoke", action="store_true", help="implicit case, K x 2, 0.5 s rollouts (compiles as long)")
+    ap.add_argument("--lyapunov", action="store_true",
+                    help="also the rollout's steady-window Lyapunov exponent (stability.lyapunov_exponent, 1/s; "
+                         "linearisable cases only): the moving loop's local stability")
     ap.add_argument("--replot", metavar="SLICES_JSON", help="only the table and the figure from a slices.json")
     args = ap.parse_args(argv)
     if args.replot:
@@ -255,7 +270,8 @@ def main(argv=None) -> int:
     out = Path(args.out or ("/tmp/jaka_margin_slices_smoke" if args.smoke else ROOT / "experiments/results/jaka_margin_slices"))
     rows, info = [], {}
     for case in cases:  # the rollouts first, in the configs' float32 (x64 off)
-        r, info[f"{case}/rollout"] = rollouts(CASES[case][0], fields, factors, horizon, case in TUNER_EPS)
+        r, info[f"{case}/rollout"] = rollouts(CASES[case][0], fields, factors, horizon, case in TUNER_EPS,
+                                              args.lyapunov and CASES[case][1])
         rows += [{"case": case, "overrides": CASES[case][0], **x} for x in r]
         print(f"{case}: rollouts in {info[f'{case}/rollout']['seconds_with_compile']:.0f} s", flush=True)
     jax.config.update("jax_enable_x64", True)  # the margins in float64 (held_case)
