@@ -22,7 +22,8 @@ COMPONENTS = [p for p in COMPONENTS if p.name != "__init__.py"]
 LOOP_TYPES = {"diffctrl.core", "diffctrl.spec", "diffctrl.errors", "diffctrl.metrics", "diffctrl.timebase",
               "diffctrl.plants.common"}
 FAMILY = {"plants": {"diffctrl.disturbances"}, "controllers": {"diffctrl.controllers.common"},
-          "observers": {"diffctrl.observers.levant", "diffctrl.observers.levant_implicit", "diffctrl.observers.ndo"}}
+          "observers": {"diffctrl.observers.levant", "diffctrl.observers.levant_implicit", "diffctrl.observers.ndo",
+                        "diffctrl.observers.kalman"}}
 
 
 def module_name(path: Path) -> str:

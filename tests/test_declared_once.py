@@ -115,7 +115,7 @@ def test_a_field_cannot_be_declared_twice_in_a_config_class():
 def test_a_config_class_checks_choices_and_bounds_of_its_fields():
     from diffctrl.observers import hybrid
 
-    with pytest.raises(ValueError, match="HybridConfig.discretization must be one of explicit, implicit, got 'x'"):
+    with pytest.raises(ValueError, match="HybridConfig.discretization must be one of explicit, implicit, kalman, got 'x'"):
         hybrid.HybridConfig(dt=1e-3, discretization="x")
     fields = {"rows": spec.Field("int", 4, gt=0)}
     Rows = spec.config_class(fields)(type("Rows", (), {}))

@@ -24,6 +24,13 @@ the step by one: the state is the estimate at t_{k−1}, and step k
 3. outputs the estimates at t_k, which already use y_k (``aligned=False``: their one-step
    Taylor prediction for t_{k+1}).
 
+``discretization="kalman"`` (:mod:`diffctrl.observers.kalman`, Eq. (K1)–(K8)) replaces both the
+differentiator and the NDO by one multi-rate Kalman filter on [q, q̇, d] per joint, its gain the
+steady-state gain of the *sampled* system (designed for the sampling period), with the implicit
+form's timing (state at t_{k−1}; the estimate at t_k uses y_k); it reads ``kf_order``, ``kf_q``,
+``kf_r``, ``aligned``, ``model_input``, ``use_ndo`` (false: d̂ = 0 to the controller) and none of
+the Levant/NDO gains.
+
 ``ndo_discretization`` picks the NDO step of Eq. (19): "euler", "implicit" or "exact"
 (:mod:`diffctrl.observers.ndo`).  ``smooth`` applies to the explicit form only.
 """
@@ -34,17 +41,18 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from diffctrl.core import Component, ObserverOutput
-from diffctrl.observers import levant, levant_implicit, ndo
+from diffctrl.observers import kalman, levant, levant_implicit, ndo
 from diffctrl.plants.common import RigidBodyModel, solve_spd
 from diffctrl.spec import Field, Kind, config_class
 
 
-DISCRETIZATIONS = ("explicit", "implicit")  # the state observer's time stepping
+DISCRETIZATIONS = ("explicit", "implicit", "kalman")  # the state observer's time stepping
 
 
 class HybridParams(NamedTuple):
     levant: levant.LevantParams
     ndo: ndo.NDOParams
+    kalman: kalman.KalmanParams  # read by discretization = "kalman" only
     model: Any  # nominal model params (what the observer believes about the arm)
 
 
@@ -71,8 +79,17 @@ FIELDS = {
     "eps": Field("float", 1e-2, gt=0, param="levant.eps", unit="s", doc="smoothing time scale, smooth = true only"),
     "aligned": Field("bool", True, doc="controller gets the estimate at t_k (false: the prediction for t_k+1)"),
     "discretization": Field("str", "explicit", choices=DISCRETIZATIONS,
-                            doc="state observer: explicit (Livne-Levant Euler) or implicit (chattering-free; smooth ignored)"),
+                            doc="state observer: explicit (Livne-Levant Euler), implicit (chattering-free; smooth "
+                                "ignored) or kalman (multi-rate Kalman filter on [q, qd, d], gain designed for the "
+                                "sampling period; replaces the NDO too)"),
     "ndo_discretization": Field("str", "euler", choices=ndo.DISCRETIZATIONS, doc="NDO Eq. (19) step"),
+    # discretization = "kalman" (diffctrl/observers/kalman.py); bandwidth ~ (kf_q / kf_r^2)^(1/(2 kf_order + 4)) rad/s
+    "kf_order": Field("int", 1, ge=1, le=2, doc="kalman: disturbance model (K2), 1 random walk (d' = w) or "
+                                                "2 integrated random walk (d'' = w)"),
+    "kf_q": Field("vec", 1.0, gt=0, le=1e12, param="kalman.q", unit="rad^2/s^(2 kf_order + 3)",
+                  doc="kalman: intensity of the disturbance's driving noise w (K2)"),
+    "kf_r": Field("vec", 1e-4, gt=0, le=1.0, param="kalman.r", unit="rad",
+                  doc="kalman: standard deviation of the position measurement noise (K3)"),
 }
 
 
@@ -88,6 +105,8 @@ class HybridConfig:
 def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:
     if cfg.discretization == "implicit":
         return _make_implicit(cfg, model)
+    if cfg.discretization == "kalman":
+        return _make_kalman(cfg, model)
     ndo_step = ndo.make_step(cfg.ndo_discretization)
     lcfg = levant.LevantConfig(dt=cfg.dt, smooth=cfg.smooth, sample_every=cfg.sample_every)
 
@@ -141,6 +160,28 @@ def _make_implicit(cfg: HybridConfig, model: RigidBodyModel) -> Component:
             out = ObserverOutput(q_hat=q1 + h * qd1 + 0.5 * h * h * qdd1, qd_hat=qd1 + h * qdd1,
                                  qdd_hat=qdd1, d_hat=d1, f=f)
         return HybridState(levant=ls, ndo=ns), out
+
+    return Component(init, step)
+
+
+def _make_kalman(cfg: HybridConfig, model: RigidBodyModel) -> Component:
+    """The multi-rate Kalman observer (:mod:`diffctrl.observers.kalman`, timing in its docstring)."""
+    h, S, dim = cfg.dt, cfg.sample_every, cfg.kf_order + 2
+
+    def init(params: HybridParams, y0) -> kalman.KalmanState:
+        return kalman.init(y0, cfg.kf_order)
+
+    def step(params: HybridParams, state: kalman.KalmanState, inputs):
+        x = state.x  # the estimate at t_{k-1}
+        q_hat, qd_hat = x[:, 0], x[:, 1]
+        M0, Cqd, G0 = model.terms(params.model, q_hat, qd_hat, qd_hat)
+        f = solve_spd(M0, inputs.tau - Cqd - G0) if cfg.model_input else jnp.zeros_like(q_hat)  # (K1), τ_{k-1}
+        K = kalman.steady_gain(params.kalman, S * h, dim)  # (K5)-(K8), for the sampling period
+        x = kalman.correct(K, kalman.predict(h, x, f), inputs.y, inputs.fresh)  # (K4), (K5): the estimate at t_k
+        out_x = x if cfg.aligned else kalman.predict(h, x, f)  # aligned = false: the prediction for t_{k+1}
+        d = out_x[:, 2] if cfg.use_ndo else jnp.zeros_like(f)
+        out = ObserverOutput(q_hat=out_x[:, 0], qd_hat=out_x[:, 1], qdd_hat=f + out_x[:, 2], d_hat=d, f=f)
+        return kalman.KalmanState(x=x), out
 
     return Component(init, step)
 
