@@ -23,7 +23,8 @@ a unit row, so G − I is singular.)  Printed per case: the per-step radius
 max|mu|^(1/S), the largest multipliers with their modulus, angle (rad per period) and the states
 with the largest share of the eigenvector.
 
-The explicit observer is not analysed this way: its sign terms linearise to zero at the fixed
+The Kalman observer (``observer.discretization = "kalman"``) is analysed at its rest state
+x̂ = [q*, 0, −f(, 0)] (q̂̈ = f + d̂ = 0).  The explicit observer is not analysed this way: its sign terms linearise to zero at the fixed
 point (sgn'(0) = 0, the double-where |x|^p), which leaves an open-loop model predictor with
 multipliers 1, a statement about the linearisation, not the loop.
 
@@ -56,9 +57,11 @@ from diffctrl import config, core, io, linear, timebase  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NEWTON = 2  # Newton steps on G(x) − x from the rest state
+KALMAN = ["observer.discretization='kalman'", "observer.aligned=true", "observer.kf_order=2", "observer.kf_q=1e4"]
 CASES = {  # name -> overrides of jaka_paper.toml
     "implicit": ["observer.discretization='implicit'"],
     "implicit_aligned": ["observer.discretization='implicit'", "observer.aligned=true"],
+    "kalman": KALMAN,  # issue 27, item 3: the multi-rate Kalman observer at t_k (diffctrl/observers/kalman.py)
 }
 
 
@@ -94,6 +97,13 @@ def fixed_point(loop, params, c0, q_star, k: int, use_ndo: bool = True):
     time = timebase.at_step(k, loop.config.dt, dtype)
     acc = lambda tau: loop.plant.step(params.plant, plant, core.PlantInput(tau=tau, t=time))[1].qdd
     tau = -jnp.linalg.solve(jax.jacfwd(acc)(zero), acc(zero))
+    if not hasattr(c0.observer, "levant"):  # the Kalman observer: x = [q*, 0, d̂ = −f (, 0)]
+        x = jnp.zeros_like(c0.observer.x).at[:, 0].set(q)
+        obs = c0.observer._replace(x=x)
+        f = loop.observer.step(params.observer, obs, core.ObserverInput(y=q, tau=tau, fresh=jnp.ones((), dtype)))[1].f
+        obs = obs._replace(x=x.at[:, 2].set(-f))
+        return c0._replace(plant=plant, observer=obs, y_held=q, tau_model=tau,
+                           cmd_pending=tau if loop.config.delay else None)
     lev = c0.observer.levant._replace(z0=q, z1=zero, z2=zero)
     implicit = hasattr(lev, "z0c")
     if implicit:

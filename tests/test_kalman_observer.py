@@ -194,3 +194,16 @@ def test_vmap_over_kf_q_matches_a_loop_in_each_dtype(dtype):
     np.testing.assert_allclose(batched, looped, rtol=tol)
     assert np.all(np.isfinite(batched)) and batched.max() < 1.0  # tracks (deg), no divergence at 20 Hz
     assert batched.dtype == np.dtype(dtype)
+
+
+def test_jaka_kf_config_is_the_paper_config_but_its_observer():
+    import tomllib
+
+    from diffctrl.jobs import reproduce
+
+    assert reproduce.CASES["jaka_kf"] == "jaka_paper_kf.toml"
+    paper, kf = (tomllib.loads(config.packaged_config(n).read_text()) for n in ("jaka_paper.toml", "jaka_paper_kf.toml"))
+    assert {k: v for k, v in paper.items() if k != "observer"} == {k: v for k, v in kf.items() if k != "observer"}
+    assert kf["observer"]["discretization"] == "kalman" and kf["observer"]["aligned"] is True
+    assert {k: v for k, v in kf["observer"].items() if not k.startswith("kf_")} == {
+        **paper["observer"], "discretization": "kalman", "aligned": True}

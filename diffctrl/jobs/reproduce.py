@@ -5,6 +5,7 @@
 * ``jaka``: the JAKA Zu 7 experiment of section 4.2 in MJX at the paper's rates (controller
   100 Hz, position sampling 20 Hz) — Figure 9 and ``metrics.json``;
 * ``jaka_tuned``: ``jaka`` with the tuned gains of ``jaka_paper_tuned.toml`` (docs/jaka.md);
+* ``jaka_kf``: ``jaka`` with the multi-rate Kalman observer of ``jaka_paper_kf.toml``;
 * ``jaka_1khz``: the same at 1 kHz control and sampling.
 """
 from __future__ import annotations
@@ -23,14 +24,14 @@ HELP = "reproduce the paper's simulation (default: the 2-DOF case, Figures 2-6, 
 TABLE3_PROPOSED = (0.0114, 0.0087)
 # case -> packaged config (None: the default paper case)
 CASES = {"two_link": None, "jaka": "jaka_paper.toml", "jaka_tuned": "jaka_paper_tuned.toml",
-         "jaka_1khz": "jaka_1khz.toml"}
+         "jaka_1khz": "jaka_1khz.toml", "jaka_kf": "jaka_paper_kf.toml"}
 JAKA_CLAIM_DEG = 0.01  # section 4.2: "for all joints, the average tracking error is within 0.01 degree"
 
 
 def add_arguments(p):
     p.add_argument("case", nargs="?", default="two_link",
                    help="which experiment: two_link (default), jaka (100 Hz / 20 Hz), jaka_tuned (the same, "
-                        "tuned gains), jaka_1khz")
+                        "tuned gains), jaka_kf (the same, Kalman observer), jaka_1khz")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                    help="override a config field (repeatable)")
     p.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/CASE)")
