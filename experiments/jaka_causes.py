@@ -15,6 +15,7 @@ Rows (overrides of the config; each one rollout of 20 s as `diffctrl reproduce` 
   known disturbance compensated exactly through the exactly inverted actuator is the same loop);
 * ``model``: the exact model (``plant.mass_error = inertia_error = 0``, no friction: the nominal
   model has none);
+* ``masses``, ``friction``, ``coulomb``: the two parts of ``model`` alone (the Coulomb term alone);
 * ``none``: all of sampling, disturbance and model off (what the controller leaves at 100 Hz).
 
 The share of a cause on a joint is (config − row) / config.
@@ -41,7 +42,9 @@ from diffctrl.plants.mjx_arm import rate_overrides  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLING = ["run.sample_every=1"]
 DISTURBANCE = ["disturbance.amplitude=0.0"]
-MODEL = ["plant.mass_error=0.0", "plant.inertia_error=0.0", "plant.viscous=0.0", "plant.coulomb=0.0"]
+MASSES = ["plant.mass_error=0.0", "plant.inertia_error=0.0"]
+FRICTION = ["plant.viscous=0.0", "plant.coulomb=0.0"]
+MODEL = MASSES + FRICTION
 ROWS = {
     "config": [],
     "sampling": SAMPLING,
@@ -49,6 +52,9 @@ ROWS = {
     "control_1khz": rate_overrides(1000, 20)[:3],
     "disturbance": DISTURBANCE,
     "model": MODEL,
+    "masses": MASSES,
+    "friction": FRICTION,
+    "coulomb": ["plant.coulomb=0.0"],
     "none": SAMPLING + DISTURBANCE + MODEL,
 }
 

@@ -17,6 +17,8 @@ sampling period h = 1/f_s:
   one-step prediction for t_k + h_c against x_d(t_k) (observer.aligned = false), e = -h_c x_d'.
 
     PYTHONPATH=. python experiments/jaka_rates.py [--quick] [--out experiments/results/jaka_rates.json]
+    PYTHONPATH=. python experiments/jaka_rates.py --base jaka_paper_kf.toml --observers kalman --aligned true
+        --gains paper --rates 100/20,...   (the Kalman observer, issue 27 item 3; the named sets' k1, K)
 """
 from __future__ import annotations
 
@@ -93,9 +95,9 @@ def grid_sets(paper: dict) -> dict:
     return out
 
 
-def run_rate(overrides: list[str], sets: dict):
+def run_rate(overrides: list[str], sets: dict, base: str = "jaka_paper.toml"):
     """Metrics of every gain set (one vmapped batch) for one rate / observer setting."""
-    sim = config.load(config.packaged_config("jaka_paper.toml"), overrides)
+    sim = config.load(config.packaged_config(base), overrides)
     build = config.param_builder(sim.config, list(GAIN_FIELDS))
     names = list(sets)
     stacked = {f: jnp.asarray(np.stack([sets[s][f] for s in names]), jnp.float32) for f in GAIN_FIELDS}
@@ -122,6 +124,9 @@ def main():
     ap.add_argument("--aligned", default="false", help="observer.aligned values, comma-separated (false: the "
                     "config's one-step prediction; true: the estimate for t_k)")
     ap.add_argument("--grid", action="store_true", help="also a 32-point gain grid (grid_sets), best ok one printed")
+    ap.add_argument("--base", default="jaka_paper.toml",
+                    help="the packaged config each row starts from (jaka_paper_kf.toml: the Kalman observer's "
+                         "kf_order, kf_q, kf_r with --observers kalman --aligned true)")
     ap.add_argument("--out", default=str(ROOT / "experiments/results/jaka_rates.json"))
     args = ap.parse_args()
     sets = gain_sets(args.gains.split(","))
@@ -137,7 +142,7 @@ def main():
         scales = None
         for obs, aligned in [(o, a) for o in args.observers.split(",") for a in args.aligned.split(",")]:
             ov = rate_overrides(fc, fs) + [f"observer.discretization={obs!r}", f"observer.aligned={aligned}"]
-            cfg, res, wall = run_rate(ov, sets)
+            cfg, res, wall = run_rate(ov, sets, args.base)
             scales = scales or reference_scales(cfg, fs, fc)
             best = None
             for name, r in res.items():
@@ -160,7 +165,7 @@ def main():
         print(f"{label:>12s} {'ZOH h/2|xd_dot|':23s}  {fmt(scales['zoh_deg'])}")
         print(f"{label:>12s} {'h^2/6|xd_ddot|':23s}  {fmt(scales['second_order_deg'])}")
         print(f"{label:>12s} {'lag h_c|xd_dot|':23s}  {fmt(scales['lag_deg'])}")
-    io.write_json(args.out, {"gain_fields": list(GAIN_FIELDS), "gains": {k: {f: v.tolist() for f, v in g.items()}
+    io.write_json(args.out, {"base": args.base, "gain_fields": list(GAIN_FIELDS), "gains": {k: {f: v.tolist() for f, v in g.items()}
                                                                         for k, g in sets.items()},
                              "rows": rows, "provenance": io.provenance(None, 0)})
     print(f"wrote {args.out}")

@@ -59,7 +59,7 @@ def test_steady_gain_solves_the_dare(order, q, r):
 
 def test_steady_gain_float32_matches_float64_and_has_gradients():
     p64 = kalman.KalmanParams(q=jnp.array([1.0, 100.0]), r=jnp.array([1e-4, 1e-4]))
-    p32 = jax.tree.map(lambda a: a.astype(jnp.float32), p64)
+    p32 = kalman.KalmanParams(q=p64.q.astype(jnp.float32), r=p64.r.astype(jnp.float32))
     for dim in (3, 4):
         K64, K32 = (np.asarray(kalman.steady_gain(p, H, dim)) for p in (p64, p32))
         np.testing.assert_allclose(K32, K64, rtol=2e-4)
@@ -73,15 +73,18 @@ UNIT = RigidBodyModel(n=1, mass_matrix=None, coriolis=None, gravity=None,
                       terms=lambda p, q, qd, v: (jnp.eye(1, dtype=q.dtype), jnp.zeros_like(q), jnp.zeros_like(q)))
 
 
-def observe(d, order=1, q=1e2, r=1e-4, h=0.01, S=5, T=6.0, aligned=True, dtype=jnp.float64):
-    """The observer on q'' = u(t) + d(t) (exact, sampled every S steps of h, u known to the model):
-    per step, the estimate errors (q̂ - q, q̂̇ - q̇, d̂ - d) at t_k."""
+def observe(d, order=1, q=1e2, r=1e-4, h=0.01, S=5, T=6.0, aligned=True, dtype=jnp.float64, fc=0.0, fc_model=0.0,
+            vc=0.05, u=lambda t: jnp.sin(3.0 * t)):
+    """The observer on q'' = u(t) - fc tanh(q'/vc) + d(t) (exact, sampled every S steps of h, u known
+    to the model, its Coulomb term fc_model): per step, the estimate errors (q̂ - q, q̂̇ - q̇, d̂ - d_a)
+    at t_k, d_a = d - fc tanh(q'/vc) the lumped disturbance the controller compensates."""
     cfg = hybrid.HybridConfig(dt=h, sample_every=S, discretization="kalman", kf_order=order, aligned=aligned)
     obs = hybrid.make_hybrid_observer(cfg, UNIT)
     p = hybrid.HybridParams(levant=None, ndo=None, model=None,
-                            kalman=kalman.KalmanParams(q=jnp.array([q], dtype), r=jnp.array([r], dtype)))
+                            kalman=kalman.KalmanParams(q=jnp.array([q], dtype), r=jnp.array([r], dtype),
+                                                       coulomb=jnp.array([fc_model], dtype),
+                                                       coulomb_vel=jnp.asarray(vc, dtype)))
     n = int(round(T / h))
-    u = lambda t: jnp.sin(3.0 * t)
     sub = 20  # the true arm integrated finer than the control step (RK-free: exact for u, d smooth enough)
 
     def body(c, k):
@@ -89,12 +92,12 @@ def observe(d, order=1, q=1e2, r=1e-4, h=0.01, S=5, T=6.0, aligned=True, dtype=j
         t = k * h
         fresh = (k % S == 0).astype(dtype)
         s, out = obs.step(p, s, ObserverInput(y=x, tau=tau, fresh=fresh))
-        err = jnp.concatenate([out.q_hat - x, out.qd_hat - v, out.d_hat - d(t)])
+        err = jnp.concatenate([out.q_hat - x, out.qd_hat - v, out.d_hat - d(t) + fc * jnp.tanh(v / vc)])
         tau = u(t)[None].astype(dtype)
         hs = h / sub
         for i in range(sub):  # midpoint rule on [t, t + h] with tau held
             tm = t + (i + 0.5) * hs
-            a = tau + d(tm)
+            a = tau + d(tm) - fc * jnp.tanh(v / vc)
             x, v = x + hs * v + 0.5 * hs * hs * a, v + hs * a
         return (x, v, s, tau), err
 
@@ -128,6 +131,20 @@ def test_sinusoidal_disturbance_error_is_the_models_extrapolation_error(order):
         e = observe(lambda t: 1.5 * jnp.sin(w * t), order=order, q=1e6, T=12.0)
         rel.append(np.abs(e[-600:, 2]).max() / 1.5 / (w * H) ** order)
     assert 1.0 < rel[0] < 2.0 and abs(rel[1] / rel[0] - 1.0) < 0.02, rel
+
+
+def test_an_identified_coulomb_friction_leaves_only_the_disturbance_to_estimate():
+    """(K1'): with the friction in the filter's model (kf_coulomb = fc) the lumped d̂ it hands over
+    (its d plus the friction term) follows d - fc tanh(q'/vc) through the velocity reversals
+    (q' ~ sin 3t); without it each reversal is a step of 2 fc in d that the filter meets at the
+    next samples.  What is left with it: a reversal inside a control step, where the friction is
+    evaluated at the step's start and held (measured: mean |d̂ - d_a| 0.017 against 0.10, q̂ 8x better)."""
+    d, u = lambda t: 0.2 * jnp.sin(t), lambda t: 3.0 * jnp.cos(3.0 * t)
+    known = observe(d, order=2, q=1e4, fc=0.5, fc_model=0.5, T=4.0, u=u)[-200:]
+    unknown = observe(d, order=2, q=1e4, fc=0.5, fc_model=0.0, T=4.0, u=u)[-200:]
+    mean = lambda e, i: np.abs(e[:, i]).mean()
+    assert mean(known, 2) < mean(unknown, 2) / 4 and mean(known, 0) < mean(unknown, 0) / 5
+    assert mean(known, 2) < 0.05 * 0.5
 
 
 def test_aligned_false_is_the_one_step_model_prediction():
@@ -172,7 +189,8 @@ def test_linearised_two_link_loop_at_100hz_control_20hz_sampling_is_stable():
 
 
 def test_a_bad_value_of_each_new_field_is_one_line_naming_it(capsys, tmp_path):
-    for field, value in (("kf_q", "-1.0"), ("kf_r", "0.0"), ("kf_order", "3"), ("discretization", "'kalmann'")):
+    for field, value in (("kf_q", "-1.0"), ("kf_r", "0.0"), ("kf_order", "3"), ("kf_coulomb", "-0.1"),
+                         ("kf_coulomb_vel", "0.0"), ("discretization", "'kalmann'")):
         with pytest.raises(ConfigError, match=f"observer.{field}"):
             short_sim("observer.discretization='kalman'", f"observer.{field}={value}")
         rc = cli.main(["simulate", "--no-plots", "--set", "run.horizon=0.1", "--set", "run.steady_start=0.05",

@@ -90,6 +90,11 @@ FIELDS = {
                   doc="kalman: intensity of the disturbance's driving noise w (K2)"),
     "kf_r": Field("vec", 1e-4, gt=0, le=1.0, param="kalman.r", unit="rad",
                   doc="kalman: standard deviation of the position measurement noise (K3)"),
+    "kf_coulomb": Field("vec", 0.0, ge=0, param="kalman.coulomb", unit="N·m",
+                        doc="kalman: Coulomb friction in the filter's model, kf_coulomb tanh(qd / kf_coulomb_vel) "
+                            "(K1'; 0: none, the paper's nominal model)"),
+    "kf_coulomb_vel": Field("float", 0.01, gt=0, param="kalman.coulomb_vel", unit="rad/s",
+                            doc="kalman: the tanh width of kf_coulomb"),
 }
 
 
@@ -176,11 +181,15 @@ def _make_kalman(cfg: HybridConfig, model: RigidBodyModel) -> Component:
         q_hat, qd_hat = x[:, 0], x[:, 1]
         M0, Cqd, G0 = model.terms(params.model, q_hat, qd_hat, qd_hat)
         f = solve_spd(M0, inputs.tau - Cqd - G0) if cfg.model_input else jnp.zeros_like(q_hat)  # (K1), τ_{k-1}
-        K = kalman.steady_gain(params.kalman, S * h, dim)  # (K5)-(K8), for the sampling period
-        x = kalman.correct(K, kalman.predict(h, x, f), inputs.y, inputs.fresh)  # (K4), (K5): the estimate at t_k
-        out_x = x if cfg.aligned else kalman.predict(h, x, f)  # aligned = false: the prediction for t_{k+1}
-        d = out_x[:, 2] if cfg.use_ndo else jnp.zeros_like(f)
-        out = ObserverOutput(q_hat=out_x[:, 0], qd_hat=out_x[:, 1], qdd_hat=f + out_x[:, 2], d_hat=d, f=f)
+        kp = params.kalman
+        fric = (-solve_spd(M0, kp.coulomb * jnp.tanh(qd_hat / kp.coulomb_vel)) if cfg.model_input
+                else jnp.zeros_like(f))  # (K1'), 0 with kf_coulomb = 0
+        fm = f + fric
+        K = kalman.steady_gain(kp, S * h, dim)  # (K5)-(K8), for the sampling period
+        x = kalman.correct(K, kalman.predict(h, x, fm), inputs.y, inputs.fresh)  # (K4), (K5): the estimate at t_k
+        out_x = x if cfg.aligned else kalman.predict(h, x, fm)  # aligned = false: the prediction for t_{k+1}
+        d = out_x[:, 2] + fric if cfg.use_ndo else jnp.zeros_like(f)
+        out = ObserverOutput(q_hat=out_x[:, 0], qd_hat=out_x[:, 1], qdd_hat=fm + out_x[:, 2], d_hat=d, f=f)
         return kalman.KalmanState(x=x), out
 
     return Component(init, step)

@@ -4,6 +4,7 @@
 Model, per joint i (acceleration space; docs/paper-notes.md, "A Kalman observer for 20 Hz"):
 
     q̈ = f + d,   f = M0(q)⁻¹ (τ − C0(q, q̇) q̇ − G0(q))   (the nominal model, as the paper's f)      (K1)
+    f ← f − M0(q)⁻¹ f̂_c tanh(q̇ / v̂_c)   (``kf_coulomb`` > 0: an identified Coulomb friction, K1')
     d^(m) = w,   w white with intensity ``kf_q`` (m = ``kf_order``: 1 random walk, 2 integrated
                  random walk; d lumps disturbance, friction and model error, as the NDO's d_a)   (K2)
     y = q(t_s) + v at the samples t_s = s H, v white with standard deviation ``kf_r``         (K3)
@@ -41,14 +42,16 @@ t_{k−1} after every sample up to y_{k−1}.  Step k evaluates f_{k−1} at tha
 the torque that acted over [t_{k−1}, t_k], predicts to t_k by (K4) and, on a fresh sample,
 corrects with y_k by (K5).  ``aligned = true`` hands the controller that estimate at t_k (it uses
 y_k: no latency); ``aligned = false`` its one-step prediction (K4) for t_{k+1} with f_{k−1} held
-(the torque of step k is not known yet).  q̂̈ = f_{k−1} + d̂.  ``use_ndo = false`` hands d̂ = 0 to
+(the torque of step k is not known yet).  q̂̈ = f_{k−1} + d̂.  With (K1') the controller's d̂ is
+d̂ plus the friction term, so that it keeps meaning everything beyond the rigid-body nominal model
+(the NDO's d_a) and the output f stays (K1)'s.  ``use_ndo = false`` hands d̂ = 0 to
 the controller (the filter keeps its d); ``model_input = false`` sets f = 0 (a kinematic filter
 whose d is the whole acceleration).
 """
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -60,6 +63,8 @@ DOUBLINGS = 40  # SDA steps of (K8): 2^40 Riccati iterations, converged for any 
 class KalmanParams(NamedTuple):
     q: jax.Array  # (n,) intensity of w in (K2), rad²/s^(2m+1)
     r: jax.Array  # (n,) measurement noise standard deviation in (K3), rad
+    coulomb: Any = 0.0  # (n,) f̂_c of the model's Coulomb friction (K1'), N·m (0: none, the paper's nominal model)
+    coulomb_vel: Any = 0.01  # () its tanh width v̂_c, rad/s
 
 
 class KalmanState(NamedTuple):
