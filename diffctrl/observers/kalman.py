@@ -34,7 +34,10 @@ X = AᵀXA − AᵀXB(R + BᵀXB)⁻¹BᵀXA + Q with A = Φᵀ, B = cᵀ):
     A_{k+1} = A_k W⁻¹ A_k,  G_{k+1} = G_k + A_k W⁻¹ G_k A_kᵀ,  H_{k+1} = H_k + A_kᵀ H_k W⁻¹ A_k    (K8)
 
 with H_k → P (quadratically: k doublings are 2^k Riccati iterations); a fixed number of doublings
-keeps it a pure, differentiable function of (q, r).  The gain is computed from the params in the
+keeps it a pure, differentiable function of (q, r).  In float32 the gain is accurate to ~1e-4
+relative for λ ≳ 1e-13 (the JAKA's 20 Hz design: λ = 781); at λ ~ 1e-20 (kf_order = 2 at a
+10 kHz single rate with kf_q = 1) I + G H rounds and the gain is ~20 % off: use float64 or a
+larger kf_q there.  The gain is computed from the params in the
 step (loop-invariant: XLA hoists it out of the scan).
 
 Timing (as the implicit hybrid observer's, docs/jaka.md "Timing"): the state is the estimate at
