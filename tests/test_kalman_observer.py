@@ -2,7 +2,7 @@
 diffctrl.observers.kalman): its discretization against Van Loan's integral, its gain against
 scipy's DARE, convergence on a double integrator with a known disturbance, stability of a
 linearised multi-rate arm loop, one-line errors for bad values, vmap, float32 and float64."""
-import math
+import importlib.util
 
 import jax
 import jax.numpy as jnp
@@ -160,32 +160,56 @@ MULTI = ["observer.discretization='kalman'", "observer.aligned=true", "run.dt=0.
          "run.substeps=10", "run.horizon=2.0", "run.steady_start=1.0", "observer.kf_q=1e4"]
 
 
-def test_linearised_two_link_loop_at_100hz_control_20hz_sampling_is_stable():
-    """Multipliers of the 5-step period map of the 2-DOF loop linearised at rest (disturbance and
-    deadzone off; jacfwd through core.step on diffctrl.linear's state vector): all |mu| < 1, and
-    they say the same as a rollout would (the paper's observer is not linearisable: sign terms)."""
-    sim = short_sim(*MULTI, "run.dtype='float64'", "disturbance.amplitude=[0.0, 0.0]", "actuator.deadzone='none'",
-                    "reference.kind='sum_of_sines'", "reference.preset='custom'", "reference.offset=[0.3, -0.2]",
-                    "reference.amplitude=[[0.0], [0.0]]", "reference.omega=[[0.0], [0.0]]",
-                    "reference.phase=[[0.0], [0.0]]", "plant.q0=[0.3, -0.2]", "controller.k1=10.0",
-                    "controller.K=2.0")  # gains for a 100 Hz loop (the paper's k1 = 100 is for 2 kHz)
+def period_multipliers(sim, settle: int, S: int = 5):
+    """|mu| of the S-step period map of a loop at rest on a held reference (jacfwd through
+    core.step on diffctrl.linear's state vector, experiments/jaka_stability.py's method), the
+    rest state found by Newton on G(x) - x from the state after ``settle`` steps; and the residual."""
     loop, params = sim.loop, sim.params
     lay = linear.layout(loop, params)
-    c0 = linear.run_to(loop, params, 400)  # near rest after 4 s
-    S = 5
+    c0 = linear.run_to(loop, params, settle)
 
     def G(x):
         c = lay.unpack(x, c0)
         return lay.pack(jax.lax.scan(lambda c, k: (core.step(loop, params, c, k)[0], None), c,
-                                     jnp.arange(400, 400 + S, dtype=jnp.int32))[0])
+                                     jnp.arange(settle, settle + S, dtype=jnp.int32))[0])
 
+    G, jac = jax.jit(G), jax.jit(jax.jacfwd(G))
     x0 = lay.pack(c0)
-    for _ in range(2):  # Newton on G(x) - x from the settled state (the slowest mode is still ~1e-7 off)
-        Phi = jax.jacfwd(G)(x0)
-        x0 = x0 - jnp.linalg.solve(Phi - jnp.eye(x0.size), G(x0) - x0)
-    assert np.abs(np.asarray(G(x0) - x0)).max() < 1e-10
-    mu = np.abs(np.linalg.eigvals(np.asarray(jax.jacfwd(G)(x0))))
-    assert mu.max() < 1.0, mu.max()
+    for _ in range(2):  # Newton (the slowest mode is still ~1e-7 off after the settling)
+        x0 = x0 - jnp.linalg.solve(jac(x0) - jnp.eye(x0.size), G(x0) - x0)
+    return np.abs(np.linalg.eigvals(np.asarray(jac(x0)))), float(np.abs(np.asarray(G(x0) - x0)).max())
+
+
+HELD = ["disturbance.amplitude=0.0", "actuator.deadzone='none'", "reference.kind='sum_of_sines'",
+        "reference.preset='custom'", "run.dtype='float64'"]
+
+
+def test_linearised_two_link_loop_at_100hz_control_20hz_sampling_is_stable():
+    """The 2-DOF loop at 100 Hz / 20 Hz linearised at rest (disturbance and deadzone off): every
+    multiplier per sampling period inside the unit circle."""
+    sim = short_sim(*MULTI, *HELD, "reference.offset=[0.3, -0.2]",
+                    "reference.amplitude=[[0.0], [0.0]]", "reference.omega=[[0.0], [0.0]]",
+                    "reference.phase=[[0.0], [0.0]]", "plant.q0=[0.3, -0.2]", "controller.k1=10.0",
+                    "controller.K=2.0")  # gains for a 100 Hz loop (the paper's k1 = 100 is for 2 kHz)
+    mu, res = period_multipliers(sim, 400)
+    assert res < 1e-10 and mu.max() < 1.0, (res, mu.max())
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mujoco") is None, reason="needs mujoco (the jaka extra)")
+def test_linearised_jaka_loop_at_100hz_control_20hz_sampling_is_stable():
+    """jaka_paper_kf.toml linearised at rest on a held reference (disturbance, deadzone and Coulomb
+    friction off, as experiments/jaka_stability.py does; 102 states): stable, where the paper's
+    implicit observer in the same no-latency loop (aligned = true) has |mu| = 1.43-1.58 on J6
+    (docs/jaka.md).  One MJX compile of the period map and its Jacobian (~2 min on 2 loaded cores)."""
+    q0 = "[0.05235987755982988, 0.05235987755982988, 0.03490658503988659, 0.05235987755982988, " \
+         "0.03490658503988659, 0.03490658503988659]"
+    zero = str([[0.0]] * 6)
+    sim = config.load(config.packaged_config("jaka_paper_kf.toml"),
+                      [*HELD, f"reference.offset={q0}", f"reference.amplitude={zero}", f"reference.omega={zero}",
+                       f"reference.phase={zero}", "plant.coulomb=0.0", f"plant.q0={q0}", "run.horizon=2.1",
+                       "run.steady_start=0.01"])
+    mu, res = period_multipliers(sim, 200)
+    assert res < 1e-9 and mu.max() < 0.9, (res, mu.max())  # 0.787 about x_d(5 s) (experiments/results/jaka_stability/kalman.json)
 
 
 def test_a_bad_value_of_each_new_field_is_one_line_naming_it(capsys, tmp_path):
