@@ -61,7 +61,7 @@ NORMALIZE = ("batch", "joint")
 # to ~20 parameters.  The default config now (implicit, float32, batch 32, 2026-12-18): forward
 # 3.1x / 5.1x / 7.0x for 1 / 8 / 16, reverse 5.7x per-step remat: the crossover has moved to
 # ~10-12 parameters; the threshold is left at 20 until remeasured on more cases
-# (experiments/bench_grad.py, experiments/results/bench_grad_cpu*.json).
+# (experiments/bench_grad.py, experiments/results/bench_grad/cpu*.json).
 FORWARD_MAX_PARAMS = 20
 # observer.eps >= EPS_FLOOR·dt·max(l_i): the linearised smoothed observer has gains l_i/eps and
 # explicit Euler needs dt·l_i/eps well below 1 (at dt = 2e-4, l = 15: eps = 5 ms is stable and
