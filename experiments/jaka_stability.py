@@ -15,7 +15,7 @@ The loop at rest on the held reference is a fixed point x* of every step (built 
 the torque that holds the true arm, the observer on it, the NDO's d̂ = −f; ``fixed_point``, the
 residual |G(x*) − x*| printed); the Jacobian of the period map G = F_{k+S-1} o ... o F_k (k a
 sample step, after S steps from the start so that the implicit observer's clock is that of the
-steady sampling; ``jax.jacfwd`` through ``diffctrl.core.step`` on the state vector of
+steady sampling; ``diffctrl.stability.period_jacobian`` (one ``jax.jacfwd`` through ``diffctrl.core.step``) on the state vector of
 ``diffctrl.linear.layout``) there is the monodromy Phi of the S-periodic loop, and the loop is
 locally stable iff every multiplier |mu| < 1.  (Newton on G(x) − x from a settled run does not
 serve: the unstable cases do not settle, and off the implicit observer's sliding set z2's row is
@@ -53,7 +53,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffctrl import config, core, io, linear, timebase  # noqa: E402
+from diffctrl import config, core, io, linear, stability, timebase  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NEWTON = 2  # Newton steps on G(x) − x from the rest state
@@ -132,13 +132,9 @@ def period_jacobian(sim, S: int, q_star):
         c0 = linear.run_to(loop, params, S)  # one sampling period: the clocks of steady sampling
         c0 = fixed_point(loop, params, c0, q_star, S, sim.config["observer"]["use_ndo"])
 
-        def G(x):
-            c = lay.unpack(x, c0)
-            c = jax.lax.scan(lambda c, k: (core.step(loop, params, c, k)[0], None), c,
-                             jnp.arange(S, 2 * S, dtype=jnp.int32))[0]
-            return lay.pack(c)
-
-        jac = jax.jacfwd(lambda x: (G(x), G(x)), has_aux=True)
+        def jac(x):  # (Phi, G(x)): one jacfwd of the S-step map, its value as the primal
+            Phi, end = stability.period_jacobian(loop, params, lay.unpack(x, c0), S, S, lay=lay)
+            return Phi, lay.pack(end)
 
         def newton(i, state):  # refine (exact already with the NDO; without it the rest has an error e != 0)
             x, _, _ = state

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from diffctrl import cli, config, core, linear
+from diffctrl import cli, config, core, linear, stability
 from diffctrl.core import ObserverInput
 from diffctrl.errors import ConfigError
 from diffctrl.observers import hybrid, kalman
@@ -160,23 +160,25 @@ MULTI = ["observer.discretization='kalman'", "observer.aligned=true", "run.dt=0.
 
 
 def period_multipliers(sim, settle: int, S: int = 5):
-    """|mu| of the S-step period map of a loop at rest on a held reference (jacfwd through
-    core.step on diffctrl.linear's state vector, experiments/jaka_stability.py's method), the
-    rest state found by Newton on G(x) - x from the state after ``settle`` steps; and the residual."""
+    """|mu| of the S-step period map of a loop at rest on a held reference (its Jacobian by
+    diffctrl.stability.period_jacobian on diffctrl.linear's state vector, as
+    experiments/jaka_stability.py), the rest state found by Newton on G(x) - x from the state
+    after ``settle`` steps; and the residual."""
     loop, params = sim.loop, sim.params
     lay = linear.layout(loop, params)
     c0 = linear.run_to(loop, params, settle)
 
-    def G(x):
-        c = lay.unpack(x, c0)
-        return lay.pack(jax.lax.scan(lambda c, k: (core.step(loop, params, c, k)[0], None), c,
-                                     jnp.arange(settle, settle + S, dtype=jnp.int32))[0])
+    @jax.jit
+    def period(x):  # (Phi, G(x)): the period map's Jacobian and value at x, one compile for both
+        phi, end = stability.period_jacobian(loop, params, lay.unpack(x, c0), settle, S, lay=lay)
+        return phi, lay.pack(end)
 
-    G, jac = jax.jit(G), jax.jit(jax.jacfwd(G))
     x0 = lay.pack(c0)
     for _ in range(2):  # Newton (the slowest mode is still ~1e-7 off after the settling)
-        x0 = x0 - jnp.linalg.solve(jac(x0) - jnp.eye(x0.size), G(x0) - x0)
-    return np.abs(np.linalg.eigvals(np.asarray(jac(x0)))), float(np.abs(np.asarray(G(x0) - x0)).max())
+        phi, g = period(x0)
+        x0 = x0 - jnp.linalg.solve(phi - jnp.eye(x0.size), g - x0)
+    phi, g = period(x0)
+    return np.abs(np.linalg.eigvals(np.asarray(phi))), float(np.abs(np.asarray(g - x0)).max())
 
 
 HELD = ["disturbance.amplitude=0.0", "actuator.deadzone='none'", "reference.kind='sum_of_sines'",

@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from diffctrl.tune.loss import limit_refs, metrics_program
-from diffctrl.tune.problem import Problem, memo
+from diffctrl.tune.loss import limit_refs, metrics_program, set_loss_program
+from diffctrl.tune.problem import Problem
 
 
 def stack(thetas: list[dict]) -> dict:
@@ -86,23 +86,13 @@ def make_fitness(problem: Problem, scales: dict):
     eps = jnp.asarray(problem.settings.eps_end, problem.dtype)
     vals, keys = problem.sets["train"]
     refs = limit_refs(problem, scales, "train")
-    program = metrics_program(problem)
-    set_loss = memo(problem)["set_loss"]
+    program, set_loss = metrics_program(problem), set_loss_program(problem)
 
     def fitness(X):
         loss, ok = set_loss(program(X, eps, vals, keys), scales, refs)
         return loss, jnp.sum(ok, axis=1)
 
     return fitness, unravel
-
-
-def memo_jit(problem: Problem, key: tuple, make):
-    """The jitted function ``make()`` of this problem object under ``key`` (made once: a second run
-    of the same problem, a resume, traces nothing again)."""
-    store = memo(problem)
-    if key not in store:
-        store[key] = make()
-    return store[key]
 
 
 def scales_key(scales: dict) -> tuple:

@@ -12,15 +12,16 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from diffctrl import config as config_lib
 from diffctrl import io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
 from diffctrl.tune.evaluate import rows
-from diffctrl.tune.loss import combine, forward_batch, initial_scales, loss_terms, tracking
+from diffctrl.tune.loss import forward_batch, initial_scales, set_loss, tracking
 from diffctrl.tune.methods import Method, make_method, method_class, take
-from diffctrl.tune.problem import Problem
+from diffctrl.tune.problem import Problem, memo_jit
 
 
 class TuneResult(NamedTuple):
@@ -85,12 +86,7 @@ def full_validation(problem: Problem, thetas: list[dict], scales: dict) -> list[
     in the evaluation's own pass (:func:`~diffctrl.tune.evaluate.rows`: the report's evaluation of
     the same gains runs nothing again)."""
     sc = {k: jnp.asarray(scales[k], problem.dtype) for k in problem.weights}  # the limits' references are not used
-
-    def one(m):
-        loss = sum(loss_terms(problem, tracking(problem, m), sc, None).values())
-        return loss, (m["status"] == 0) & jnp.isfinite(loss)
-
-    f = jax.jit(lambda m: combine(problem, *jax.vmap(one)(m)))
+    f = jax.jit(lambda m: set_loss(problem, tracking(problem, m), sc)[0])
     gains = jax.device_get([problem.gains(th) for th in thetas])
     return [float(f(r["val"])) for r in rows(problem, gains)]
 
@@ -109,8 +105,7 @@ def _validator(problem: Problem, scales: dict, width: int):
     sc = {k: jnp.asarray(v, problem.dtype) for k, v in scales.items()}
 
     def validate(cands):
-        leaves = jax.tree.leaves(cands)
-        X = jnp.concatenate([jnp.reshape(x, (x.shape[0], -1)) for x in leaves], axis=1)  # ravel_pytree's order
+        X = jax.vmap(lambda th: ravel_pytree(th)[0])(cands)
         return np.asarray(forward_batch(problem, X, eps, sc, "val", width)[0], np.float64)
 
     return validate
@@ -132,7 +127,7 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
     else:
         history = History(problem)
     validate = _validator(problem, scales, width[1])
-    gains_fn = jax.jit(problem.gains)
+    gains_fn = memo_jit(problem, ("gains",), lambda: jax.jit(problem.gains))
     # the starting point is a candidate too: a run that only got worse returns it (step 0)
     val0 = float(validate(jax.tree.map(lambda x: jnp.asarray(x)[None], theta0))[0]) if s.val_batch else math.nan
     n = method.n_steps

@@ -10,7 +10,7 @@ import numpy as np
 
 from diffctrl import config as config_lib
 from diffctrl import core, io, metrics as metrics_lib
-from diffctrl.tune.problem import Problem, memo
+from diffctrl.tune.problem import Problem, memo, memo_jit
 
 
 EVAL_WIDTH = 2  # gain sets per pass of the evaluation program: the start and the result
@@ -19,14 +19,13 @@ EVAL_WIDTH = 2  # gain sets per pass of the evaluation program: the start and th
 def _program(problem: Problem):
     """The evaluation program (one per problem object): jitted (V, K, G) -> rollouts of every gain
     set of G (EVAL_WIDTH) on every scenario of V / K, with trajectories; and its rows so far."""
-    store = memo(problem)
-    if "eval" not in store:
+    def make():
         build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes), partial=True)
         loop = problem.loop_eval
         one = lambda v, k, gv: core.rollout(loop, build({**v, **gv}), k, trajectory=True)
-        store["eval"] = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0)))
-        store["eval_rows"] = {}
-    return store["eval"], store["eval_rows"]
+        return jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0)))
+
+    return memo_jit(problem, ("eval",), make), memo(problem).setdefault("eval_rows", {})
 
 
 def _scenarios(problem: Problem):

@@ -50,9 +50,9 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from diffctrl.config import ConfigError
-from diffctrl.tune.base import Method, make_fitness, memo_jit, scales_key
+from diffctrl.tune.base import Method, make_fitness, scales_key
 from diffctrl.tune.loss import TRACKING, combine, limit_refs, rollout_residuals
-from diffctrl.tune.problem import Problem
+from diffctrl.tune.problem import Problem, memo_jit
 from diffctrl.tune.settings import LOSS_JUMP
 
 MU_MAX = 1e10  # damping beyond which no step can make progress: the method has converged

@@ -36,7 +36,7 @@ from diffctrl import config as config_lib
 from diffctrl import core, stability
 from diffctrl.metrics import RAD2DEG
 from diffctrl.numerics import global_norm
-from diffctrl.tune.problem import Problem, memo
+from diffctrl.tune.problem import Problem, memo_jit
 from diffctrl.tune.settings import EPS_FLOOR, LOSS_METRICS, REPORTED
 
 
@@ -133,9 +133,15 @@ def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: 
     ``refs``: {metric: this rollout's reference (joints,)} of ``tune.limits`` (None: no hinge,
     as for the initial scales)."""
     m, _ = _run(problem, loop, theta, eps, scenario, key)
-    loss = sum(loss_terms(problem, m, scales, refs).values())
-    ok = (m["status"] == 0) & jnp.isfinite(loss)
+    loss, ok = rollout_value(problem, m, scales, refs)
     return loss, (loss, ok, {k: m[k] for k in LOSS_METRICS + REPORTED})
+
+
+def rollout_value(problem: Problem, m: dict, scales: dict, refs: dict | None = None):
+    """(ℓ, ok) of one rollout's loss metrics: ℓ the sum of :func:`loss_terms`, ok its status ok
+    and ℓ finite."""
+    loss = sum(loss_terms(problem, m, scales, refs).values())
+    return loss, (m["status"] == 0) & jnp.isfinite(loss)
 
 
 # The tracking terms that are sums of squared errors over the steady window (the residual
@@ -217,15 +223,18 @@ def batch_loss(problem: Problem, theta: dict, eps, scales: dict, which: str = "t
     return combine(problem, losses, ok), (ok, m)
 
 
-def _set_loss(problem: Problem, m: dict, scales: dict, refs):
-    """(batch loss, ok (B,)) of one candidate's metrics on a set ({metric: (B, ...)}), as
+def set_loss(problem: Problem, m: dict, scales: dict, refs=None):
+    """(batch loss, ok (B,)) of one candidate's loss metrics on a set ({metric: (B, ...)}), as
     :func:`batch_loss` forms them from the same metrics."""
-    def one(mr, r):
-        loss = sum(loss_terms(problem, mr, scales, r).values())
-        return loss, (mr["status"] == 0) & jnp.isfinite(loss)
-
-    losses, ok = jax.vmap(one)(m, refs)
+    losses, ok = jax.vmap(lambda mr, r: rollout_value(problem, mr, scales, r))(m, refs)
     return combine(problem, losses, ok), ok
+
+
+def set_loss_program(problem: Problem):
+    """Jitted (metrics {metric: (C, B, ...)}, scales, refs) -> (batch loss (C,), ok (C, B)):
+    :func:`set_loss` of C candidates (cheap: no scan); one per problem object."""
+    return memo_jit(problem, ("set_loss",),
+                    lambda: jax.jit(jax.vmap(functools.partial(set_loss, problem), in_axes=(0, None, None))))
 
 
 def metrics_program(problem: Problem):
@@ -235,8 +244,7 @@ def metrics_program(problem: Problem):
     enter, so the loss scales' pass, every CMA-ES generation or LM trial batch and the validation
     run through the same compiled program wherever their shapes agree (:func:`forward_batch`).
     One per problem object (:func:`~diffctrl.tune.problem.memo`)."""
-    store = memo(problem)
-    if "metrics" not in store:
+    def make():
         _, unravel = ravel_pytree(problem.initial_theta())
         names = LOSS_METRICS + REPORTED
 
@@ -246,9 +254,9 @@ def metrics_program(problem: Problem):
                 return {n: m[n] for n in names}
             return jax.vmap(f)(vals, keys)
 
-        store["metrics"] = jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
-        store["set_loss"] = jax.jit(jax.vmap(functools.partial(_set_loss, problem), in_axes=(0, None, None)))
-    return store["metrics"]
+        return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
+
+    return memo_jit(problem, ("metrics",), make)
 
 
 def forward_batch(problem: Problem, X, eps, scales: dict, which: str, width: int = 0):
@@ -262,7 +270,7 @@ def forward_batch(problem: Problem, X, eps, scales: dict, which: str, width: int
     if width > n:
         X = jnp.concatenate([X, jnp.broadcast_to(X[:1], (width - n,) + X.shape[1:])])
     m = metrics_program(problem)(X, jnp.asarray(eps, problem.dtype), vals, keys)
-    loss, ok = memo(problem)["set_loss"](m, scales, limit_refs(problem, scales, which))
+    loss, ok = set_loss_program(problem)(m, scales, limit_refs(problem, scales, which))
     loss, ok, m = jax.device_get((loss, ok, m))
     ok = np.asarray(ok)[:n]
     return np.asarray(loss)[:n], ok.sum(axis=1), ok, {k: np.asarray(v)[:n] for k, v in m.items()}
@@ -315,8 +323,12 @@ def initial_scales(problem: Problem, widths: tuple[int, int] = (1, 1)) -> dict:
     s = problem.settings
     x0 = ravel_pytree(problem.initial_theta())[0][None]
     ones = {k: jnp.ones((), problem.dtype) for k in problem.weights}
-    _, _, ok, m = forward_batch(problem, x0, s.eps_start, ones, "train", widths[0])
-    ok, m = ok[0], {k: v[0] for k, v in m.items()}
+
+    def start(which, eps, width):  # (ok (B,), metrics) of the starting values on a set
+        _, _, ok, m = forward_batch(problem, x0, eps, ones, which, width)
+        return ok[0], {k: v[0] for k, v in m.items()}
+
+    ok, m = start("train", s.eps_start, widths[0])
     out = {}
     for k in problem.weights:
         v = np.asarray(m[k], np.float64)[ok]
@@ -330,8 +342,7 @@ def initial_scales(problem: Problem, widths: tuple[int, int] = (1, 1)) -> dict:
         if not s.limits or not problem.sets[which][1].shape[0]:
             continue
         if which != "train":  # the references are taken where the loss is used: the validation at eps_end
-            _, _, ok, m = forward_batch(problem, x0, s.eps_end, ones, which, width)
-            ok, m = ok[0], {k: v[0] for k, v in m.items()}
+            ok, m = start(which, s.eps_end, width)
         for name, _ in s.limits:
             out[limit_key(name, which)] = limit_references(np.asarray(m[name]), np.asarray(ok), s.limit_ref)
     return out

@@ -26,11 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl.config import ConfigError
-from diffctrl.tune.base import Method, default_popsize, make_fitness, memo_jit, scales_key, stack, take  # noqa: F401 (re-exported)
+from diffctrl.tune.base import Method, default_popsize, make_fitness, scales_key, stack, take  # noqa: F401 (re-exported)
 from diffctrl.tune.cmaes import CMAES
 from diffctrl.tune.lm import LM, CMAESLM
 from diffctrl.tune.optim import TuneState, init_state, make_optimizer, train_step
-from diffctrl.tune.problem import Problem
+from diffctrl.tune.problem import Problem, memo_jit
 
 
 def _descent(problem: Problem, n_steps: int):

@@ -141,3 +141,12 @@ def memo(problem: Problem) -> dict:
             _MEMO.popitem(last=False)
     _MEMO.move_to_end(key)
     return hit[1]
+
+
+def memo_jit(problem: Problem, key: tuple, make):
+    """The function ``make()`` (a jitted program) of this problem object under ``key``, made once:
+    a second run of the same problem, a resume, traces nothing again."""
+    store = memo(problem)
+    if key not in store:
+        store[key] = make()
+    return store[key]
