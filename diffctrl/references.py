@@ -162,9 +162,7 @@ def _finish(sec: dict):
 def _start(v, ctx) -> dict:
     """The arm's initial state (plant.q0, plant.qd0; traced when a scenario draws them), where a
     blended reference starts."""
-    plant = ctx.cfg["plant"]
-    q0, qd0 = (jnp.broadcast_to(jnp.asarray(plant[k], ctx.dtype), (ctx.n,)) for k in ("q0", "qd0"))
-    return {"start": jnp.stack([q0, qd0])}
+    return {"start": ctx.initial_state}
 
 
 @config_class(FIELDS)

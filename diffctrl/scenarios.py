@@ -204,7 +204,6 @@ def make_sampler(spec: Spec, dtype=jnp.float32) -> Callable:
 
 def params_sampler(cfg: dict, spec: Spec) -> Callable:
     """``sample(key, index) -> LoopParams`` for one scenario (traceable)."""
-    build = config_lib.param_builder(cfg, spec.paths)
-    dtype = jnp.float64 if cfg["run"]["dtype"] == "float64" else jnp.float32
-    draw = make_sampler(spec, dtype)
-    return lambda key, index: build(draw(key, index))
+    setter = config_lib.FieldSetter(cfg, spec.paths, where="vary")
+    draw = make_sampler(spec, setter.dtype)
+    return lambda key, index: setter.params(draw(key, index))

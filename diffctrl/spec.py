@@ -133,7 +133,8 @@ class BuildContext(NamedTuple):
     nominal: Any  # nominal model params; None while the plant's params are built
     regressor: Any  # the plant's linear parametrisation (theta(nominal), Y(q, qd, v, a)) or None
     disturbance: Any  # DisturbanceParams (for the plant's params) or None
-    cfg: dict  # the whole validated config (values may be traced arrays while params are built)
+    cfg: dict  # the whole validated config: read static values only (traced ones come in ``v``)
+    initial_state: Any = None  # the arm's (q0, qd0), an array (2, n) (traced when drawn); None until the plant's params
 
 
 _PY_TYPES = {"float": float, "int": int, "bool": bool, "str": str}

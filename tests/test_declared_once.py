@@ -13,7 +13,7 @@ import pytest
 
 from diffctrl import config, core, spec
 from diffctrl.config import kinds
-from diffctrl.config.build import _context as build_context
+from diffctrl.config.build import context as build_context
 
 PKG = Path(__file__).resolve().parents[1] / "diffctrl"
 HAS_MUJOCO = importlib.util.find_spec("mujoco") is not None

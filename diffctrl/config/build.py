@@ -4,12 +4,11 @@ Every section's params come from its declared fields (:mod:`diffctrl.spec`): the
 fields become arrays of the run's dtype, go to their declared ``param`` paths, and the kind's
 ``derive`` adds what no single field gives (the nominal model, grids, ...).  Static fields
 (rates, flags, kinds, table sizes) only reach the loop through :func:`build_loop`, so
-:func:`param_builder` refuses them.
+:func:`~diffctrl.config.setter.param_builder` refuses them.
 """
 from __future__ import annotations
 
-import copy
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -17,9 +16,8 @@ import numpy as np
 
 from diffctrl import core
 from diffctrl.config import kinds
-from diffctrl.config.kinds import reference_params as _reference_params  # noqa: F401 (old name)
 from diffctrl.errors import ConfigError
-from diffctrl.spec import BuildContext, Field, assemble
+from diffctrl.spec import BuildContext, Field, Kind, assemble
 
 
 class Sim(NamedTuple):
@@ -31,17 +29,21 @@ class Sim(NamedTuple):
     seed: int
 
 
-def _dtype(cfg: dict):
+def run_dtype(cfg: dict):
+    """The jnp dtype of a validated config's ``run.dtype``; a one-line ConfigError for float64
+    without ``jax_enable_x64``."""
     if cfg["run"]["dtype"] == "float64" and not jax.config.jax_enable_x64:
         raise ConfigError('run.dtype = "float64" needs jax_enable_x64: call '
                           'jax.config.update("jax_enable_x64", True) first (the CLI does this)')
     return jnp.float64 if cfg["run"]["dtype"] == "float64" else jnp.float32
 
 
-def _context(cfg: dict) -> BuildContext:
+def context(cfg: dict) -> BuildContext:
+    """The :class:`~diffctrl.spec.BuildContext` of a validated config before the plant is built
+    (no model, nominal params, disturbance or initial state yet)."""
     run = cfg["run"]
     pk = kinds.plant_kind(cfg["plant"]["kind"])
-    return BuildContext(n=pk.n_joints(cfg["plant"]), dtype=_dtype(cfg), dt=run["dt"], substeps=run["substeps"],
+    return BuildContext(n=pk.n_joints(cfg["plant"]), dtype=run_dtype(cfg), dt=run["dt"], substeps=run["substeps"],
                         sample_every=run["sample_every"], model=None, nominal=None, regressor=pk.regressor,
                         disturbance=None, cfg=cfg)
 
@@ -51,9 +53,29 @@ def _values(fields: dict[str, Field], sec: dict, dtype) -> dict:
     return {k: jnp.asarray(sec[k], dtype) for k, f in fields.items() if not f.static}
 
 
-def _assemble(kind, sec: dict, ctx: BuildContext):
-    """A Kind / ControllerKind's params: declared paths plus ``derive``."""
-    v = _values(kind.fields, sec, ctx.dtype)
+def section_kinds(cfg: dict) -> dict:
+    """{section: its declaration} for the sections that carry traceable values: the fixed
+    sections' Kinds, the plant's and the controller's kinds, and the loop's noise and task."""
+    from diffctrl.config.sections import NOISE, TASK
+
+    out = {s: kinds.SECTIONS[s] for s in ("disturbance", "actuator", "observer", "reference")}
+    out["plant"] = kinds.plant_kind(cfg["plant"]["kind"])
+    out["controller"] = kinds.controller_kind(cfg["controller"]["kind"])
+    out["noise"], out["task"] = Kind(fields=NOISE), Kind(fields=TASK)
+    return out
+
+
+def field_values(cfg: dict) -> dict[str, dict]:
+    """Every traceable field of a validated config as an array of the run's dtype, by section:
+    ``{"controller": {"k1": ..., ...}, "plant": {...}, ...}``: the numbers the params are made
+    from (:func:`params_from_values`)."""
+    dtype = run_dtype(cfg)
+    return {s: _values(k.fields, cfg[s], dtype) for s, k in section_kinds(cfg).items()}
+
+
+def assemble_section(kind, v: dict, ctx: BuildContext):
+    """A Kind / ControllerKind's params from its section's values ``v``: the fields' declared
+    paths plus ``derive(v, ctx)``."""
     leaves = {p: v[k] for k, f in kind.fields.items() for p in f.paths(k)}
     if kind.derive is not None:
         leaves.update(kind.derive(v, ctx))
@@ -63,7 +85,7 @@ def _assemble(kind, sec: dict, ctx: BuildContext):
 def build_loop(cfg: dict) -> core.Loop:
     """The static part: components and run config (no numbers that can be swept or tuned)."""
     run = cfg["run"]
-    ctx = _context(cfg)
+    ctx = context(cfg)
     plant, model = kinds.plant_kind(cfg["plant"]["kind"]).make(cfg["plant"], ctx)
     ctx = ctx._replace(model=model)
     make = lambda name: kinds.SECTIONS[name].make(cfg[name], ctx)
@@ -84,22 +106,32 @@ def reference_lead(cfg: dict) -> int:
     return 0 if cfg["observer"]["aligned"] else 1
 
 
-def build_params(cfg: dict) -> core.LoopParams:
-    """The numbers: a LoopParams pytree.  Traceable: ``cfg`` values may be jax arrays."""
-    ctx = _context(cfg)
-    a = lambda x: jnp.asarray(x, ctx.dtype)
-    dist = _assemble(kinds.SECTIONS["disturbance"], cfg["disturbance"], ctx)
-    pk = kinds.plant_kind(cfg["plant"]["kind"])
-    plant_params, nominal = pk.params(_values(pk.fields, cfg["plant"], ctx.dtype), ctx._replace(disturbance=dist))
-    ctx = ctx._replace(nominal=nominal)
+def plant_and_nominal(cfg: dict, values: dict, ctx: BuildContext | None = None):
+    """(the plant's params, the nominal model's params, the context with both) from the values of
+    :func:`field_values`: the disturbance and the plant, Eq. (1)-(4)'s true and nominal arm."""
+    ctx = context(cfg) if ctx is None else ctx
+    dist = assemble_section(kinds.SECTIONS["disturbance"], values["disturbance"], ctx)
+    plant_params, nominal = kinds.plant_kind(cfg["plant"]["kind"]).params(values["plant"], ctx._replace(disturbance=dist))
+    n = ctx.n
+    start = jnp.stack([jnp.broadcast_to(values["plant"][k], (n,)) for k in ("q0", "qd0")])
+    return plant_params, nominal, ctx._replace(disturbance=dist, nominal=nominal, initial_state=start)
+
+
+def params_from_values(cfg: dict, values: dict) -> core.LoopParams:
+    """The LoopParams pytree from the traceable values ``values`` (:func:`field_values`'s form;
+    they may be traced); ``cfg`` gives the static part only (kinds, flags, table sizes)."""
+    plant_params, _, ctx = plant_and_nominal(cfg, values)
     ck = kinds.controller_kind(cfg["controller"]["kind"])
-    task = cfg["task"]
-    constraint = cfg["controller"][ck.bound] if task["follow_k_a"] else task["constraint"]
-    return core.LoopParams(plant=plant_params, actuator=_assemble(kinds.SECTIONS["actuator"], cfg["actuator"], ctx),
-                           observer=_assemble(kinds.SECTIONS["observer"], cfg["observer"], ctx),
-                           controller=_assemble(ck, cfg["controller"], ctx),
-                           reference=_assemble(kinds.SECTIONS["reference"], cfg["reference"], ctx),
-                           constraint=a(constraint), noise_std=a(cfg["noise"]["position_std"]))
+    constraint = values["controller"][ck.bound] if cfg["task"]["follow_k_a"] else values["task"]["constraint"]
+    sec = lambda name: assemble_section(kinds.SECTIONS[name], values[name], ctx)
+    return core.LoopParams(plant=plant_params, actuator=sec("actuator"), observer=sec("observer"),
+                           controller=assemble_section(ck, values["controller"], ctx), reference=sec("reference"),
+                           constraint=constraint, noise_std=values["noise"]["position_std"])
+
+
+def build_params(cfg: dict) -> core.LoopParams:
+    """The numbers: a LoopParams pytree (:func:`params_from_values` of :func:`field_values`)."""
+    return params_from_values(cfg, field_values(cfg))
 
 
 def build(cfg: dict) -> Sim:
@@ -147,7 +179,7 @@ def tunable_fields(cfg: dict | None = None) -> tuple[str, ...]:
 
 
 def check_traceable(cfg: dict, path: str) -> None:
-    """A one-line ConfigError unless ``path`` can be set through :func:`param_builder`."""
+    """A one-line ConfigError unless ``path`` can be set per rollout (:mod:`diffctrl.config.setter`)."""
     value = get_field(cfg, path)
     f = field_schema(cfg, path)
     if f is None or f.static:
@@ -160,98 +192,3 @@ def check_traceable(cfg: dict, path: str) -> None:
                           "without noise): set noise.enabled = true")
     if path == "task.constraint" and cfg["task"]["follow_k_a"]:
         raise ConfigError("task.constraint follows controller.k_a (task.follow_k_a = true): set controller.k_a")
-
-
-def param_builder(cfg: dict, fields: list[str] | tuple[str, ...], *,
-                  partial: bool = False) -> Callable[[dict], core.LoopParams]:
-    """A traceable map {"section.key": value} -> LoopParams with those fields replaced.
-
-    The values may be traced (under jit / vmap / grad), so sweeps and the tuner can draw or
-    optimise any traceable field.  Per-joint fields take shape (n,) (or a scalar, broadcast).
-    Static fields (kinds, flags, rates, run.*) are refused with a ConfigError, as is
-    ``noise.position_std`` while noise is disabled; with ``task.follow_k_a`` the constraint
-    follows a given ``controller.k_a``.
-
-    Parameters
-    ----------
-    cfg : dict
-        A validated config (``sim.config``).
-    fields : list of str
-        The traceable fields to expose, e.g. ``["controller.k1", "plant.err_m2"]``.
-    partial : bool
-        False (the default): every call gives every declared field.  True: a declared field
-        left out keeps the config's value.
-
-    Returns
-    -------
-    callable
-        ``make(values) -> LoopParams``: ``values`` maps the declared ``fields`` to real numbers
-        or arrays in the field's unit (the config's: rad, s, N·m, ...); per-joint fields take
-        shape (n,) or a scalar (broadcast), scalar fields a scalar.  A key not declared, a
-        declared field missing (unless ``partial``), a value that is not a real number of the
-        right shape (a string, None, a complex, a dict), or a concrete value that is not finite
-        in the run's dtype raise a one-line ConfigError.
-
-    Raises
-    ------
-    ConfigError
-        A field that does not exist, is not numeric, or is static; ``cfg`` that is not a
-        validated config.
-    """
-    from diffctrl.config.validate import SECTIONS
-
-    if not (isinstance(cfg, dict) and all(isinstance(cfg.get(s), dict) for s in SECTIONS)
-            and isinstance(cfg["task"].get("follow_k_a"), bool)):
-        got = f"a dict with sections {sorted(cfg)}" if isinstance(cfg, dict) else type(cfg).__name__
-        raise ConfigError(f"param_builder: cfg must be a validated config (sim.config of diffctrl.load_config, "
-                          f"or config.validate(raw)), got {got}")
-    if isinstance(fields, str) or not isinstance(fields, (list, tuple)) or not all(isinstance(f, str) for f in fields):
-        raise ConfigError(f"param_builder: fields must be a list of 'section.key' names, got {fields!r}")
-    fields = tuple(fields)
-    for path in fields:
-        check_traceable(cfg, path)
-    dtype = _dtype(cfg)
-
-    def make(values: dict) -> core.LoopParams:
-        if not isinstance(values, dict):
-            raise ConfigError(f"param_builder: values must be a dict {{field: value}}, got {type(values).__name__}")
-        if not partial:
-            missing = [p for p in fields if p not in values]
-            if missing:
-                raise ConfigError(f"param_builder: {missing[0]} was declared but not given (give every declared "
-                                  f"field, or build with partial=True to keep the config's value for those left out)")
-        c = copy.copy(cfg)
-        for path, v in values.items():
-            if path not in fields:
-                raise ConfigError(f"param_builder: {path!r} was not declared")
-            sec, _, key = path.partition(".")
-            c[sec] = dict(c[sec])
-            base = cfg[sec][key]
-            c[sec][key] = _checked_value(path, v, len(base) if isinstance(base, list) else None, dtype)
-        return build_params(c)
-
-    return make
-
-
-def _checked_value(path: str, v, n: int | None, dtype):
-    """One param_builder value as an array of the run's dtype: a real number, or per joint a
-    scalar (broadcast) or shape (n,); a one-line ConfigError otherwise."""
-    want = "a real number" if n is None else f"a real number or an array of shape ({n},) (one per joint)"
-    if v is None or isinstance(v, (bool, str, bytes, dict)):
-        raise ConfigError(f"param_builder: {path} must be {want}, got {v!r}")
-    try:
-        host = np.asarray(v)  # a concrete value; a tracer (jit / vmap / grad) raises
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        host = None
-    except (TypeError, ValueError):
-        raise ConfigError(f"param_builder: {path} must be {want}, got {v!r}") from None
-    kind, shape = (host.dtype.kind, host.shape) if host is not None else (jnp.result_type(v).kind, jnp.shape(v))
-    if kind not in "fiu":
-        raise ConfigError(f"param_builder: {path} must be {want}, got a value of dtype "
-                          f"{host.dtype if host is not None else jnp.result_type(v)}")
-    if shape not in ((), (n,)) if n is not None else shape != ():
-        raise ConfigError(f"param_builder: {path} must be {want}, got shape {shape}")
-    if host is not None and not np.all(np.abs(host.astype(np.float64)) <= np.finfo(dtype).max):
-        raise ConfigError(f"param_builder: {path} = {v!r} is not finite in the run's dtype ({jnp.dtype(dtype).name})")
-    a = jnp.asarray(v if host is None else host.astype(np.float64), dtype)
-    return jnp.broadcast_to(a, (n,)) if n is not None and a.ndim == 0 else a

@@ -209,14 +209,10 @@ def nominal_mass_matrix(sim):
 
     build = importlib.import_module("diffctrl.config.build")  # the module (the package exports a function of that name)
     cfg = sim.config
-    try:
-        ctx = build._context(cfg)
-        pk = kinds.plant_kind(cfg["plant"]["kind"])
-        _, model = pk.make(cfg["plant"], ctx)
-        dist = build._assemble(kinds.SECTIONS["disturbance"], cfg["disturbance"], ctx)
-        _, nominal = pk.params(build._values(pk.fields, cfg["plant"], ctx.dtype), ctx._replace(disturbance=dist))
-    except Exception:  # noqa: BLE001  (a figure falls back to the acceleration level)
+    _, model = kinds.plant_kind(cfg["plant"]["kind"]).make(cfg["plant"], build.context(cfg))
+    if not callable(getattr(model, "mass_matrix", None)):  # a figure falls back to the acceleration level
         return None
+    _, nominal, _ = build.plant_and_nominal(cfg, build.field_values(cfg))
     return jax.jit(jax.vmap(lambda q: model.mass_matrix(nominal, q)))
 
 

@@ -27,14 +27,13 @@ def _keys(seed: int):
 
 def scenario_fn(sw: Sweep):
     """``scenario(index) -> (drawn values {field: array}, LoopParams)``: pure, traceable."""
-    cfg = sw.sim.config
-    build = config_lib.param_builder(cfg, sw.spec.paths)
+    setter = config_lib.FieldSetter(sw.sim.config, sw.spec.paths, where="sweep")
     draw = scenarios.make_sampler(sw.spec, sw.sim.params.constraint.dtype)
     k_scenario, _ = _keys(sw.sim.seed)
 
     def scenario(index):
         values = draw(k_scenario, index)
-        return values, build(values)
+        return values, setter(sw.sim.params, values)
 
     return scenario
 

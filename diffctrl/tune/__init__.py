@@ -75,7 +75,7 @@ from __future__ import annotations
 from diffctrl.tune.checkpoint import HISTORY_KEYS, TIMING_KEYS, History, fingerprint, load_checkpoint, save_checkpoint
 from diffctrl.tune.driver import TuneResult, gains_report, open_folder, tune
 from diffctrl.tune.artefacts import TuneRun, run
-from diffctrl.tune.evaluate import evaluate, held_out_summary, report, tuned_config
+from diffctrl.tune.evaluate import evaluate, gains_from_params, held_out_summary, report, tuned_config, tuned_params
 from diffctrl.tune.loss import (batch_loss, forward_batch, initial_scales, metrics_program, rollout_loss, smoothing,
                                 value_and_grad)
 from diffctrl.tune.optim import (BacktrackState, StepInfo, TuneState, backtrack_on_failure, eps_schedule,
@@ -95,7 +95,7 @@ __all__ = [
     "BacktrackState", "DEFAULT_GAINS", "DEFAULT_WEIGHTS", "EPS_FLOOR", "FORWARD_MAX_PARAMS", "GRAD_MODES",
     "HISTORY_KEYS", "History", "LOSS_METRICS", "OPTIMIZERS", "Problem", "SCHEDULES", "SCHEMA", "Settings",
     "StepInfo", "TRANSFORMS", "TRUST_GROWTH", "LOSS_JUMP", "TuneResult", "TuneState", "backtrack_on_failure", "batch_loss",
-    "eps_schedule", "evaluate", "forward_batch", "metrics_program", "fingerprint", "gains_report", "held_out_summary", "init_state", "initial_scales", "load_checkpoint",
+    "eps_schedule", "evaluate", "forward_batch", "metrics_program", "fingerprint", "gains_from_params", "gains_report", "held_out_summary", "init_state", "initial_scales", "load_checkpoint",
     "make_optimizer", "make_problem", "make_schedule", "open_folder", "parse_settings", "report", "rollout_loss",
-    "save_checkpoint", "smoothing", "train_step", "tune", "tuned_config", "value_and_grad", "TuneRun", "run",
+    "save_checkpoint", "smoothing", "train_step", "tune", "tuned_config", "tuned_params", "value_and_grad", "TuneRun", "run",
 ]

@@ -24,7 +24,7 @@ from diffctrl import config as config_lib
 from diffctrl import io
 from diffctrl.tune.checkpoint import CHECKPOINT
 from diffctrl.tune.driver import TuneResult, open_folder, tune
-from diffctrl.tune.evaluate import evaluate, report, tuned_config
+from diffctrl.tune.evaluate import evaluate, gains_from_params, report, tuned_config
 from diffctrl.tune.problem import Problem
 
 log = logging.getLogger(__name__)
@@ -73,7 +73,7 @@ def run(problem: Problem, out: str | Path, *, config: dict | None = None, resume
         io.write_json(path / "result.json", rep)
         header = (f"Tuned by `{prov['command']}` ({result.method}, {len(result.history.rows['step'])} steps, "
                   f"{result.rollouts} training rollouts); run it with `diffctrl simulate --config tuned.toml`.")
-        text = config_lib.to_toml(tuned_config(problem, result.gains), header)
+        text = config_lib.to_toml(tuned_config(problem, gains_from_params(problem, result.params, result.gains)), header)
         refused = refusal(text)
         if refused is None:  # a tuner never writes a tuned.toml that the project refuses
             io.write_text(path / "tuned.toml", text)

@@ -18,7 +18,7 @@ from diffctrl import config as config_lib
 from diffctrl import io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
-from diffctrl.tune.evaluate import rows
+from diffctrl.tune.evaluate import rows, tuned_params
 from diffctrl.tune.loss import forward_batch, initial_scales, set_loss, tracking
 from diffctrl.tune.methods import Method, make_method, method_class, take
 from diffctrl.tune.problem import Problem, memo_jit
@@ -40,6 +40,7 @@ class TuneResult(NamedTuple):
     # the validation loss of the start and of the selected point on the evaluation's loop ({}: not run,
     # the start was selected); the start is returned unless the selected point is lower
     final_check: dict
+    params: Any  # the evaluation config's LoopParams with the tuned values (tuned.toml is written from it)
 
 
 def gains_report(problem: Problem, theta: dict) -> dict:
@@ -186,7 +187,8 @@ def _tune(problem: Problem, folder: io.RunFolder | None, progress: bool, callbac
         if not v1 < v0:
             theta, chosen = theta0, 0
     last = {k: int(history.rows[k][-1]) if history.rows[k] else 0 for k in ("skipped", "backtracked", "rollouts")}
-    return TuneResult(gains=gains_report(problem, theta), initial_gains=gains_report(problem, theta0),
+    gains = gains_report(problem, theta)
+    return TuneResult(gains=gains, initial_gains=gains_report(problem, theta0), params=tuned_params(problem, gains),
                       theta=theta, selected_step=chosen, history=history, scales=scales, state=state,
                       method=method.name, rollouts=last["rollouts"], skipped=last["skipped"],
                       backtracked=last["backtracked"], method_report=method.report(state), final_check=final)

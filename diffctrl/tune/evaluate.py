@@ -20,9 +20,8 @@ def _program(problem: Problem):
     """The evaluation program (one per problem object): jitted (V, K, G) -> rollouts of every gain
     set of G (EVAL_WIDTH) on every scenario of V / K, with trajectories; and its rows so far."""
     def make():
-        build = config_lib.param_builder(problem.cfg, list(problem.spec.paths) + list(problem.shapes), partial=True)
-        loop = problem.loop_eval
-        one = lambda v, k, gv: core.rollout(loop, build({**v, **gv}), k, trajectory=True)
+        setter, loop = problem.setters["eval"], problem.loop_eval
+        one = lambda v, k, gv: core.rollout(loop, setter.params({**v, **gv}), k, trajectory=True)
         return jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0)))
 
     return memo_jit(problem, ("eval",), make), memo(problem).setdefault("eval_rows", {})
@@ -89,6 +88,22 @@ def evaluate(problem: Problem, gains_list: list[dict], *, trajectory: bool = Fal
         if problem.sets["eval"][1].shape[0]:
             e["held_out"] = r["held_out"]
         out.append(e)
+    return out
+
+
+def tuned_params(problem: Problem, gains: dict):
+    """The evaluation config's LoopParams with ``gains`` set (a replace of their leaves)."""
+    return problem.setters["eval"].params({p: np.asarray(v, np.float64) for p, v in gains.items()})
+
+
+def gains_from_params(problem: Problem, params, gains: dict) -> dict:
+    """The tuned fields' values as ``params`` (:func:`tuned_params`) holds them, shaped like the
+    config's fields (lists per joint): what ``tuned.toml`` writes.  A field the build derives
+    other leaves from (no leaf of its own to read) keeps its value in ``gains``."""
+    setter, out = problem.setters["eval"], {}
+    for p, g in gains.items():
+        v = np.asarray(setter.get(params, p) if setter.leaf(p) else g, np.float64)
+        out[p] = v.tolist() if isinstance(config_lib.get_field(problem.cfg, p), list) else float(v)
     return out
 
 

@@ -32,16 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from diffctrl import config as config_lib
 from diffctrl import core, stability
 from diffctrl.metrics import RAD2DEG
 from diffctrl.numerics import global_norm
 from diffctrl.tune.problem import Problem, memo_jit
 from diffctrl.tune.settings import EPS_FLOOR, LOSS_METRICS, REPORTED
-
-
-def _fields(problem: Problem) -> list[str]:
-    return list(problem.spec.paths) + list(problem.shapes) + ["observer.eps"]
 
 
 def smoothing(problem: Problem, theta: dict, eps):
@@ -106,8 +101,7 @@ def _term(weight: float, value, scale):
 
 
 def _run(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, trajectory: bool = False):
-    build = config_lib.param_builder(problem.cfg_train, _fields(problem))
-    params = build({**scenario, **_values(problem, theta, eps)})
+    params = problem.setters["train"].params({**scenario, **_values(problem, theta, eps)})
     res = core.rollout(loop, params, key, trajectory=trajectory)
     m = tracking(problem, res.metrics)
     # the margin costs a second scan: only when the loss reads it (else NaN, never read)

@@ -39,6 +39,7 @@ class Problem(NamedTuple):
     grad_mode: str  # "forward" | "reverse" (auto resolved)
     dtype: Any
     maps: dict  # path -> params.FieldMap (θ <-> physical value)
+    setters: dict  # "train" | "eval" -> config.FieldSetter of the scenario fields, the gains (and observer.eps)
 
     @property
     def n_params(self) -> int:
@@ -75,7 +76,7 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
         cfg_train = config_lib.validate(train_raw)
     except ConfigError as exc:
         raise ConfigError(f"tune.run: {exc}") from None
-    dtype = config_lib._dtype(cfg_train)  # raises a ConfigError for float64 without x64
+    dtype = config_lib.run_dtype(cfg_train)  # raises a ConfigError for float64 without x64
 
     spec = scenarios.parse(base, settings.vary, where="tune.vary")
     reserved = set(RESERVED)
@@ -115,10 +116,13 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
     mode = settings.grad_mode
     if mode == "auto":
         mode = "forward" if n_params <= FORWARD_MAX_PARAMS else "reverse"
+    fields = list(spec.paths) + list(shapes)
+    setters = {"train": config_lib.FieldSetter(cfg_train, fields + ["observer.eps"], where="tune"),
+               "eval": config_lib.FieldSetter(base, fields, where="tune")}
     return Problem(settings=settings, cfg=base, cfg_train=cfg_train, loop_forward=loop_f,
                    loop_reverse=loop_r, loop_eval=loop_e, shapes=shapes, k_lo=k_lo,
-                   spec=spec, sets=sets,
-                   weights=dict(settings.weights), grad_mode=mode, dtype=dtype, maps=maps)
+                   spec=spec, sets=sets, weights=dict(settings.weights), grad_mode=mode, dtype=dtype, maps=maps,
+                   setters=setters)
 
 
 
