@@ -152,7 +152,9 @@ def config_class(fields: dict[str, Field]):
 
     The class body declares only what is not a field of the section (the loop's rates ``dt``,
     ``sample_every``, ``substeps``, ``n`` and values derived from fields, e.g. a table size); a
-    name that is also one of ``fields`` raises TypeError (declared twice).  Every static scalar
+    name that is also one of ``fields`` raises TypeError (declared twice), and so does a default
+    on an attribute named like a :class:`BuildContext` entry (the loop's rates are the ``[run]``
+    fields, declared once there: the context or the caller gives them).  Every static scalar
     field of ``fields`` but ``kind`` and AUTO ones is added as a keyword-only attribute with the
     Field's default; construction checks its choices and bounds (ValueError, one line), then
     runs the class's own ``__post_init__`` if any.  ``Cls.from_section(sec, ctx, **given)``
@@ -166,6 +168,11 @@ def config_class(fields: dict[str, Field]):
         if twice:
             raise TypeError(f"{cls.__name__}: {', '.join(twice)} declared twice, in the class body and as a Field "
                             f"of its section: declare it once, as the Field")
+        rates = sorted(k for k in own if k in BuildContext._fields and k in cls.__dict__)
+        if rates:
+            raise TypeError(f"{cls.__name__}: {', '.join(rates)} has a default of its own: a loop rate is declared "
+                            f"once, as a [run] Field; declare it without a default (from_section takes it from the "
+                            f"BuildContext, a hand-built config states it)")
         keys = tuple(k for k, f in fields.items() if in_config_class(k, f))
         for key in keys:
             own[key] = _PY_TYPES[fields[key].kind]

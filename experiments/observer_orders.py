@@ -59,9 +59,9 @@ def errors(disc: str, h: float, eps: float = 0.0, T: float = 10.0, seed: int = 0
         noise = jnp.asarray(eps * np.random.default_rng(seed).uniform(-1.0, 1.0, n + 1))
     y0 = jnp.array([signal(0.0)[0]])
     if disc == "implicit":
-        cfg, s0, stepper, lag = li.ImplicitConfig(dt=h), li.init(p, y0, 1), li.step, 1  # y of t_{k+1}
+        cfg, s0, stepper, lag = li.ImplicitConfig(dt=h, sample_every=1), li.init(p, y0, 1), li.step, 1  # y of t_{k+1}
     else:
-        cfg, s0, stepper, lag = levant.LevantConfig(dt=h), levant.init(p, y0), levant.step, 0  # y of t_k
+        cfg, s0, stepper, lag = levant.LevantConfig(dt=h, sample_every=1), levant.init(p, y0), levant.step, 0  # y of t_k
 
     def body(s, k):
         y = signal((k + lag) * h)[0] + noise[k + lag]

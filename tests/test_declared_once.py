@@ -112,11 +112,19 @@ def test_a_field_cannot_be_declared_twice_in_a_config_class():
         "run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"]).config)).dt == 1e-3
 
 
+def test_a_loop_rate_cannot_have_a_default_in_a_config_class():
+    with pytest.raises(TypeError, match="sample_every has a default of its own"):
+        @spec.config_class({})
+        class Rated:  # noqa: F841
+            dt: float
+            sample_every: int = 1
+
+
 def test_a_config_class_checks_choices_and_bounds_of_its_fields():
     from diffctrl.observers import hybrid
 
     with pytest.raises(ValueError, match="HybridConfig.discretization must be one of explicit, implicit, kalman, got 'x'"):
-        hybrid.HybridConfig(dt=1e-3, discretization="x")
+        hybrid.HybridConfig(dt=1e-3, sample_every=1, discretization="x")
     fields = {"rows": spec.Field("int", 4, gt=0)}
     Rows = spec.config_class(fields)(type("Rows", (), {}))
     with pytest.raises(ValueError, match="Rows.rows must be > 0, got 0"):

@@ -151,7 +151,7 @@ def test_physics_solver_flags_leave_the_step_unchanged():
     the last bits to ~1e-5 relative)."""
     from mujoco import mjx
 
-    new = mjx_arm.physics_mj_model(mjx_arm.PlantConfig(dt=1e-3))
+    new = mjx_arm.physics_mj_model(mjx_arm.PlantConfig(dt=1e-3, substeps=1))
     old = copy.copy(new)
     old.opt.disableflags = mjx_arm.load_mj_model().opt.disableflags
     assert new.opt.disableflags != old.opt.disableflags
@@ -177,7 +177,7 @@ def test_physics_solver_flags_leave_the_step_unchanged():
 
 def _plant(**overrides):
     """A 1 kHz true plant (masses +10 %, inertias -10 %) without friction or disturbance."""
-    plant = mjx_arm.make_plant(mjx_arm.PlantConfig(dt=1e-3), jnp.float32)
+    plant = mjx_arm.make_plant(mjx_arm.PlantConfig(dt=1e-3, substeps=1), jnp.float32)
     sec = config.validate_section("plant", {"kind": "jaka", "mass_error": 0.1, "inertia_error": -0.1,
                                             "q0": [0.3, 0.5, -0.4, 0.2, 0.6, 0.1], **overrides},
                                   mjx_arm.FIELDS, 6)

@@ -8,7 +8,7 @@ from diffctrl.observers import levant, ndo
 
 def run_levant(dt, T=4.0, L=30.0, smooth=False, a_fn=None):
     """Differentiate y = sin(2t) + 0.5 cos(3t) (|y'''| <= 8 + 13.5 < L)."""
-    cfg = levant.LevantConfig(dt=dt, smooth=smooth)
+    cfg = levant.LevantConfig(dt=dt, sample_every=1, smooth=smooth)
     p = levant.LevantParams(*(jnp.array([v], jnp.float64) for v in (2.0, 1.5, 1.1, L)), eps=jnp.asarray(1e-4))
     y = lambda t: jnp.sin(2 * t) + 0.5 * jnp.cos(3 * t)
     yd = lambda t: 2 * jnp.cos(2 * t) - 1.5 * jnp.sin(3 * t)
@@ -83,7 +83,7 @@ def test_levant_multirate_correction_is_the_differentiator_at_the_sampling_perio
     y, a = jnp.zeros(2), jnp.zeros(2)
     for smooth in (False, True):
         multi = levant.step(levant.LevantConfig(dt=0.01, sample_every=5, smooth=smooth), p, s, y, a, 1.0)[0]
-        single = levant.step(levant.LevantConfig(dt=0.05, smooth=smooth), p, s, y, a, 1.0)[0]
+        single = levant.step(levant.LevantConfig(dt=0.05, sample_every=1, smooth=smooth), p, s, y, a, 1.0)[0]
         for name in ("z0", "z1", "z2"):
             np.testing.assert_allclose(getattr(multi, name), getattr(single, name), rtol=1e-12, err_msg=name)
         held = levant.step(levant.LevantConfig(dt=0.01, sample_every=5, smooth=smooth), p, s, y, a, 0.0)[0]

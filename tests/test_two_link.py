@@ -83,7 +83,7 @@ def test_free_arm_conserves_energy(x64, delta):
     pp = sim.params.plant._replace(delta=jnp.asarray(delta), q0=jnp.array([0.4, -1.0]),
                                    qd0=jnp.array([2.0, -1.5]))
     dt = 1e-3
-    plant = two_link.make_plant(two_link.PlantConfig(dt=dt))
+    plant = two_link.make_plant(two_link.PlantConfig(dt=dt, substeps=1))
     from diffctrl.core import PlantInput
 
     def body(s, k):

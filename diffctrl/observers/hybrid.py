@@ -100,11 +100,13 @@ FIELDS = {
 
 @config_class(FIELDS)
 class HybridConfig:
-    """The observer's static config: the loop's rates plus the static fields of FIELDS (smooth,
-    use_ndo, model_input, aligned, discretization, ndo_discretization), declared there once."""
+    """The observer's static config: the loop's rates (no defaults: ``run.dt`` and
+    ``run.sample_every`` from the BuildContext, or what a hand-built one states) plus the static
+    fields of FIELDS (smooth, use_ndo, model_input, aligned, discretization, ndo_discretization,
+    kf_order), declared there once."""
 
     dt: float
-    sample_every: int = 1
+    sample_every: int
 
 
 def make_hybrid_observer(cfg: HybridConfig, model: RigidBodyModel) -> Component:

@@ -60,8 +60,8 @@ class LevantState(NamedTuple):
 @dataclasses.dataclass(frozen=True)
 class LevantConfig:
     dt: float
+    sample_every: int  # run.sample_every: no default of its own
     smooth: bool = False
-    sample_every: int = 1
 
 
 def sgn(x, eps, smooth: bool):

@@ -85,7 +85,7 @@ class ImplicitState(NamedTuple):
 @dataclasses.dataclass(frozen=True)
 class ImplicitConfig:
     dt: float
-    sample_every: int = 1
+    sample_every: int  # run.sample_every: no default of its own
 
 
 def gains(params: LevantParams):

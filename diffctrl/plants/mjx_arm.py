@@ -177,7 +177,7 @@ class PlantConfig:
     constraints, one Newton solver iteration), declared there once."""
 
     dt: float  # control period: the plant advances this much per step
-    substeps: int = 1  # physics steps per control period (timestep dt / substeps)
+    substeps: int  # physics steps per control period (timestep dt / substeps)
 
 
 class PlantParams(NamedTuple):

@@ -174,7 +174,7 @@ class PlantConfig:
     """The plant's static config: the loop's rates (the section has no static field of its own)."""
 
     dt: float  # control period: the plant advances this much per step
-    substeps: int = 1  # RK4 steps per control period
+    substeps: int  # RK4 steps per control period
 
 
 class PlantParams(NamedTuple):
