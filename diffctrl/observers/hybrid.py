@@ -75,7 +75,7 @@ FIELDS = {
     "ndo_c2": Field("vec", 400.0, gt=0, tunable=True, param="ndo.c2"),
     "use_ndo": Field("bool", True, doc="false: state observer only, d̂ = 0"),
     "model_input": Field("bool", True, doc="state observer driven by f + d̂ (false: the plain (52) form)"),
-    "smooth": Field("bool", False, doc="tanh(x/eps) instead of sign(x) (gradient work)"),
+    "smooth": levant.FIELDS["smooth"],  # the explicit differentiator's (LevantConfig's), declared there
     "eps": Field("float", 1e-2, gt=0, param="levant.eps", unit="s", doc="smoothing time scale, smooth = true only"),
     "aligned": Field("bool", True, doc="controller gets the estimate at t_k (false: the prediction for t_k+1)"),
     "discretization": Field("str", "explicit", choices=DISCRETIZATIONS,

@@ -36,11 +36,12 @@ too large: √5 at the JAKA's 100 Hz / 20 Hz, i.e. l2 acted as √5 l2.)
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from diffctrl.spec import Field, config_class
 
 
 class LevantParams(NamedTuple):
@@ -57,11 +58,20 @@ class LevantState(NamedTuple):
     z2: jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
+# The differentiator's static field, declared once here; the [observer] section
+# (diffctrl.observers.hybrid.FIELDS) holds this Field itself.
+FIELDS = {
+    "smooth": Field("bool", False, doc="tanh(x/eps) instead of sign(x) (gradient work)"),
+}
+
+
+@config_class(FIELDS)
 class LevantConfig:
+    """The differentiator's static config: the loop's rates (no defaults: ``run.dt`` and
+    ``run.sample_every``, or what a hand-built one states) plus ``smooth`` (FIELDS)."""
+
     dt: float
-    sample_every: int  # run.sample_every: no default of its own
-    smooth: bool = False
+    sample_every: int
 
 
 def sgn(x, eps, smooth: bool):

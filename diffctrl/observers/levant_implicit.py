@@ -56,13 +56,13 @@ gain (K/M + k1) H/2 per step on the alternating mode (3.6 on the JAKA's J6 at 20
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from diffctrl.observers.levant import LevantParams
+from diffctrl.spec import config_class
 
 NEWTON_ITERS = 6
 
@@ -82,10 +82,14 @@ class ImplicitState(NamedTuple):
     CLOCKS = ("tau",)  # fields that count time: not states of the dynamics (diffctrl.linear)
 
 
-@dataclasses.dataclass(frozen=True)
+@config_class({})
 class ImplicitConfig:
+    """The implicit differentiator's static config: the loop's rates alone (no defaults:
+    ``run.dt`` and ``run.sample_every``, or what a hand-built one states); it reads no static
+    field of ``[observer]`` (``smooth`` is the explicit form's)."""
+
     dt: float
-    sample_every: int  # run.sample_every: no default of its own
+    sample_every: int
 
 
 def gains(params: LevantParams):
