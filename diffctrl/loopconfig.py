@@ -52,9 +52,7 @@ TASK = {
 
 # ``LoopConfig`` carries these fields; the others shape the build, not the loop: horizon -> n_steps,
 # substeps -> the plant, reference_time -> reference_lead, dtype -> the params, seed -> the key.
-# save_every keeps a default of its own (a loop wired by hand records every step; a config run
-# every 100th), so build_loop passes it.
-BUILD_ONLY = ("horizon", "substeps", "reference_time", "dtype", "seed", "save_every")
+BUILD_ONLY = ("horizon", "substeps", "reference_time", "dtype", "seed")
 LOOP_FIELDS = {**{k: f for k, f in RUN.items() if k not in BUILD_ONLY}, "noise": NOISE["enabled"],
                "track_fail_deg": TASK["track_fail_deg"], "track_tol_deg": TASK["track_tol_deg"]}
 
@@ -63,10 +61,11 @@ LOOP_FIELDS = {**{k: f for k, f in RUN.items() if k not in BUILD_ONLY}, "noise":
 class LoopConfig:
     """How the loop is run (static): control period, horizon, rates, what is recorded.
 
-    Keyword arguments only.  ``dt``, ``sample_every``, ``steady_start``, ``noise``, ``unroll``,
-    ``checkpoint``, ``checkpoint_segment``, ``delay``, ``track_fail_deg`` and ``track_tol_deg``
-    are the fields of ``[run]``, ``noise.enabled`` and ``[task]`` above (defaults, bounds and
-    meaning there, once); ``build_loop`` fills them with ``LoopConfig.from_section``.
+    Keyword arguments only.  ``dt``, ``sample_every``, ``steady_start``, ``save_every``, ``noise``,
+    ``unroll``, ``checkpoint``, ``checkpoint_segment``, ``delay``, ``track_fail_deg`` and
+    ``track_tol_deg`` are the fields of ``[run]``, ``noise.enabled`` and ``[task]`` above (defaults,
+    bounds and meaning there, once: a loop wired by hand records every ``run.save_every`` = 100th
+    step unless it says ``save_every=1``); ``build_loop`` fills them with ``LoopConfig.from_section``.
     checkpoint = true (metrics mode): checkpoint_segment 0 or 1 remats every step (memory ∝
     n_steps); S > 1 segments of S steps (one carry per segment plus one segment's residuals:
     ∝ n_steps/S + S, least at √n_steps).
@@ -75,7 +74,6 @@ class LoopConfig:
     _: dataclasses.KW_ONLY
     n_joints: int
     n_steps: int  # horizon / dt
-    save_every: int = 1  # trajectory decimation (trajectory mode only)
     k0: int = 0  # first step: the run covers [k0 dt, (k0 + n_steps) dt) from the initial state
     reference_lead: int = 0  # timing model (core): the step offset of the controller's reference x_d(t_{k+lead})
 

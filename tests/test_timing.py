@@ -97,9 +97,9 @@ def test_bad_timing_values_are_one_line_config_errors(override, message):
 
 def test_the_loop_config_refuses_other_delays():
     with pytest.raises(ValueError, match="delay"):
-        core.LoopConfig(n_joints=2, dt=1e-3, n_steps=10, delay=2)
+        core.LoopConfig(n_joints=2, dt=1e-3, n_steps=10, save_every=1, delay=2)
     with pytest.raises(ValueError, match="reference_lead"):
-        core.LoopConfig(n_joints=2, dt=1e-3, n_steps=10, reference_lead=-1)
+        core.LoopConfig(n_joints=2, dt=1e-3, n_steps=10, save_every=1, reference_lead=-1)
 
 
 def test_the_delayed_command_is_a_state_of_the_linearised_loop():
