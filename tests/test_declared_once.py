@@ -3,6 +3,7 @@ the static config dataclass the component is built from, the params and the TOML
 derive from that one declaration (issue 24), and no field can be declared a second time."""
 import ast
 import dataclasses
+import importlib
 import importlib.util
 import tomllib
 from pathlib import Path
@@ -118,6 +119,39 @@ def test_a_loop_rate_cannot_have_a_default_in_a_config_class():
         class Rated:  # noqa: F841
             dt: float
             sample_every: int = 1
+
+
+def config_classes():
+    """(class, its section's Fields) for every component config class: each registered kind's,
+    every dataclass of diffctrl.observers (the hybrid observer's stages: section [observer]) and
+    LoopConfig."""
+    import pkgutil
+
+    from diffctrl import loopconfig, observers
+    from diffctrl.observers import hybrid
+
+    out = [(resolve(s, n, k).config, resolve(s, n, k).fields) for s, n, k in every_kind() if resolve(s, n, k).config]
+    modules = [importlib.import_module(f"diffctrl.observers.{m.name}") for m in pkgutil.iter_modules(observers.__path__)]
+    stages = {c for m in modules for c in vars(m).values() if isinstance(c, type) and dataclasses.is_dataclass(c)}
+    out += [(c, hybrid.FIELDS) for c in sorted(stages - {c for c, _ in out}, key=lambda c: c.__qualname__)]
+    out.append((core.LoopConfig, loopconfig.LOOP_FIELDS))
+    return [pytest.param(c, f, id=f"{c.__module__.removeprefix('diffctrl.')}.{c.__qualname__}") for c, f in out]
+
+
+@pytest.mark.parametrize("cls,fields", config_classes())
+def test_no_config_class_gives_a_static_field_or_a_loop_rate_a_second_default(cls, fields):
+    """A config class attribute named like a Field of its section is that Field (its default the
+    Field's); one named like a loop rate (a BuildContext entry, a [run] field) has no default: the
+    context or the caller gives it (before: HybridConfig / LevantConfig / ImplicitConfig
+    sample_every = 1, LevantConfig.smooth = False, PlantConfig.substeps = 1, LoopConfig.save_every = 1)."""
+    declared = spec.config_fields(cls)
+    rates = set(spec.BuildContext._fields) | set(config.RUN)
+    for a in dataclasses.fields(cls):
+        if a.name in declared:
+            assert declared[a.name] is fields.get(a.name), f"{cls.__qualname__}.{a.name} is not its section's Field"
+        elif a.name in fields or a.name in rates:
+            assert a.default is dataclasses.MISSING and a.default_factory is dataclasses.MISSING, \
+                f"{cls.__qualname__}.{a.name} has a default of its own ({a.default!r})"
 
 
 def test_a_config_class_checks_choices_and_bounds_of_its_fields():
