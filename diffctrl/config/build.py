@@ -90,7 +90,7 @@ def build_loop(cfg: dict) -> core.Loop:
     ctx = ctx._replace(model=model)
     make = lambda name: kinds.SECTIONS[name].make(cfg[name], ctx)
     loop_cfg = core.LoopConfig.from_section({**run, **cfg["task"], "noise": cfg["noise"]["enabled"]}, n_joints=ctx.n,
-                                            n_steps=int(round(run["horizon"] / ctx.dt)), save_every=run["save_every"],
+                                            n_steps=int(round(run["horizon"] / ctx.dt)),
                                             reference_lead=reference_lead(cfg))
     return core.make_loop(loop_cfg, plant=plant, actuator=make("actuator"), observer=make("observer"),
                           controller=kinds.controller_kind(cfg["controller"]["kind"]).make(cfg["controller"], ctx),
