@@ -64,14 +64,16 @@ def main(args) -> int:
     out = Path(args.out or f"results/{args.case}")
     path = CASES[args.case] and config.packaged_config(CASES[args.case])
     sim = config.load_for_cli(path, args.overrides)
+    from diffctrl import runner
+
     if args.case == "two_link":
-        p = sim_job.simulate(sim, out)
+        p = runner.simulate(sim, out, figures=sim_job.paper_figures(sim))
     else:
         from diffctrl.plots import jaka
 
         k_a = sim.config["controller"].get("k_a")
         steady = sim.config["run"]["steady_start"]
-        p = sim_job.simulate(sim, out, figures=lambda traj, d: [jaka.figure_9(
+        p = runner.simulate(sim, out, figures=lambda traj, d: [jaka.figure_9(
             traj, Path(d) / "figure9_jaka.png", k_a=k_a, steady_start=steady).name])
     sim_job.print_metrics(p)
     if args.case == "two_link":

@@ -3,10 +3,7 @@ write ``metrics.json`` (with config, seed and versions) and the paper's Figures 
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
-
-import numpy as np
 
 from diffctrl import io
 
@@ -26,46 +23,13 @@ def add_arguments(p):
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
 
 
-def summary(sim, m: dict) -> dict:
-    """The metrics.json payload: the headline metrics, all metrics, and provenance."""
-    rep = io.metrics_report(m)
-    k_a = getattr(sim.params.controller, "k_a", None)
-    head = {key: rep[key] for key in ("mae_deg", "mae_steady_deg", "rmse_deg", "rmse_steady_deg",
-                                       "max_abs_q", "constraint_violated", "tau_peak", "status",
-                                       "first_nonfinite_step", "first_nonfinite_t", "nonfinite_metrics")}
-    head["k_a"] = io.to_jsonable(k_a if k_a is not None else sim.params.constraint)
-    head["steady_window"] = [sim.config["run"]["steady_start"], sim.config["run"]["horizon"]]
-    return {**head, "metrics": rep, **io.provenance(sim.config, sim.seed)}
+def paper_figures(sim):
+    """The figures callback of :func:`diffctrl.runner.simulate` that draws the paper's Figures 2–6."""
+    from diffctrl.plots import paper
 
-
-def simulate(sim, out_dir, *, plots: bool = True, figures=None) -> dict:
-    """Run ``sim`` with its trajectory recorded; write metrics.json and figures
-    (``figures(traj, out_dir) -> [names]``; default the paper's Figures 2–6).  The folder is
-    checked writable and locked before the rollout is compiled."""
-    with io.RunFolder.open(out_dir, job="simulate") as folder:
-        return _simulate(sim, folder.path, plots, figures)
-
-
-def _simulate(sim, out: Path, plots: bool, figures) -> dict:
-    from diffctrl import runner  # here: the job's --help imports no jax
-
-    t0 = time.perf_counter()
-    result = runner.run(sim, trajectory=True)
-    wall = time.perf_counter() - t0
-    payload = summary(sim, result.metrics)
-    payload["wall_time_s"] = wall
-    io.write_json(out / "metrics.json", payload)
-    if plots:
-        from diffctrl.plots import paper
-
-        traj = type(result.trajectory)(*(np.asarray(x) for x in result.trajectory))
-        if figures is None:
-            payload["figures"] = paper.paper_figures(traj, out, tau_max=sim.config["actuator"]["tau_max"],
-                                                     steady_start=sim.config["run"]["steady_start"],
-                                                     mass_matrix=paper.nominal_mass_matrix(sim))
-        else:
-            payload["figures"] = figures(traj, out)
-    return payload
+    return lambda traj, out: paper.paper_figures(traj, out, tau_max=sim.config["actuator"]["tau_max"],
+                                                 steady_start=sim.config["run"]["steady_start"],
+                                                 mass_matrix=paper.nominal_mass_matrix(sim))
 
 
 def print_metrics(p: dict):
@@ -89,8 +53,10 @@ def print_metrics(p: dict):
 def main(args) -> int:
     from diffctrl import config
 
+    from diffctrl import runner
+
     sim = config.load_for_cli(args.config, args.overrides)
-    p = simulate(sim, args.out, plots=not args.no_plots)
+    p = runner.simulate(sim, args.out, figures=None if args.no_plots else paper_figures(sim))
     print_metrics(p)
     log.info(f"wrote {Path(args.out) / 'metrics.json'}")
     return 0
