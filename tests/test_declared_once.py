@@ -6,6 +6,7 @@ import dataclasses
 import importlib
 import importlib.util
 import tomllib
+import typing
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -217,3 +218,34 @@ def test_the_loop_config_is_declared_by_the_run_noise_and_task_fields():
         want = section.get(key, lambda c: c["task" if key.startswith("track_") else "run"][key])(sim.config)
         assert getattr(sim.loop.config, key) == want, key
     assert sim.loop.config.save_every == 5 and sim.loop.config.n_steps == 500
+
+
+def _params_types(t, seen=None):
+    """``t`` and every NamedTuple nested in its annotations."""
+    seen = set() if seen is None else seen
+    if not (isinstance(t, type) and issubclass(t, tuple) and hasattr(t, "_fields")) or t in seen:
+        return seen
+    seen.add(t)
+    for h in typing.get_type_hints(t).values():
+        _params_types(h, seen)
+    return seen
+
+
+@pytest.mark.parametrize("section,name,kind", every_kind(), ids=lambda x: x if isinstance(x, str) else "")
+def test_no_params_leaf_of_a_field_has_a_second_default(section, name, kind):
+    """A traceable field's default is its Field's: the params NamedTuple leaf it fills has none
+    (KalmanParams.coulomb / coulomb_vel repeated kf_coulomb's 0 and kf_coulomb_vel's 0.01)."""
+    kind = kind or (kinds.plant_kind(name) if section == "plant" else kinds.controller_kind(name))
+    if getattr(kind, "params_type", None) is None:
+        pytest.skip("no params NamedTuple of its own (the plant's params come from its params function)")
+    types = _params_types(kind.params_type)
+    by_name = {t.__name__: t for t in types}
+    twice = []
+    for key, f in kind.fields.items():
+        for path in f.paths(key):
+            t, *heads, leaf = [kind.params_type, *path.split(".")]
+            for h in heads:
+                t = typing.get_type_hints(t)[h]
+            if leaf in getattr(t, "_field_defaults", {}):
+                twice.append(f"{t.__name__}.{leaf} (field {section}.{key})")
+    assert not twice and by_name, f"params leaves with a default of their own: {twice}"

@@ -43,7 +43,7 @@ def test_transition_and_noise_are_the_exact_discretization_of_the_chain(dim):
 def test_steady_gain_solves_the_dare(order, q, r):
     """(K5)-(K8) in the state's units against scipy's DARE on the unscaled sampled system."""
     dim = order + 2
-    p = kalman.KalmanParams(q=jnp.array([q], jnp.float64), r=jnp.array([r], jnp.float64))
+    p = kalman.KalmanParams(q=jnp.array([q], jnp.float64), r=jnp.array([r], jnp.float64), coulomb=0.0, coulomb_vel=0.01)
     K = np.asarray(kalman.steady_gain(p, H, dim))[0]
     Phi = scipy.linalg.expm(chain(dim) * H)
     S = np.diag(H ** -np.arange(dim))
@@ -57,8 +57,8 @@ def test_steady_gain_solves_the_dare(order, q, r):
 
 
 def test_steady_gain_float32_matches_float64_and_has_gradients():
-    p64 = kalman.KalmanParams(q=jnp.array([1.0, 100.0]), r=jnp.array([1e-4, 1e-4]))
-    p32 = kalman.KalmanParams(q=p64.q.astype(jnp.float32), r=p64.r.astype(jnp.float32))
+    p64 = kalman.KalmanParams(q=jnp.array([1.0, 100.0]), r=jnp.array([1e-4, 1e-4]), coulomb=0.0, coulomb_vel=0.01)
+    p32 = p64._replace(q=p64.q.astype(jnp.float32), r=p64.r.astype(jnp.float32))
     for dim in (3, 4):
         K64, K32 = (np.asarray(kalman.steady_gain(p, H, dim)) for p in (p64, p32))
         np.testing.assert_allclose(K32, K64, rtol=2e-4)

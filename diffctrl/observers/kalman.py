@@ -66,8 +66,8 @@ DOUBLINGS = 40  # SDA steps of (K8): 2^40 Riccati iterations, converged for any 
 class KalmanParams(NamedTuple):
     q: jax.Array  # (n,) intensity of w in (K2), rad²/s^(2m+1)
     r: jax.Array  # (n,) measurement noise standard deviation in (K3), rad
-    coulomb: Any = 0.0  # (n,) f̂_c of the model's Coulomb friction (K1'), N·m (0: none, the paper's nominal model)
-    coulomb_vel: Any = 0.01  # () its tanh width v̂_c, rad/s
+    coulomb: Any  # (n,) f̂_c of the model's Coulomb friction (K1'), N·m (0: none, the paper's nominal model)
+    coulomb_vel: Any  # () its tanh width v̂_c, rad/s (defaults: the kf_coulomb / kf_coulomb_vel Fields)
 
 
 class KalmanState(NamedTuple):
