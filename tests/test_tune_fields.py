@@ -110,8 +110,18 @@ def test_problem_maps_fields_of_any_section_within_their_bounds():
         assert np.all((np.asarray(g["controller.k1"]) >= 10.0) & (np.asarray(g["controller.k1"]) <= 1000.0))
         assert np.all((np.asarray(g["disturbance.amplitude"]) >= 0) & (np.asarray(g["disturbance.amplitude"]) <= 20))
         assert np.all(np.asarray(g["controller.k_a"]) > np.asarray(p.k_lo["controller.k_a"]) - 1e-12)
-    cfg = tuning.tuned_config(p, tuning.gains_report(p, {k: jnp.full(s, 3.0) for k, s in p.shapes.items()}))
+    gains = tuning.gains_report(p, {k: jnp.full(s, 3.0) for k, s in p.shapes.items()})
+    cfg = tuning.tuned_config(p, gains)
     config.validate(cfg)  # the tuned values are valid config values
+    # the tuned params hold the values tuned.toml writes: leaves read back, derived fields rebuilt
+    params = tuning.tuned_params(p, gains)
+    back = tuning.gains_from_params(p, params, gains)  # in the evaluation's dtype: the numbers it ran with
+    assert back == {k: np.asarray(v, np.float32).astype(np.float64).tolist() for k, v in gains.items()}
+    assert p.setters["eval"].leaf("controller.k1") and not p.setters["eval"].leaf("plant.q0")
+    np.testing.assert_array_equal(params.controller.k1, np.float32(gains["controller.k1"]))
+    np.testing.assert_array_equal(params.constraint, np.float32(gains["controller.k_a"]))  # task.follow_k_a
+    np.testing.assert_array_equal(params.plant.q0, np.float32(gains["plant.q0"]))
+    np.testing.assert_array_equal(params.reference.start[0], np.float32(gains["plant.q0"]))
 
 
 @pytest.mark.parametrize("path", ["plant.m1", "disturbance.amplitude", "actuator.tau_max", "actuator.b_r",

@@ -98,11 +98,12 @@ def tuned_params(problem: Problem, gains: dict):
 
 def gains_from_params(problem: Problem, params, gains: dict) -> dict:
     """The tuned fields' values as ``params`` (:func:`tuned_params`) holds them, shaped like the
-    config's fields (lists per joint): what ``tuned.toml`` writes.  A field the build derives
-    other leaves from (no leaf of its own to read) keeps its value in ``gains``."""
+    config's fields (lists per joint), in the evaluation config's dtype (the numbers its rollouts
+    ran with): what ``tuned.toml`` writes.  A field the build derives
+    other leaves from (no leaf of its own to read) takes its value in ``gains``, in that dtype."""
     setter, out = problem.setters["eval"], {}
     for p, g in gains.items():
-        v = np.asarray(setter.get(params, p) if setter.leaf(p) else g, np.float64)
+        v = np.asarray(setter.get(params, p) if setter.leaf(p) else np.asarray(g, setter.dtype), np.float64)
         out[p] = v.tolist() if isinstance(config_lib.get_field(problem.cfg, p), list) else float(v)
     return out
 
