@@ -43,7 +43,9 @@ DISTS = {
 }
 
 
-class Field(NamedTuple):
+class FieldDraw(NamedTuple):
+    """How one config field is drawn per scenario (a ``[sweep.vary]`` / ``tune.vary`` entry)."""
+
     path: str
     dist: str
     args: dict
@@ -52,7 +54,7 @@ class Field(NamedTuple):
 
 
 class Spec(NamedTuple):
-    fields: tuple[Field, ...]
+    fields: tuple[FieldDraw, ...]
 
     @property
     def paths(self) -> tuple[str, ...]:
@@ -116,13 +118,13 @@ def parse(cfg: dict, raw: dict, where: str = "vary") -> Spec:
             raise ConfigError(f"{loc}: log_uniform needs low > 0, got {d['low']}")
         if dist == "normal" and np.any(np.asarray(args["std"]) < 0):
             raise ConfigError(f"{loc}: std must be >= 0, got {d['std']}")
-        field = Field(path, dist, args, shape, per_joint)
+        field = FieldDraw(path, dist, args, shape, per_joint)
         _check_bounds(cfg, loc, field)
         fields.append(field)
     return Spec(tuple(fields))
 
 
-def support(f: Field) -> tuple[float, float]:
+def support(f: FieldDraw) -> tuple[float, float]:
     """(lowest, highest) value the field can draw, over all joints (infinite for a normal)."""
     a = f.args
     if f.dist in ("uniform", "log_uniform"):
@@ -148,7 +150,7 @@ def static_config(cfg: dict, spec: Spec) -> dict:
     return c
 
 
-def _check_bounds(cfg: dict, loc: str, f: Field):
+def _check_bounds(cfg: dict, loc: str, f: FieldDraw):
     """A draw must lie within the field's declared bounds (e.g. plant.delta > -1, gains > 0)."""
     sf = config_lib.field_schema(cfg, f.path)
     if sf is None or (sf.lo is None and sf.hi is None):

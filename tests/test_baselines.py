@@ -31,7 +31,7 @@ def sim_for(kind: str, sets=(), controller=None) -> config.Sim:
     return config.build(config.validate(raw))
 
 
-def compare_method(name: str, sets=()) -> compare.Method:
+def compare_method(name: str, sets=()) -> compare.CompareMethod:
     """A method of the packaged compare config (its tuned gains)."""
     _, methods = compare.load_methods(config.load_raw(compare.default_config_path(), list(sets)))
     return {m.name: m for m in methods}[name]

@@ -37,7 +37,7 @@ def raw_for(section: str, name: str) -> dict:
 
 def every_kind():
     """(section, kind name, Kind) for every registered kind (jaka only where mujoco is)."""
-    out = [(s, s, k) for s, k in kinds.SECTIONS.items()]
+    out = [(s, s, k) for s, k in kinds.FIXED_KINDS.items()]
     out += [("plant", n, None) for n in kinds.PLANT_MODULES if n != "jaka" or HAS_MUJOCO]
     out += [("controller", n, None) for n in kinds.CONTROLLER_MODULES]
     return out

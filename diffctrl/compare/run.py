@@ -62,7 +62,9 @@ RUNS = "runs"
 REMEDY = "use --fresh to recompute"
 
 
-class Method(NamedTuple):
+class CompareMethod(NamedTuple):
+    """One method of the comparison: its name, label, the paper's Table 3 values and its built config."""
+
     name: str
     label: str
     paper_mae_deg: list | None
@@ -88,7 +90,7 @@ def method_raw(base: dict, table: dict, constraint: list) -> dict:
     return raw
 
 
-def load_methods(raw: dict) -> tuple[config.Sim, list[Method]]:
+def load_methods(raw: dict) -> tuple[config.Sim, list[CompareMethod]]:
     """Validate a compare config; returns the base case and the methods in config order."""
     tables = raw.get(SECTION)
     if not isinstance(tables, dict) or not tables:
@@ -124,7 +126,7 @@ def load_methods(raw: dict) -> tuple[config.Sim, list[Method]]:
             sim = config.build(config.validate(method_raw(base_raw, table, constraint)))
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
-        methods.append(Method(name, label, paper, sim))
+        methods.append(CompareMethod(name, label, paper, sim))
     if not methods:
         raise ConfigError(f"[{SECTION}] holds no method table (only [{SECTION}.{TUNE_TABLE}])")
     return base, methods
@@ -162,7 +164,7 @@ def _run_file(out: Path, name: str) -> Path:
     return Path(out) / RUNS / f"{name}.npz"
 
 
-def _check_existing(out: Path, methods: list[Method], fresh: bool, log) -> list[Method]:
+def _check_existing(out: Path, methods: list[CompareMethod], fresh: bool, log) -> list[CompareMethod]:
     """The methods still to run; refuses a stored run of the same name but another config,
     recomputes a damaged one."""
     todo = []
@@ -183,7 +185,7 @@ def _check_existing(out: Path, methods: list[Method], fresh: bool, log) -> list[
     return todo
 
 
-def run_methods(out: Path, methods: list[Method], fresh: bool = False, log=None) -> None:
+def run_methods(out: Path, methods: list[CompareMethod], fresh: bool = False, log=None) -> None:
     """Roll out every method not yet stored in ``out/runs`` (grouped into vmapped batches);
     ``log(message)`` reports what is reused and run (default: this module's logger, INFO)."""
     todo = _check_existing(out, methods, fresh, log)
@@ -192,7 +194,7 @@ def run_methods(out: Path, methods: list[Method], fresh: bool = False, log=None)
     done = [m.name for m in methods if m.name not in todo_names]
     if done:
         log(f"compare: reusing {', '.join(done)} from {Path(out) / RUNS}")
-    groups: dict[str, list[Method]] = {}
+    groups: dict[str, list[CompareMethod]] = {}
     for m in todo:
         groups.setdefault(_static_key(m.sim.config), []).append(m)
     for group in groups.values():
@@ -237,7 +239,7 @@ COLUMNS = (  # (key, header, metric, digits)
 )
 
 
-def table_rows(methods: list[Method], reports: dict[str, dict]) -> list[dict]:
+def table_rows(methods: list[CompareMethod], reports: dict[str, dict]) -> list[dict]:
     """One row per method: per-joint values per column, plus the scalars."""
     ref = np.asarray(reports[methods[0].name]["mae_steady_deg"], float)
     rows = []

@@ -55,7 +55,7 @@ WHERE = f"{compare.SECTION}.{compare.TUNE_TABLE}"
 
 
 class TunedMethod(NamedTuple):
-    method: compare.Method  # evaluated on the tuned comparison's loop
+    method: compare.CompareMethod  # evaluated on the tuned comparison's loop
     fields: tuple[str, ...]
     problem: tuning.Problem
 

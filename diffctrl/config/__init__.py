@@ -39,7 +39,7 @@ from diffctrl.errors import ConfigError
 from diffctrl.spec import AUTO, BuildContext, ControllerKind, Field, Kind, PlantKind
 
 # The fixed sections' fields by their old names (declared by the components).
-from diffctrl.config.kinds import SECTIONS as _KINDS  # noqa: E402
+from diffctrl.config.kinds import FIXED_KINDS as _KINDS  # noqa: E402
 
 ACTUATOR, OBSERVER = _KINDS["actuator"].fields, _KINDS["observer"].fields
 DISTURBANCE, REFERENCE = _KINDS["disturbance"].fields, _KINDS["reference"].fields

@@ -58,7 +58,7 @@ def section_kinds(cfg: dict) -> dict:
     sections' Kinds, the plant's and the controller's kinds, and the loop's noise and task."""
     from diffctrl.config.sections import NOISE, TASK
 
-    out = {s: kinds.SECTIONS[s] for s in ("disturbance", "actuator", "observer", "reference")}
+    out = {s: kinds.FIXED_KINDS[s] for s in ("disturbance", "actuator", "observer", "reference")}
     out["plant"] = kinds.plant_kind(cfg["plant"]["kind"])
     out["controller"] = kinds.controller_kind(cfg["controller"]["kind"])
     out["noise"], out["task"] = Kind(fields=NOISE), Kind(fields=TASK)
@@ -88,7 +88,7 @@ def build_loop(cfg: dict) -> core.Loop:
     ctx = context(cfg)
     plant, model = kinds.plant_kind(cfg["plant"]["kind"]).make(cfg["plant"], ctx)
     ctx = ctx._replace(model=model)
-    make = lambda name: kinds.SECTIONS[name].make(cfg[name], ctx)
+    make = lambda name: kinds.FIXED_KINDS[name].make(cfg[name], ctx)
     loop_cfg = core.LoopConfig.from_section({**run, **cfg["task"], "noise": cfg["noise"]["enabled"]}, n_joints=ctx.n,
                                             n_steps=int(round(run["horizon"] / ctx.dt)),
                                             reference_lead=reference_lead(cfg))
@@ -110,7 +110,7 @@ def plant_and_nominal(cfg: dict, values: dict, ctx: BuildContext | None = None):
     """(the plant's params, the nominal model's params, the context with both) from the values of
     :func:`field_values`: the disturbance and the plant, Eq. (1)-(4)'s true and nominal arm."""
     ctx = context(cfg) if ctx is None else ctx
-    dist = assemble_section(kinds.SECTIONS["disturbance"], values["disturbance"], ctx)
+    dist = assemble_section(kinds.FIXED_KINDS["disturbance"], values["disturbance"], ctx)
     plant_params, nominal = kinds.plant_kind(cfg["plant"]["kind"]).params(values["plant"], ctx._replace(disturbance=dist))
     n = ctx.n
     start = jnp.stack([jnp.broadcast_to(values["plant"][k], (n,)) for k in ("q0", "qd0")])
@@ -123,7 +123,7 @@ def params_from_values(cfg: dict, values: dict) -> core.LoopParams:
     plant_params, _, ctx = plant_and_nominal(cfg, values)
     ck = kinds.controller_kind(cfg["controller"]["kind"])
     constraint = values["controller"][ck.bound] if cfg["task"]["follow_k_a"] else values["task"]["constraint"]
-    sec = lambda name: assemble_section(kinds.SECTIONS[name], values[name], ctx)
+    sec = lambda name: assemble_section(kinds.FIXED_KINDS[name], values[name], ctx)
     return core.LoopParams(plant=plant_params, actuator=sec("actuator"), observer=sec("observer"),
                            controller=assemble_section(ck, values["controller"], ctx), reference=sec("reference"),
                            constraint=constraint, noise_std=values["noise"]["position_std"])

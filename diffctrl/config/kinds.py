@@ -4,7 +4,7 @@ Plants and controllers are chosen by ``kind`` and imported on first use (so a 2-
 imports mujoco); each module defines ``KIND`` (a :class:`~diffctrl.spec.PlantKind` or
 :class:`~diffctrl.spec.ControllerKind`).  A new controller is one module with its params, its
 component factory and its ``KIND``, plus one line in :data:`CONTROLLER_MODULES`.  The sections
-with one implementation (actuator, observer, disturbance, reference) are in :data:`SECTIONS`.
+with one implementation (actuator, observer, disturbance, reference) are in :data:`FIXED_KINDS`.
 
 Kinds from outside the package (docs/own-controller.md): :func:`register_controller` /
 :func:`register_plant` add one at run time (the CLI's ``--plugin MODULE`` imports a module that
@@ -41,8 +41,9 @@ CONTROLLER_MODULES: dict[str, str] = {
     "pd_gravity": "diffctrl.controllers.pd_gravity",
     "computed_torque": "diffctrl.controllers.computed_torque",
 }
-# Sections with one implementation each; "plant" and "controller" go by kind.
-SECTIONS: dict[str, Kind] = {
+# Sections with one implementation each; "plant" and "controller" go by kind.  (The names of
+# every section, in order, are diffctrl.config.validate.SECTIONS.)
+FIXED_KINDS: dict[str, Kind] = {
     "disturbance": disturbances.KIND,
     "actuator": actuators.KIND,
     "observer": hybrid.KIND,
@@ -255,6 +256,6 @@ def section_fields(cfg: dict | None, section: str) -> dict | None:
         sec = (cfg or {}).get(section, {})
         name = sec.get("kind", DEFAULT_KINDS[section]) if isinstance(sec, dict) else DEFAULT_KINDS[section]
         return (plant_kind if section == "plant" else controller_kind)(name).fields
-    if section in SECTIONS:
-        return SECTIONS[section].fields
+    if section in FIXED_KINDS:
+        return FIXED_KINDS[section].fields
     return LOOP_SECTIONS.get(section)

@@ -45,7 +45,7 @@ def _run(raw: dict) -> dict:
 
 
 def _reference(raw: dict, n: int) -> dict:
-    kind = kinds.SECTIONS["reference"]
+    kind = kinds.FIXED_KINDS["reference"]
     ref = validate_section("reference", raw, kind.fields, None)
     _finish(kind, ref)
     for key in ("offset", "amplitude", "omega", "phase"):
@@ -92,7 +92,7 @@ def validate(raw: dict, extra_sections: tuple[str, ...] = ()) -> dict:
     cfg["plant"] = validate_section("plant", plant_raw, pk.fields, n)
     _finish(pk, cfg["plant"])
     for name in ("disturbance", "noise", "actuator", "observer"):
-        kind = kinds.SECTIONS.get(name)
+        kind = kinds.FIXED_KINDS.get(name)
         cfg[name] = validate_section(name, get(name), kind.fields if kind else NOISE, n)
         if kind:
             _finish(kind, cfg[name])

@@ -17,8 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffctrl.io import save_figure  # noqa: E402
+from diffctrl.metrics import RAD2DEG  # noqa: E402
 
-RAD2DEG = 180.0 / np.pi
 FLOOR = 1e-12  # |error| drawn no lower on a log axis
 
 

@@ -44,14 +44,6 @@ class Sweep(NamedTuple):
         return self.sim.config["sweep"]
 
 
-class SweepResult(NamedTuple):
-    rollouts: dict  # "index", "devices", "param/<field>", "metric/<name>" -> (n, ...) arrays
-    summary: dict
-    trajectories: dict  # "index", "traj/<field>" -> (k, T, ...) arrays of the worst cases
-    timing: dict  # this session: devices, rollouts run, compile_s, run_s, rollouts_per_s
-
-
-
 def load(path=None, overrides: list[str] | None = None):
     """Read a sweep config (TOML with a [sweep] section) and validate it -> :class:`Sweep`.
     ``path`` a folder (a finished sweep's ``--out``): its results instead, as labelled arrays
