@@ -16,23 +16,12 @@ import diffctrl  # noqa: E402,F401
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from mujoco import mjx  # noqa: E402
 
 import profile_jaka as pj  # noqa: E402
 from diffctrl.plants import mjx_arm  # noqa: E402
 
 m, d0 = mjx_arm.put(mjx_arm.load_mj_model(), jnp.float32)
-new, old = mjx_arm.make_model(m, d0), pj.legacy_model(m, d0)
-
-
-def g_apart(p, q, qd, v):
-    mp = mjx_arm._with(m, p)
-    d = mjx.com_pos(mp, mjx.kinematics(mp, d0.replace(qpos=q)))
-    M = mjx.full_m(mp, mjx.crb(mp, d))
-    G = mjx.rne(mp, d).qfrc_bias
-    vel = jnp.stack([qd]) if v is qd else jnp.stack([qd + v, qd - v])
-    b = jax.vmap(lambda w: mjx.rne(mp, mjx.com_vel(mp, d.replace(qvel=w))).qfrc_bias)(vel)
-    return (M, b[0] - G, G) if v is qd else (M, 0.25 * (b[0] - b[1]), G)
+new, old, g_apart = mjx_arm.make_model(m, d0), pj.legacy_model(m, d0), pj.g_apart_terms(m, d0)
 
 
 def main():

@@ -43,7 +43,7 @@ def legacy_model(m, d0) -> RigidBodyModel:
     """The nominal model before issue 17: three Newton–Euler passes (velocities 0, q̇ ± v), each
     with its velocity pass, for every ``terms`` call."""
     def position_pass(p, q):
-        mp = mjx_arm._with(m, p)
+        mp = mjx_arm.with_inertia(m, p)
         return mp, mjx.com_pos(mp, mjx.kinematics(mp, d0.replace(qpos=q)))
 
     def bias(mp, d, qvel):
@@ -56,6 +56,21 @@ def legacy_model(m, d0) -> RigidBodyModel:
         return M, 0.25 * (b[1] - b[2]), b[0]
 
     return RigidBodyModel(n=m.nv, mass_matrix=None, coriolis=None, gravity=None, terms=terms)
+
+
+def g_apart_terms(m, d0):
+    """``terms(p, q, qd, v)`` of the variant not kept (issue 17): G in its own pass, apart from the
+    batched velocity passes (one pass at v = q̇, two at q̇ ± v otherwise)."""
+    def terms(p, q, qd, v):
+        mp = mjx_arm.with_inertia(m, p)
+        d = mjx.com_pos(mp, mjx.kinematics(mp, d0.replace(qpos=q)))
+        M = mjx.full_m(mp, mjx.crb(mp, d))
+        G = mjx.rne(mp, d).qfrc_bias
+        vel = jnp.stack([qd]) if v is qd else jnp.stack([qd + v, qd - v])
+        b = jax.vmap(lambda w: mjx.rne(mp, mjx.com_vel(mp, d.replace(qvel=w))).qfrc_bias)(vel)
+        return (M, b[0] - G, G) if v is qd else (M, 0.25 * (b[0] - b[1]), G)
+
+    return terms
 
 
 def legacy_plant(cfg: mjx_arm.PlantConfig, dtype):
@@ -133,7 +148,7 @@ def profile(config_path, batch, *, iters=25, steps=50, legacy=False, repeat=3, d
     # deadline cuts stages, not the reference; its final state (after `steps` control steps) is
     # where every stage is then timed.
     key = jax.random.PRNGKey(0)
-    fn = jax.jit(jax.vmap(lambda p_: jax.lax.scan(lambda c_, k: (core._step(loop, p_, key, c_, k)[0], None),
+    fn = jax.jit(jax.vmap(lambda p_: jax.lax.scan(lambda c_, k: (core.step(loop, p_, c_, k, key=key)[0], None),
                                                   core.init_carry(loop, p_), jnp.arange(steps, dtype=jnp.int32))[0]))
     pb = bcast(params, B)
     t0 = time.perf_counter()
@@ -188,10 +203,9 @@ def profile(config_path, batch, *, iters=25, steps=50, legacy=False, repeat=3, d
                     params.plant, (carry.plant, pin)),
                    ("model terms, controller's (old)", lambda p, d: old.terms(p, *d), nom_p, qva),
                    ("model terms, v = qd (old)", lambda p, d: old.terms(p, d[0], d[1], d[1]), nom_p, qva[:2])]
-        import jaka_terms_ab  # the variant not kept: G in its own pass (float32 model)
-        stages += [("model terms, controller's (G apart)", lambda p, d: jaka_terms_ab.g_apart(p, *d), nom_p, qva),
-                   ("model terms, v = qd (G apart)", lambda p, d: jaka_terms_ab.g_apart(p, d[0], d[1], d[1]),
-                    nom_p, qva[:2])]
+        g_apart = g_apart_terms(*mjx_arm.put(mjx_arm.load_mj_model(), jnp.float32))  # the variant not kept (float32)
+        stages += [("model terms, controller's (G apart)", lambda p, d: g_apart(p, *d), nom_p, qva),
+                   ("model terms, v = qd (G apart)", lambda p, d: g_apart(p, d[0], d[1], d[1]), nom_p, qva[:2])]
     stages += [
         ("  M alone (kinematics + CRB)", lambda p, d: nominal.mass_matrix(p, d[0]), nom_p, qva[:1]),
         ("  G alone (one RNE, no velocity pass)", lambda p, d: nominal.gravity(p, d[0]), nom_p, qva[:1]),

@@ -92,7 +92,8 @@ def put(mj: mujoco.MjModel, dtype) -> tuple[mjx.Model, mjx.Data]:
     return _cast(m, dtype), _cast(mjx.make_data(m), dtype)
 
 
-def _with(m: mjx.Model, p: ArmInertia) -> mjx.Model:
+def with_inertia(m: mjx.Model, p: ArmInertia) -> mjx.Model:
+    """``m`` with the link masses and inertias of ``p`` (what every model pass starts from)."""
     return m.replace(body_mass=p.mass, body_inertia=p.inertia)
 
 
@@ -103,7 +104,7 @@ def make_model(m: mjx.Model, d0: mjx.Data) -> RigidBodyModel:
     """
 
     def position_pass(p: ArmInertia, q):
-        mp = _with(m, p)
+        mp = with_inertia(m, p)
         d = mjx.com_pos(mp, mjx.kinematics(mp, d0.replace(qpos=q)))
         return mp, d
 
@@ -234,7 +235,7 @@ def make_plant(cfg: PlantConfig, dtype) -> Component:
         return PlantState(q=params.q0, qd=params.qd0)
 
     def step(params: PlantParams, state: PlantState, inputs):
-        mp = _with(m, params.inertia)
+        mp = with_inertia(m, params.inertia)
 
         def physics_step(x, i):
             q, qd = x
