@@ -55,7 +55,7 @@ def _terminate(signum, frame):
     raise KeyboardInterrupt
 
 
-class _Handler(logging.Handler):
+class LogHandler(logging.Handler):
     """INFO/DEBUG to stdout, WARNING+ to stderr with a ``level: `` prefix; the streams are looked
     up per record, so redirected or captured sys.stdout / sys.stderr are honoured."""
 
@@ -77,9 +77,9 @@ def setup_logging(verbosity: int = 0) -> logging.Logger:
     -1 WARNING, -2 ERROR.  Idempotent (one handler however often it is called)."""
     level = {1: logging.DEBUG, 0: logging.INFO, -1: logging.WARNING}.get(
         max(-2, min(1, verbosity)), logging.ERROR)
-    for h in [h for h in log.handlers if isinstance(h, _Handler)]:
+    for h in [h for h in log.handlers if isinstance(h, LogHandler)]:
         log.removeHandler(h)
-    log.addHandler(_Handler())
+    log.addHandler(LogHandler())
     log.setLevel(level)
     # One line per message: a library that logs at import through the module-level logging.info
     # (mujoco_mjx does) configures the root logger (logging.basicConfig), which would print every

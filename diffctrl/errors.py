@@ -8,6 +8,8 @@ with status 2; none of them ever shows a traceback to the user.
 * :class:`ResourceError` -- a run that cannot fit in memory (names the fields to change);
 * :class:`CheckpointError` -- a stored result (checkpoint, chunk, manifest, cached run) is damaged
   or belongs to another config; the message names the file and says what to do.
+
+:func:`one_line` is what such a line quotes of an exception behind it.
 """
 from __future__ import annotations
 
@@ -30,3 +32,9 @@ class CheckpointError(RunFolderError):
 
 class ResourceError(UserError):
     """A run that cannot fit in memory (one line naming the fields to change)."""
+
+
+def one_line(exc) -> str:
+    """An exception's message on one line (whitespace runs collapsed), at most 200 characters:
+    what a one-line error quotes of the exception behind it."""
+    return " ".join(str(exc).split())[:200]

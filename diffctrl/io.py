@@ -32,7 +32,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from diffctrl.errors import CheckpointError, RunFolderError, UserError
+from diffctrl.errors import CheckpointError, RunFolderError, UserError, one_line
 from diffctrl.provenance import command, git_info, provenance, set_command, versions  # noqa: F401 (re-exported)
 
 TMP_SUFFIX = ".tmp"
@@ -191,7 +191,7 @@ def read_npz(path, remedy: str = "remove it") -> dict:
     except FileNotFoundError:
         raise CheckpointError(f"{path} is missing: {remedy}") from None
     except Exception as exc:  # BadZipFile, zlib.error, EOFError, ValueError (pickled), OSError
-        raise CheckpointError(f"{path} is damaged ({type(exc).__name__}: {_one_line(exc)}): {remedy}") from None
+        raise CheckpointError(f"{path} is damaged ({type(exc).__name__}: {one_line(exc)}): {remedy}") from None
 
 
 def read_text(path, what: str = "file") -> str:
@@ -211,11 +211,7 @@ def read_json(path, remedy: str = "remove it") -> Any:
     except FileNotFoundError:
         raise CheckpointError(f"{path} is missing: {remedy}") from None
     except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-        raise CheckpointError(f"{path} is damaged ({type(exc).__name__}: {_one_line(exc)}): {remedy}") from None
-
-
-def _one_line(exc) -> str:
-    return " ".join(str(exc).split())[:200]
+        raise CheckpointError(f"{path} is damaged ({type(exc).__name__}: {one_line(exc)}): {remedy}") from None
 
 
 def save_figure(fig, path, **savefig_kw) -> Path:

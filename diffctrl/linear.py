@@ -128,7 +128,8 @@ def layout(loop: core.Loop, params: core.LoopParams) -> StateLayout:
                        excluded=tuple(excluded))
 
 
-def _check_inputs(inputs: Sequence[str]) -> tuple[str, ...]:
+def check_inputs(inputs: Sequence[str]) -> tuple[str, ...]:
+    """``inputs`` as a tuple of names of :data:`INPUTS`, each at most once (else a ValueError)."""
     inputs = tuple(inputs)
     bad = [i for i in inputs if i not in INPUTS]
     if bad or len(set(inputs)) != len(inputs):
@@ -141,7 +142,7 @@ def step_map(loop: core.Loop, params: core.LoopParams, lay: StateLayout, inputs:
     """``f(carry, k, x, w) -> (x_next (d,), e (n,))``: one step as a function of the state vector
     x and the input vector w (the ``inputs`` stacked, n each); ``carry`` supplies the leaves
     outside x (constants, clocks)."""
-    inputs = _check_inputs(inputs)
+    inputs = check_inputs(inputs)
     n = loop.config.n_joints
 
     def f(carry, k, x, w):
@@ -195,7 +196,7 @@ def linearize(loop: core.Loop, params: core.LoopParams, steps: Sequence[int] | N
         A (m, d, d), B (m, d, p), C (m, n, d), D (m, n, p) as NumPy arrays, with the state
         names of :func:`layout` and the input names.
     """
-    inputs = _check_inputs(inputs)
+    inputs = check_inputs(inputs)
     n_steps = loop.config.n_steps
     ks = np.arange(n_steps) if steps is None else np.asarray(steps, dtype=np.int64).reshape(-1)
     if ks.size == 0 or ks.min() < 0 or ks.max() >= n_steps:

@@ -208,7 +208,7 @@ def equilibrium(loop: core.Loop, params: core.LoopParams, settle_steps: int, *,
     if not 0 < settle_steps < loop.config.n_steps:
         raise ValueError(f"equilibrium: settle_steps = {settle_steps} must lie in (0, n_steps = {loop.config.n_steps})")
     lay = linear.layout(loop, params)
-    inputs = linear._check_inputs(inputs)
+    inputs = linear.check_inputs(inputs)
     x, A, B, C, D, res = _equilibrium_jit(loop, lay, inputs, settle_steps, newton_steps)(params, key)
     n = loop.config.n_joints
     return Equilibrium(k=settle_steps, x=np.asarray(x), residual=float(res), A=np.asarray(A), B=np.asarray(B),

@@ -268,8 +268,8 @@ def step_costs(sim, B=1024):
     loop, params = sim.loop, sim.params
     carry = core.init_carry(loop, params)
     key, k = jax.random.PRNGKey(0), jnp.int32(7)
-    one = cost(jax.jit(lambda c: core._step(loop, params, key, c, k)[0]).lower(carry).compile())
-    stepB = jax.vmap(lambda p, c: core._step(loop, p, key, c, k)[0])
+    one = cost(jax.jit(lambda c: core.step(loop, params, c, k, key=key)[0]).lower(carry).compile())
+    stepB = jax.vmap(lambda p, c: core.step(loop, p, c, k, key=key)[0])
     many = cost(jax.jit(stepB).lower(bcast(params, B), bcast(carry, B)).compile())
     carry_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry))
     return {"single": one, f"batch{B}_per_env": {k_: v / B for k_, v in many.items()}, "carry_bytes": carry_bytes}

@@ -33,7 +33,7 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 from diffctrl import config, io  # noqa: E402
 from diffctrl import tune as tuning  # noqa: E402
 from diffctrl.provenance import provenance  # noqa: E402
-from diffctrl.tune.lm import _stride_loop  # noqa: E402
+from diffctrl.tune.lm import stride_loop  # noqa: E402
 from diffctrl.tune.loss import rollout_residuals  # noqa: E402
 
 SMOKE = ["tune.batch=2", "tune.val_batch=0", "tune.eval_batch=0", "tune.run.horizon=0.4", "tune.run.steady_start=0.2",
@@ -59,7 +59,7 @@ def main() -> int:
     p = tuning.make_problem(cfg)
     scales = {k: jnp.asarray(v, p.dtype) for k, v in tuning.initial_scales(p).items()}
     o = dict(p.settings.lm)
-    loop = _stride_loop(p, o["stride"])
+    loop = stride_loop(p, o["stride"])
     x0, unravel = ravel_pytree(p.initial_theta())
     vals, keys = p.sets["train"]
     eps = p.settings.eps_end

@@ -177,7 +177,7 @@ def test_projection_onto_the_ball():
 def _final_state_and_metrics(loop, params, key):
     """A rollout that also returns the final controller state (``core.rollout`` keeps only metrics)."""
     carry = core.init_carry(loop, params)
-    carry, _ = jax.lax.scan(lambda c, k: (core._step(loop, params, key, c, k)[0], None), carry,
+    carry, _ = jax.lax.scan(lambda c, k: (core.step(loop, params, c, k, key=key)[0], None), carry,
                             jnp.arange(loop.config.n_steps))
     cfg = loop.config
     m = metrics_lib.finalize(carry.acc, n_steps=cfg.n_steps, dt=cfg.dt, steady_start=cfg.steady_start,
@@ -231,7 +231,7 @@ def test_gradient_through_a_rollout_is_finite(kind):
 def test_robust_adaptive_rejects_a_plant_without_regressor():
     ctx = types.SimpleNamespace(regressor=None, cfg={"plant": {"kind": "no_such_arm"}})
     with pytest.raises(config.ConfigError, match="needs a regressor for plant.kind = 'no_such_arm'"):
-        robust_adaptive._regressor_pair(ctx)
+        robust_adaptive.regressor_pair(ctx)
 
 
 def test_nn_basis_size_follows_the_config():

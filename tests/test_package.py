@@ -164,7 +164,7 @@ def test_verbosity_flags_set_the_diffctrl_logger(capsys):
         cli.setup_logging(0)
         log.info("wrote x")
         assert capsys.readouterr().out == "wrote x\n"
-        assert sum(isinstance(h, cli._Handler) for h in logging.getLogger("diffctrl").handlers) == 1
+        assert sum(isinstance(h, cli.LogHandler) for h in logging.getLogger("diffctrl").handlers) == 1
     finally:
         cli.setup_logging(0)
     with pytest.raises(SystemExit):

@@ -95,7 +95,7 @@ def make_robust_adaptive_controller(cfg: RobustAdaptiveConfig, regressor: Callab
     return Component(init, step)
 
 
-def _regressor_pair(ctx) -> tuple[Callable, Callable]:
+def regressor_pair(ctx) -> tuple[Callable, Callable]:
     """The plant's (θ(nominal), Y) from the build context; a ConfigError if it has none."""
     if ctx.regressor is None:
         raise ConfigError(f"controller.kind = 'robust_adaptive' needs a regressor for plant.kind = "
@@ -105,7 +105,7 @@ def _regressor_pair(ctx) -> tuple[Callable, Callable]:
 
 KIND = ControllerKind(
     fields=FIELDS, params_type=RobustAdaptiveParams,
-    derive=lambda v, ctx: {"theta0": _regressor_pair(ctx)[0](ctx.nominal).astype(ctx.dtype)},
+    derive=lambda v, ctx: {"theta0": regressor_pair(ctx)[0](ctx.nominal).astype(ctx.dtype)},
     config=RobustAdaptiveConfig,
     make=lambda sec, ctx: make_robust_adaptive_controller(RobustAdaptiveConfig.from_section(sec, ctx),
-                                                          _regressor_pair(ctx)[1]))
+                                                          regressor_pair(ctx)[1]))

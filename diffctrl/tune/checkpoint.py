@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from diffctrl import io
-from diffctrl.errors import CheckpointError
+from diffctrl.errors import CheckpointError, one_line
 from diffctrl.tune.problem import Problem
 
 CHECKPOINT = "checkpoint.npz"
@@ -88,7 +88,7 @@ def read_scales(path) -> dict:
     try:
         return _scales(z)
     except (KeyError, ValueError, TypeError) as exc:
-        raise CheckpointError(f"checkpoint {path} is damaged ({io._one_line(exc)}): {REMEDY}") from None
+        raise CheckpointError(f"checkpoint {path} is damaged ({one_line(exc)}): {REMEDY}") from None
 
 
 def load_checkpoint(path, problem: Problem, method):
@@ -109,5 +109,5 @@ def load_checkpoint(path, problem: Problem, method):
         if len(history.rows["step"]) != method.steps_done(state):
             raise ValueError("the history does not match the step count")
     except (KeyError, ValueError, TypeError) as exc:
-        raise CheckpointError(f"checkpoint {path} is damaged ({io._one_line(exc)}): {REMEDY}") from None
+        raise CheckpointError(f"checkpoint {path} is damaged ({one_line(exc)}): {REMEDY}") from None
     return state, scales, history

@@ -60,7 +60,9 @@ RADIUS_GROWTH_MAX = 4.0  # the step radius moves within [max_step / 4, 4 max_ste
 DIAG_FLOOR = 1e-9  # D = diag(J'J) + DIAG_FLOOR * max diag(J'J): a direction the data does not see still gets damped
 
 
-def _stride_loop(problem: Problem, stride: int):
+def stride_loop(problem: Problem, stride: int):
+    """The problem's forward tuning loop recording every ``stride`` steps (the residuals' sampling),
+    without remat; a ConfigError when ``stride`` does not divide its steps or it has no steady window."""
     loop = problem.loop_forward
     cfg = loop.config
     if cfg.n_steps % stride:
@@ -75,7 +77,7 @@ def make_normal_equations(problem: Problem, scales: dict, stride: int):
     """Jitted x (flat θ) -> (J'J (d, d), J'r (d,), batch loss, n_ok) of the least-squares form
     above (the prior excluded), one forward-mode Jacobian per training rollout."""
     _, unravel = ravel_pytree(problem.initial_theta())
-    loop = _stride_loop(problem, stride)
+    loop = stride_loop(problem, stride)
     eps = problem.settings.eps_end
     vals, keys = problem.sets["train"]
     refs = limit_refs(problem, scales, "train")
