@@ -93,24 +93,217 @@ def test_only_the_kind_registry_imports_components():
             assert not bad, f"config/{path.name} imports {sorted(bad)} (only config/kinds.py may)"
 
 
-def test_no_import_circles():
-    files = {module_name(p): p for p in PKG.rglob("*.py")}
-    graph = {m: {i for i in diffctrl_imports(p) if i in files and i != m} for m, p in files.items()}
-    graph["diffctrl"] = set()  # the package __init__ re-exports; every module's parent, not a cycle
-    state = {}
+# ----------------------------------------------------------------------------------------------
+# The whole repository: no import circle among diffctrl/, experiments/, examples/, tests/ and
+# docs/ (scripts importing each other through sys.path or importlib, lazy imports counted), and
+# no private name used outside its module.
 
-    def visit(m, stack):
-        state[m] = "open"
-        for d in sorted(graph[m]):
-            if state.get(d) == "open":
-                raise AssertionError("import circle: " + " -> ".join(stack[stack.index(d):] + [d]))
-            if d not in state:
-                visit(d, stack + [d])
-        state[m] = "done"
+REPO = PKG.parent
+SCRIPT_DIRS = ("experiments", "examples", "tests", "docs")
+LOADERS = ("spec_from_file_location", "run_path", "SourceFileLoader")  # load a file by its path
 
-    for m in sorted(graph):
-        if m not in state:
-            visit(m, [m])
+
+def repo_files(root: Path) -> dict[str, Path]:
+    """Dotted name -> file: diffctrl's modules and packages, and each script folder's files as
+    ``folder.name`` (a bare ``import name`` finds them through :func:`_parsed`'s folders)."""
+    out = {}
+    for p in sorted((root / "diffctrl").rglob("*.py")):
+        rel = p.relative_to(root).with_suffix("")
+        out[".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)] = p
+    for d in SCRIPT_DIRS:
+        for p in sorted((root / d).glob("*.py")):
+            out[f"{d}.{p.stem}"] = p
+    return out
+
+
+def _parsed(path: Path):
+    """(tree, the script folders a bare ``import x`` may find x in: the file's own, and those it
+    puts on sys.path)."""
+    tree = ast.parse(path.read_text())
+    dirs = [path.parent.name] if path.parent.name in SCRIPT_DIRS else []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and ast.unparse(node.func) in ("sys.path.insert", "sys.path.append"):
+            dirs += [c.value for c in ast.walk(node) if isinstance(c, ast.Constant) and c.value in SCRIPT_DIRS]
+    return tree, dirs
+
+
+def _resolver(files: dict, dirs: list):
+    def resolve(name: str | None) -> Path | None:
+        return next((files[c] for c in [name, *(f"{d}.{name}" for d in dirs)] if c in files), None) if name else None
+    return resolve
+
+
+def _from_module(node: ast.ImportFrom, package: tuple) -> str:
+    """The module a ``from ... import`` names, a relative one resolved against ``package``."""
+    if not node.level:
+        return node.module
+    return ".".join([*package[:len(package) - node.level + 1], *([node.module] if node.module else [])])
+
+
+def imported_files(path: Path, files: dict, root: Path = REPO) -> set[Path]:
+    """Every repository file ``path`` may import, at any depth: import statements (relative ones
+    resolved), importlib.import_module / __import__ of a literal or an f-string prefix (with a
+    non-literal argument: every module name among the file's strings), and files loaded by path
+    (every script of a folder the file names)."""
+    tree, dirs = _parsed(path)
+    resolve, out = _resolver(files, dirs), set()
+    strings = {c.value for c in ast.walk(tree) if isinstance(c, ast.Constant) and isinstance(c.value, str)}
+    package = path.relative_to(root).parent.parts  # a module's package; an __init__'s own
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out |= {resolve(a.name) for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = _from_module(node, package)
+            out |= {resolve(f"{base}.{a.name}") or resolve(base) for a in node.names}
+        elif isinstance(node, ast.Call) and node.args:
+            func, arg = ast.unparse(node.func).rsplit(".", 1)[-1], node.args[0]
+            if func in ("import_module", "__import__"):
+                if isinstance(arg, ast.Constant):
+                    out.add(resolve(arg.value))
+                elif isinstance(arg, ast.JoinedStr) and isinstance(arg.values[0], ast.Constant):
+                    out |= {resolve(arg.values[0].value + s) for s in strings}
+                else:
+                    out |= {resolve(s) for s in strings if "." in s}
+            elif func in LOADERS:
+                out |= {p for name, p in files.items() if name.split(".")[0] in strings & set(SCRIPT_DIRS)}
+    return {p for p in out if p is not None and p != path}
+
+
+def import_circles(root: Path) -> list[list[str]]:
+    """Each import circle among the repository's files (one per strongly connected set)."""
+    files = repo_files(root)
+    graph = {p: sorted(imported_files(p, files, root)) for p in sorted(set(files.values()))}
+    index, low, stack, circles = {}, {}, [], []
+
+    def visit(v):  # Tarjan
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = stack[stack.index(v):]
+            del stack[stack.index(v):]
+            if len(part) > 1:
+                circles.append(sorted(p.relative_to(root).as_posix() for p in part))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return circles
+
+
+def test_no_import_circle_anywhere_in_the_repository():
+    assert import_circles(REPO) == []
+
+
+def write_tree(root: Path, files: dict) -> Path:
+    for name, text in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text(text)
+    return root
+
+
+@pytest.mark.parametrize("case", [
+    # two scripts, one on the other's sys.path entry (experiments/profile_jaka.py <-> jaka_terms_ab.py was one)
+    {"experiments/a.py": "import sys\nsys.path.insert(0, 'x')\nimport b\n", "experiments/b.py": "def f():\n    import a\n"},
+    # a script reaching the tests' folder through sys.path, a test importing the script back
+    {"experiments/a.py": "import sys\nsys.path.insert(0, str(ROOT / 'tests'))\nimport cases\n",
+     "tests/cases.py": "import experiments.a\n"},
+    # a lazy importlib import in the library, and a relative import back
+    {"diffctrl/__init__.py": "", "diffctrl/p/__init__.py": "", "diffctrl/p/x.py": "from . import y\n",
+     "diffctrl/p/y.py": "import importlib\ndef f():\n    return importlib.import_module('diffctrl.p.x')\n"},
+], ids=["scripts", "tests", "lazy"])
+def test_import_circles_are_found(tmp_path, case):
+    assert len(import_circles(write_tree(tmp_path, case))) == 1
+
+
+# A private name (one underscore) belongs to its module: a name another module needs is public,
+# with a docstring.  tests/ are held to it too: a test reaching a private name pins a detail that
+# the module may change, so what a test needs is public or tested through what is.
+# Until the params rewrite (config/build.py, tune/{loss,problem,...}.py) lands: the hits whose
+# name lives in those files, with the public name proposed (file, name: proposal).
+UNTIL_PARAMS_REWRITE = {
+    ("diffctrl/config/__init__.py", "_dtype"): "config.build.run_dtype(cfg), exported by the package",
+    ("diffctrl/tune/problem.py", "_dtype"): "config.run_dtype(cfg)",
+    ("diffctrl/plots/paper.py", "_context"): "config.build.nominal_model(cfg) -> (model, nominal params)",
+    ("diffctrl/plots/paper.py", "_assemble"): "(the same nominal_model)",
+    ("diffctrl/plots/paper.py", "_values"): "(the same nominal_model)",
+    ("experiments/tune_cliff.py", "_run"): "tune.loss.run_scenario(problem, loop, theta, eps, scenario, key, trajectory)",
+    ("tests/test_declared_once.py", "_context"): "config.build.build_context(cfg)",
+}
+# ... and the one whose name lives in observers/ (another helper's files)
+UNTIL_OBSERVERS = {("tests/test_implicit_observer.py", "_forcing"): "observers.ndo.forcing(params, x2, f)"}
+
+
+def private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def private_uses(root: Path) -> list[tuple[str, str, int, str]]:
+    """(file, private name, line, what) for each private name one repository file takes from another: ``from m
+    import _x``, ``import m._x``, ``m._x`` / ``m.sub._x`` on a name bound to a repository module
+    (by import or ``importlib.import_module("...")``), ``getattr(m, "_x")`` and the like."""
+    files, out = repo_files(root), []
+    for path in sorted(set(files.values())):
+        tree, dirs = _parsed(path)
+        resolve, bound, rel = _resolver(files, dirs), {}, path.relative_to(root).as_posix()
+        package = path.relative_to(root).parent.parts
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    if resolve(a.name):
+                        bound[a.asname or a.name.split(".")[0]] = a.asname and a.name or a.name.split(".")[0]
+                        out += [(rel, part, node.lineno, a.name) for part in a.name.split(".") if private(part)]
+            elif isinstance(node, ast.ImportFrom):
+                base = _from_module(node, package)
+                for a in node.names:
+                    if resolve(f"{base}.{a.name}"):
+                        bound[a.asname or a.name] = f"{base}.{a.name}"
+                    if private(a.name) and (resolve(base) or resolve(f"{base}.{a.name}")) not in (None, path):
+                        out.append((rel, a.name, node.lineno, f"from {base} import {a.name}"))
+            elif isinstance(node, ast.Assign) and isinstance(node.value, ast.Call) and node.value.args \
+                    and ast.unparse(node.value.func).endswith("import_module") \
+                    and isinstance(node.value.args[0], ast.Constant) and resolve(node.value.args[0].value):
+                bound.update({t.id: node.value.args[0].value for t in node.targets if isinstance(t, ast.Name)})
+
+        def module_of(expr) -> str | None:  # the module a chain of names denotes, if a repository one
+            chain = ast.unparse(expr).split(".")
+            if chain[0] not in bound or not all(c.isidentifier() for c in chain):
+                return None
+            name = ".".join([bound[chain[0]], *chain[1:]])
+            return name if resolve(name) not in (None, path) else None
+
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and private(node.attr) and module_of(node.value):
+                out.append((rel, node.attr, node.lineno, f"{ast.unparse(node.value)}.{node.attr}"))
+            elif isinstance(node, ast.Call) and len(node.args) >= 2 and isinstance(node.args[1], ast.Constant) \
+                    and isinstance(node.args[1].value, str) and private(node.args[1].value) and module_of(node.args[0]):
+                out.append((rel, node.args[1].value, node.lineno, ast.unparse(node)))
+    return sorted(set(out))
+
+
+def test_no_private_name_used_outside_its_module():
+    allowed = {**UNTIL_PARAMS_REWRITE, **UNTIL_OBSERVERS}
+    uses = private_uses(REPO)
+    assert [f"{f}:{line}: {what}" for f, name, line, what in uses if (f, name) not in allowed] == []
+    assert sorted(set(allowed) - {(f, name) for f, name, *_ in uses}) == [], "fixed: remove from the allow-list"
+
+
+@pytest.mark.parametrize("text", [
+    "from diffctrl.m import _x\n", "from diffctrl import m\nm._x()\n", "import diffctrl.m as mm\nmm._x\n",
+    "import diffctrl.m\ndiffctrl.m._x\n", "from diffctrl import p\np.m._x\n", "import diffctrl._m\n",
+    "import importlib\nm = importlib.import_module('diffctrl.m')\nm._x\n", "from diffctrl import m\ngetattr(m, '_x')\n",
+    "import sys\nsys.path.insert(0, str(ROOT / 'experiments'))\nimport s\ns._x\n"])
+def test_private_uses_are_found(tmp_path, text):
+    root = write_tree(tmp_path, {"diffctrl/__init__.py": "", "diffctrl/m.py": "def _x(): pass\n_x()\n",
+                                 "diffctrl/_m.py": "", "diffctrl/p/__init__.py": "", "diffctrl/p/m.py": "_x = 1\n",
+                                 "experiments/s.py": "_x = 1\n", "tests/t.py": text,
+                                 "tests/ok.py": "import os\nfrom diffctrl import m\nos._exit\nm.__doc__\n"})
+    assert [use[:2] for use in private_uses(root)] == [("tests/t.py", "_m" if "diffctrl._m" in text else "_x")]
 
 
 def test_no_file_over_400_lines():
