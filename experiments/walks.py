@@ -184,6 +184,7 @@ def summary(res: dict) -> dict:
     if "a_declarations" in res:
         present = {k: v for k, v in res["a_declarations"].items() if v}
         out["a_places"] = {k: v["places"] for k, v in present.items()}
+        out["a_defaults"] = {k: v["defaults"] for k, v in present.items()}
         out["a_total_places"] = sum(out["a_places"].values())
     if "config_entries" in res.get("tune", {}):
         t = res["tune"]
@@ -205,8 +206,9 @@ def side_by_side(results: dict) -> dict:
     """Each number of the walks, tree beside tree; walk (a) summed over the fields every tree has."""
     sums = {n: r["summary"] for n, r in results.items()}
     common = set.intersection(*(set(s.get("a_places", {})) for s in sums.values()))
-    out = {"a_places_of_common_fields": {n: sum(s["a_places"][f] for f in common) for n, s in sums.items() if "a_places" in s},
-           "a_common_fields": sorted(common)}
+    out = {f"a_{what}_of_common_fields": {n: sum(s[f"a_{what}"][f] for f in common) for n, s in sums.items() if "a_places" in s}
+           for what in ("places", "defaults")}
+    out["a_common_fields"] = sorted(common)
     for key in sorted({k for s in sums.values() for k in s if k.startswith(("b_", "c_"))}):
         out[key] = {n: s.get(key) for n, s in sums.items()}
     return out
@@ -216,7 +218,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tree", action="append", default=[], metavar="NAME=PATH", help="a checkout to measure")
     ap.add_argument("--commit", action="append", default=[], metavar="NAME=REV",
-                    help=f"a commit of this repository to measure (default with no --tree: now=. before={BEFORE})")
+                    help=f"a commit of this repository to measure (with neither option: now=. and before={BEFORE})")
     ap.add_argument("--parts", default="a,b,c", help="which walks (default a,b,c)")
     ap.add_argument("--out", default=str(ROOT / f"experiments/results/walks/{datetime.date.today()}.json"))
     ap.add_argument("--child", help=argparse.SUPPRESS)
@@ -226,8 +228,9 @@ def main():
     if args.child:
         print(json.dumps(child(args.child, Path(args.root), Path(args.work))))
         return
-    trees = [t.split("=", 1) for t in args.tree] or [["now", str(ROOT)]]
-    commits = [c.split("=", 1) for c in args.commit] or ([] if args.tree else [["before", BEFORE]])
+    trees, commits = [t.split("=", 1) for t in args.tree], [c.split("=", 1) for c in args.commit]
+    if not trees and not commits:
+        trees, commits = [["now", str(ROOT)]], [["before", BEFORE]]
     parts, results = set(args.parts.split(",")), {}
     with tempfile.TemporaryDirectory(prefix="diffctrl-walks-") as tmp:
         for name, rev in commits:
@@ -240,7 +243,7 @@ def main():
         for name, path, *sha in trees:
             results[name] = measure(name, Path(path).resolve(), parts, Path(tmp))
             if sha:
-                results[name].update(root=f"git archive {sha}", commit=sha[0])
+                results[name].update(root=f"git archive {sha[0]}", commit=sha[0])
             results[name]["summary"] = summary(results[name])
             print(name, json.dumps(results[name]["summary"], indent=1), flush=True)
     from diffctrl import io
