@@ -209,7 +209,8 @@ def write_tree(root: Path, files: dict) -> Path:
 
 @pytest.mark.parametrize("case", [
     # two scripts, one on the other's sys.path entry (experiments/profile_jaka.py <-> jaka_terms_ab.py was one)
-    {"experiments/a.py": "import sys\nsys.path.insert(0, 'x')\nimport b\n", "experiments/b.py": "def f():\n    import a\n"},
+    {"experiments/a.py": "import sys\nsys.path.insert(0, 'x')\nimport b\n",
+     "experiments/b.py": "def f():\n    import a\n"},
     # a script reaching the tests' folder through sys.path, a test importing the script back
     {"experiments/a.py": "import sys\nsys.path.insert(0, str(ROOT / 'tests'))\nimport cases\n",
      "tests/cases.py": "import experiments.a\n"},
@@ -232,7 +233,7 @@ UNTIL_PARAMS_REWRITE = {
     ("diffctrl/plots/paper.py", "_context"): "config.build.nominal_model(cfg) -> (model, nominal params)",
     ("diffctrl/plots/paper.py", "_assemble"): "(the same nominal_model)",
     ("diffctrl/plots/paper.py", "_values"): "(the same nominal_model)",
-    ("experiments/tune_cliff.py", "_run"): "tune.loss.run_scenario(problem, loop, theta, eps, scenario, key, trajectory)",
+    ("experiments/tune_cliff.py", "_run"): "tune.loss.run_scenario(problem, loop, theta, eps, scenario, key)",
     ("tests/test_declared_once.py", "_context"): "config.build.build_context(cfg)",
 }
 # ... and the one whose name lives in observers/ (another helper's files)
@@ -244,9 +245,10 @@ def private(name: str) -> bool:
 
 
 def private_uses(root: Path) -> list[tuple[str, str, int, str]]:
-    """(file, private name, line, what) for each private name one repository file takes from another: ``from m
-    import _x``, ``import m._x``, ``m._x`` / ``m.sub._x`` on a name bound to a repository module
-    (by import or ``importlib.import_module("...")``), ``getattr(m, "_x")`` and the like."""
+    """(file, private name, line, what) for each private name a repository file takes from another
+    one: ``from m import _x``, ``import m._x``, ``m._x`` / ``m.sub._x`` on a name bound to a
+    repository module (by import or ``importlib.import_module("...")``), ``getattr(m, "_x")`` and
+    the like."""
     files, out = repo_files(root), []
     for path in sorted(set(files.values())):
         tree, dirs = _parsed(path)
@@ -255,8 +257,9 @@ def private_uses(root: Path) -> list[tuple[str, str, int, str]]:
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
                 for a in node.names:
-                    if resolve(a.name):
-                        bound[a.asname or a.name.split(".")[0]] = a.asname and a.name or a.name.split(".")[0]
+                    if resolve(a.name):  # "import a.b" binds a, "import a.b as c" binds c to a.b
+                        top = a.name.split(".")[0]
+                        bound[a.asname or top] = a.name if a.asname else top
                         out += [(rel, part, node.lineno, a.name) for part in a.name.split(".") if private(part)]
             elif isinstance(node, ast.ImportFrom):
                 base = _from_module(node, package)
@@ -281,7 +284,8 @@ def private_uses(root: Path) -> list[tuple[str, str, int, str]]:
             if isinstance(node, ast.Attribute) and private(node.attr) and module_of(node.value):
                 out.append((rel, node.attr, node.lineno, f"{ast.unparse(node.value)}.{node.attr}"))
             elif isinstance(node, ast.Call) and len(node.args) >= 2 and isinstance(node.args[1], ast.Constant) \
-                    and isinstance(node.args[1].value, str) and private(node.args[1].value) and module_of(node.args[0]):
+                    and isinstance(node.args[1].value, str) and private(node.args[1].value) \
+                    and module_of(node.args[0]):
                 out.append((rel, node.args[1].value, node.lineno, ast.unparse(node)))
     return sorted(set(out))
 
@@ -296,8 +300,9 @@ def test_no_private_name_used_outside_its_module():
 @pytest.mark.parametrize("text", [
     "from diffctrl.m import _x\n", "from diffctrl import m\nm._x()\n", "import diffctrl.m as mm\nmm._x\n",
     "import diffctrl.m\ndiffctrl.m._x\n", "from diffctrl import p\np.m._x\n", "import diffctrl._m\n",
-    "import importlib\nm = importlib.import_module('diffctrl.m')\nm._x\n", "from diffctrl import m\ngetattr(m, '_x')\n",
-    "import sys\nsys.path.insert(0, str(ROOT / 'experiments'))\nimport s\ns._x\n"])
+    "import importlib\nm = importlib.import_module('diffctrl.m')\nm._x\n",
+    "from diffctrl import m\ngetattr(m, '_x')\n",
+    f"import sys\nsys.path.insert(0, str(ROOT / '{SCRIPT_DIRS[0]}'))\nimport s\ns._x\n"])
 def test_private_uses_are_found(tmp_path, text):
     root = write_tree(tmp_path, {"diffctrl/__init__.py": "", "diffctrl/m.py": "def _x(): pass\n_x()\n",
                                  "diffctrl/_m.py": "", "diffctrl/p/__init__.py": "", "diffctrl/p/m.py": "_x = 1\n",

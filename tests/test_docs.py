@@ -79,7 +79,7 @@ def test_the_readme_layout_names_every_module_and_nothing_else():
     assert sorted(n for n in named if not (PKG / n).exists()) == [], "named in the README's layout, not there"
 
 
-def test_the_layout_check_sees_a_missing_and_a_stale_module():
+def test_layout_names_reads_paths_and_bare_names_in_their_rows_folder():
     text = "x\n## Layout\n\n```\ndiffctrl/core.py   loop;  timebase.py  time\ndiffctrl/tune/  a.py, b.py\n```\n"
     assert layout_names(text) == {"core.py", "timebase.py", "tune/", "tune/a.py", "tune/b.py"}
 
