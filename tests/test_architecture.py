@@ -225,16 +225,11 @@ def test_import_circles_are_found(tmp_path, case):
 # A private name (one underscore) belongs to its module: a name another module needs is public,
 # with a docstring.  tests/ are held to it too: a test reaching a private name pins a detail that
 # the module may change, so what a test needs is public or tested through what is.
-# Until the params rewrite (config/build.py, tune/{loss,problem,...}.py) lands: the hits whose
-# name lives in those files, with the public name proposed (file, name: proposal).
+# Until the params rewrite (config/build.py, tune/{loss,problem,...}.py) is done: the hits whose
+# name lives in those files, with the public name proposed (file, name: proposal).  Its first step
+# (main at 0bea6c7) made config._dtype, build._context and build._assemble public.
 UNTIL_PARAMS_REWRITE = {
-    ("diffctrl/config/__init__.py", "_dtype"): "config.build.run_dtype(cfg), exported by the package",
-    ("diffctrl/tune/problem.py", "_dtype"): "config.run_dtype(cfg)",
-    ("diffctrl/plots/paper.py", "_context"): "config.build.nominal_model(cfg) -> (model, nominal params)",
-    ("diffctrl/plots/paper.py", "_assemble"): "(the same nominal_model)",
-    ("diffctrl/plots/paper.py", "_values"): "(the same nominal_model)",
     ("experiments/tune_cliff.py", "_run"): "tune.loss.run_scenario(problem, loop, theta, eps, scenario, key)",
-    ("tests/test_declared_once.py", "_context"): "config.build.build_context(cfg)",
 }
 # ... and the one whose name lives in observers/ (another helper's files)
 UNTIL_OBSERVERS = {("tests/test_implicit_observer.py", "_forcing"): "observers.ndo.forcing(params, x2, f)"}
