@@ -191,6 +191,7 @@ def summary(res: dict) -> dict:
         out["b_config_call_sites"], out["b_config_entries"] = t["config_entries"]["call_sites"], t["config_entries"]["entries"]
         out["b_files_calling_config"] = len(t["config_entries"]["caller_files"])
         out["b_config_functions_entered"] = len(t["config_entries"]["functions"])
+        # param_builder's params function up to 49c8430: a config copy and build_params per call
         out["b_param_builder_traces"] = t["config_entries"]["functions"].get("diffctrl/config/build.py:make", 0)
         out["b_diffctrl_files_visited"] = len(t["files_visited"])
     runs = {j: res[j] for j in JOBS if "modules" in res.get(j, {})}
