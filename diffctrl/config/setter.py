@@ -112,7 +112,8 @@ class FieldSetter:
             check_traceable(cfg, path)
         self.cfg, self.fields, self.where = cfg, tuple(fields), where
         self.dtype = run_dtype(cfg)
-        self.sizes = {p: (len(v) if isinstance(v := get_field(cfg, p), list) else None) for p in self.fields}
+        self.config_values = {p: get_field(cfg, p) for p in self.fields}  # the config's own (plain data)
+        self.sizes = {p: len(v) if isinstance(v, list) else None for p, v in self.config_values.items()}  # joints or None
         self.targets = leaf_targets(cfg)
         self._values = self._params = None
 
@@ -162,6 +163,16 @@ class FieldSetter:
             for leaf in self.targets.get(path, ()):
                 params = replace_at(params, leaf, v)
         return params
+
+    def read(self, params: core.LoopParams, values: dict) -> dict:
+        """{path: plain value} of the fields of ``values`` as ``params`` holds them, in the run's
+        dtype, shaped like the config's fields (a list per joint): a leaf field read from its
+        leaf, a field the build derives from (no leaf to read) from ``values``."""
+        out = {}
+        for p, v in values.items():
+            x = np.asarray(self.get(params, p) if self.leaf(p) else np.asarray(v, self.dtype), np.float64)
+            out[p] = np.broadcast_to(x, (self.sizes[p],)).tolist() if self.sizes[p] else float(x)
+        return out
 
     def get(self, params: core.LoopParams, path: str):
         """The value of the leaf field ``path`` in ``params``."""

@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from diffctrl import config as config_lib
 from diffctrl import io
 from diffctrl.tune.checkpoint import (CHECKPOINT, History, identity, load_checkpoint, read_scales,
                                       save_checkpoint)
@@ -45,11 +44,10 @@ class TuneResult(NamedTuple):
 
 def gains_report(problem: Problem, theta: dict) -> dict:
     """Physical values as plain Python, shaped like the config fields (lists per joint)."""
-    out = {}
+    out, sizes = {}, problem.setters["eval"].sizes
     for p, g in problem.gains(theta).items():
         v = np.asarray(g, np.float64)
-        base = config_lib.get_field(problem.cfg, p)
-        out[p] = np.broadcast_to(v, (len(base),)).tolist() if isinstance(base, list) else float(v)
+        out[p] = np.broadcast_to(v, (sizes[p],)).tolist() if sizes[p] else float(v)
     return out
 
 

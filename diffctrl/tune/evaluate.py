@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffctrl import config as config_lib
 from diffctrl import core, io, metrics as metrics_lib
 from diffctrl.tune.problem import Problem, memo, memo_jit
 
@@ -31,8 +30,8 @@ def _scenarios(problem: Problem):
     """(values, keys, n held-out, n validation): the nominal case (the config's own scenario fields
     and ``run.seed``'s key), the held-out batch, then the validation batch."""
     (vals, keys), (vv, kv) = problem.sets["eval"], problem.sets["val"]
-    nominal = {p: jnp.broadcast_to(jnp.asarray(config_lib.get_field(problem.cfg, p), v.dtype), v.shape[1:])
-               for p, v in vals.items()}
+    config_values = problem.setters["eval"].config_values
+    nominal = {p: jnp.broadcast_to(jnp.asarray(config_values[p], v.dtype), v.shape[1:]) for p, v in vals.items()}
     V = {p: jnp.concatenate([nominal[p][None], v, vv[p]]) for p, v in vals.items()}
     K = jnp.concatenate([jax.random.PRNGKey(problem.cfg["run"]["seed"])[None], keys, kv])
     return V, K, keys.shape[0], kv.shape[0]
@@ -41,8 +40,8 @@ def _scenarios(problem: Problem):
 def _shape(problem: Problem, path: str) -> tuple:
     """A gain's shape as the config holds it: (joints,) for a per-joint field (a shared tuned value
     broadcast, as tuned.toml writes it), else ()."""
-    base = config_lib.get_field(problem.cfg, path)
-    return (len(base),) if isinstance(base, list) else ()
+    n = problem.setters["eval"].sizes[path]
+    return (n,) if n else ()
 
 
 def rows(problem: Problem, gains_list: list[dict]) -> list[dict]:
@@ -99,13 +98,9 @@ def tuned_params(problem: Problem, gains: dict):
 def gains_from_params(problem: Problem, params, gains: dict) -> dict:
     """The tuned fields' values as ``params`` (:func:`tuned_params`) holds them, shaped like the
     config's fields (lists per joint), in the evaluation config's dtype (the numbers its rollouts
-    ran with): what ``tuned.toml`` writes.  A field the build derives
-    other leaves from (no leaf of its own to read) takes its value in ``gains``, in that dtype."""
-    setter, out = problem.setters["eval"], {}
-    for p, g in gains.items():
-        v = np.asarray(setter.get(params, p) if setter.leaf(p) else np.asarray(g, setter.dtype), np.float64)
-        out[p] = v.tolist() if isinstance(config_lib.get_field(problem.cfg, p), list) else float(v)
-    return out
+    ran with): what ``tuned.toml`` writes (:meth:`~diffctrl.config.FieldSetter.read`; a field the
+    build derives other leaves from takes its value in ``gains``)."""
+    return problem.setters["eval"].read(params, gains)
 
 
 def tuned_config(problem: Problem, gains: dict) -> dict:
@@ -115,7 +110,7 @@ def tuned_config(problem: Problem, gains: dict) -> dict:
     for path, v in gains.items():
         sec, _, key = path.partition(".")
         cfg[sec][key] = v
-    if config_lib.constraint_follows_k_a(cfg):
+    if cfg["task"]["follow_k_a"]:
         cfg["task"].pop("constraint")
     return cfg
 

@@ -165,20 +165,20 @@ def start_value(base: dict, settings: Settings, path: str):
     return v
 
 
-def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple[dict, dict, dict]:
-    """(shapes, maps, k_lo): path -> shape of θ[path] ((n,) per joint, () shared), its
-    :class:`FieldMap`, and the barrier bound's floor (k_a only), checked against the config
-    and against the starting values (:func:`start_value`)."""
+def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple[dict, dict, dict, dict]:
+    """(shapes, maps, k_lo, start): path -> shape of θ[path] ((n,) per joint, () shared), its
+    :class:`FieldMap`, the barrier bound's floor (k_a only), checked against the config and
+    against the starting values, and those values (:func:`start_value`)."""
     n = len(base["plant"]["q0"])
     horizon = max(base["run"]["horizon"], cfg_train["run"]["horizon"])
     xd_max = config_lib.reference_max_abs(base["reference"], horizon, base["plant"])
     bound = config_lib.controller_kind(base["controller"]["kind"]).bound
     bound_path = f"controller.{bound}" if bound else None
-    shapes, maps, k_lo = {}, {}, {}
+    shapes, maps, k_lo, start_values = {}, {}, {}, {}
     for spec in settings.fields:
         path = spec.path
         field = lookup_schema(base, path)
-        value = start_value(base, settings, path)
+        value = start_values[path] = start_value(base, settings, path)
         start = f"tune.init.{path}" if path in dict(settings.init) else path
         for d in dict.fromkeys([jnp.dtype(dtype).name, base["run"]["dtype"]]):  # the training and evaluation dtypes
             big = float(np.finfo(d).max)
@@ -206,4 +206,4 @@ def parametrise(base: dict, cfg_train: dict, settings: Settings, dtype) -> tuple
                               f"tune.allow_plant = true to tune {path} anyway (e.g. to fit a model)")
         if lo is not None:
             k_lo[path] = jnp.asarray(lo, dtype)
-    return shapes, maps, k_lo
+    return shapes, maps, k_lo, start_values

@@ -15,7 +15,7 @@ import numpy as np
 from diffctrl import config as config_lib
 from diffctrl import core, scenarios
 from diffctrl.config import ConfigError
-from diffctrl.tune.params import RESERVED, parametrise, start_value
+from diffctrl.tune.params import RESERVED, parametrise
 from diffctrl.tune.settings import FORWARD_MAX_PARAMS, Settings, parse_settings
 
 
@@ -40,6 +40,7 @@ class Problem(NamedTuple):
     dtype: Any
     maps: dict  # path -> params.FieldMap (θ <-> physical value)
     setters: dict  # "train" | "eval" -> config.FieldSetter of the scenario fields, the gains (and observer.eps)
+    start: dict  # path -> the starting value (tune.init's, else the config's; physical, as the config holds it)
 
     @property
     def n_params(self) -> int:
@@ -62,7 +63,7 @@ class Problem(NamedTuple):
     def initial_theta(self) -> dict:
         """θ of the starting values (the start of every method): ``tune.init``'s, else the
         config's own values."""
-        return self.theta({p: start_value(self.cfg, self.settings, p) for p in self.shapes})
+        return self.theta(self.start)
 
 
 def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
@@ -92,7 +93,7 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
     if tuned_ref and "controller.k_a" in settings.paths:
         raise ConfigError(f"tune.fields: {tuned_ref[0]} is tuned with controller.k_a, which is kept feasible "
                           f"against the config's reference: tune one of them")
-    shapes, maps, k_lo = parametrise(base, cfg_train, settings, dtype)
+    shapes, maps, k_lo, start = parametrise(base, cfg_train, settings, dtype)
 
     # static loops that cover every draw (actuator.inverse_span raised to the widest tau_max)
     loop_f = config_lib.build_loop(scenarios.static_config(cfg_train, spec))
@@ -122,7 +123,7 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
     return Problem(settings=settings, cfg=base, cfg_train=cfg_train, loop_forward=loop_f,
                    loop_reverse=loop_r, loop_eval=loop_e, shapes=shapes, k_lo=k_lo,
                    spec=spec, sets=sets, weights=dict(settings.weights), grad_mode=mode, dtype=dtype, maps=maps,
-                   setters=setters)
+                   setters=setters, start=start)
 
 
 
