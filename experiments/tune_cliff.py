@@ -96,10 +96,10 @@ def main() -> int:
     t_ok, t_bad = ts[max(cliff - 1, 0)], ts[cliff]
     vals, keys = p.sets["train"]
     ok0 = np.asarray(jax.device_get(jax.jit(lambda x: jax.vmap(
-        lambda v, k: loss_lib._run(p, p.loop_forward, unravel(x), p.settings.eps_end, v, k)[0]["status"])(vals, keys))(
+        lambda v, k: loss_lib.run_scenario(p, p.loop_forward, unravel(x), p.settings.eps_end, v, k)[0]["status"])(vals, keys))(
         jnp.asarray(x0 + t_bad * d, p.dtype))))
     i = int(np.argmax(ok0 != 0)) if (ok0 != 0).any() else 0  # a scenario that fails past the cliff
-    run = jax.jit(lambda x, v, k: loss_lib._run(p, p.loop_forward, unravel(x), p.settings.eps_end, v, k, trajectory=True))
+    run = jax.jit(lambda x, v, k: loss_lib.run_scenario(p, p.loop_forward, unravel(x), p.settings.eps_end, v, k, trajectory=True))
     sides = {}
     for name, t in (("before", t_ok), ("after", t_bad)):
         mt, tr = jax.device_get(run(jnp.asarray(x0 + t * d, p.dtype), jax.tree.map(lambda a: a[i], vals), keys[i]))

@@ -225,16 +225,6 @@ def test_import_circles_are_found(tmp_path, case):
 # A private name (one underscore) belongs to its module: a name another module needs is public,
 # with a docstring.  tests/ are held to it too: a test reaching a private name pins a detail that
 # the module may change, so what a test needs is public or tested through what is.
-# Until the params rewrite (config/build.py, tune/{loss,problem,...}.py) is done: the hits whose
-# name lives in those files, with the public name proposed (file, name: proposal).  Its first step
-# (main at 0bea6c7) made config._dtype, build._context and build._assemble public.
-UNTIL_PARAMS_REWRITE = {
-    ("experiments/tune_cliff.py", "_run"): "tune.loss.run_scenario(problem, loop, theta, eps, scenario, key)",
-}
-# ... and the one whose name lives in observers/ (another helper's files)
-UNTIL_OBSERVERS = {("tests/test_implicit_observer.py", "_forcing"): "observers.ndo.forcing(params, x2, f)"}
-
-
 def private(name: str) -> bool:
     return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
 
@@ -286,7 +276,7 @@ def private_uses(root: Path) -> list[tuple[str, str, int, str]]:
 
 
 def test_no_private_name_used_outside_its_module():
-    allowed = {**UNTIL_PARAMS_REWRITE, **UNTIL_OBSERVERS}
+    allowed: dict = {}  # (file, name) -> the public name proposed, while one is being made public
     uses = private_uses(REPO)
     assert [f"{f}:{line}: {what}" for f, name, line, what in uses if (f, name) not in allowed] == []
     assert sorted(set(allowed) - {(f, name) for f, name, *_ in uses}) == [], "fixed: remove from the allow-list"

@@ -169,7 +169,7 @@ def test_ndo_exact_step_is_the_matrix_exponential(x64, c1, c2):
     p = ndo.NDOParams(c1=jnp.array([c1]), c2=jnp.array([c2]))
     s = ndo.NDOState(oa=jnp.array([0.3]), ob=jnp.array([-2.0]))
     x2, f, h = jnp.array([0.7]), jnp.array([-1.2]), 3e-3
-    ua, ub = ndo._forcing(p, x2, f)
+    ua, ub = ndo.forcing(p, x2, f)
     A = jnp.array([[-c1, 1.0, ua[0]], [-c2, 0.0, ub[0]], [0.0, 0.0, 0.0]])  # augmented: u held
     ref = jax.scipy.linalg.expm(A * h) @ jnp.array([s.oa[0], s.ob[0], 1.0])
     got = ndo.step_exact(h, p, s, x2, f)

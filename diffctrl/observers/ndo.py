@@ -64,7 +64,8 @@ def step(dt: float, params: NDOParams, state: NDOState, x2, f, x2_next=None) -> 
     return NDOState(oa=state.oa + dt * (wb - params.c1 * innov), ob=state.ob - dt * params.c2 * innov)
 
 
-def _forcing(params: NDOParams, x2, f):
+def forcing(params: NDOParams, x2, f):
+    """The NDO's input terms (u_a, u_b) at the velocity ``x2`` and the model's acceleration ``f``."""
     c1, c2 = params.c1, params.c2
     return c2 * x2 - c1 * f - c1 * c1 * x2, -c2 * (f + c1 * x2)
 
@@ -73,7 +74,7 @@ def step_implicit(dt: float, params: NDOParams, state: NDOState, x2, f, x2_next=
     """Backward-Euler step of Eq. (19): (I − hA) O2⁺ = O2 + h u, solved in closed form; u at the
     step's end (x2 = ``x2_next`` when given, f held)."""
     c1, c2 = params.c1, params.c2
-    ua, ub = _forcing(params, x2 if x2_next is None else x2_next, f)
+    ua, ub = forcing(params, x2 if x2_next is None else x2_next, f)
     ra, rb = state.oa + dt * ua, state.ob + dt * ub
     det = 1.0 + dt * c1 + dt * dt * c2  # (I − hA) = [[1 + h c1, −h], [h c2, 1]]
     return NDOState(oa=(ra + dt * rb) / det, ob=((1.0 + dt * c1) * rb - dt * c2 * ra) / det)
@@ -112,7 +113,7 @@ def step_exact(dt: float, params: NDOParams, state: NDOState, x2, f, x2_next=Non
     (first-order hold; None: x2 held).  With u(t) = u0 + u1 t the particular solution is
     P0 + P1 t, P1 = −A⁻¹ u1, P0 = A⁻¹ (P1 − u0), and O2⁺ = P0 + P1 h + e^{Ah} (O2 − P0)."""
     c1, c2 = params.c1, params.c2
-    ua, ub = _forcing(params, x2, f)
+    ua, ub = forcing(params, x2, f)
     if x2_next is None:
         p1a = p1b = jnp.zeros_like(ua)
     else:

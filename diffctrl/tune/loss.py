@@ -100,7 +100,9 @@ def _term(weight: float, value, scale):
     return weight * jnp.mean(value / scale)
 
 
-def _run(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, trajectory: bool = False):
+def run_scenario(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: dict, key, trajectory: bool = False):
+    """One tuning rollout at θ on one scenario: its metrics (with the loss's tracking terms and,
+    when the loss reads it, slow_time_steady) and its trajectory (None unless ``trajectory``)."""
     params = problem.setters["train"].params({**scenario, **_values(problem, theta, eps)})
     res = core.rollout(loop, params, key, trajectory=trajectory)
     m = tracking(problem, res.metrics)
@@ -126,7 +128,7 @@ def rollout_loss(problem: Problem, loop: core.Loop, theta: dict, eps, scenario: 
 
     ``refs``: {metric: this rollout's reference (joints,)} of ``tune.limits`` (None: no hinge,
     as for the initial scales)."""
-    m, _ = _run(problem, loop, theta, eps, scenario, key)
+    m, _ = run_scenario(problem, loop, theta, eps, scenario, key)
     loss, ok = rollout_value(problem, m, scales, refs)
     return loss, (loss, ok, {k: m[k] for k in LOSS_METRICS + REPORTED})
 
@@ -150,7 +152,7 @@ def rollout_residuals(problem: Problem, loop: core.Loop, theta: dict, eps, scena
     ``e``, the tracking errors q − x_d of the steady window every ``loop.config.save_every``
     steps (flat, rad), and ``terms``, the loss terms of :func:`loss_terms` other than the tracking
     ones (a vector in a fixed order).  Returns ((e, terms), (ℓ, ok, rmse_steady))."""
-    m, traj = _run(problem, loop, theta, eps, scenario, key, trajectory=True)
+    m, traj = run_scenario(problem, loop, theta, eps, scenario, key, trajectory=True)
     parts = loss_terms(problem, m, scales, refs)
     cfg = loop.config
     first = -(-cfg.steady_step // cfg.save_every)  # the first record at or after the window's start
@@ -244,7 +246,7 @@ def metrics_program(problem: Problem):
 
         def one(x, eps, vals, keys):
             def f(v, k):
-                m, _ = _run(problem, problem.loop_forward, unravel(x), eps, v, k)
+                m, _ = run_scenario(problem, problem.loop_forward, unravel(x), eps, v, k)
                 return {n: m[n] for n in names}
             return jax.vmap(f)(vals, keys)
 
