@@ -249,3 +249,19 @@ def test_no_params_leaf_of_a_field_has_a_second_default(section, name, kind):
             if leaf in getattr(t, "_field_defaults", {}):
                 twice.append(f"{t.__name__}.{leaf} (field {section}.{key})")
     assert not twice and by_name, f"params leaves with a default of their own: {twice}"
+
+
+def test_the_tune_table_is_declared_once_by_its_schema():
+    """Every [tune] key is an attribute of Settings typed and defaulted by its SCHEMA Field (the
+    class repeated seven defaults: aggregate, cvar_alpha, rollout_clip, limit_penalty, limit_ref,
+    allow_plant, normalize), and a key declared in the class body too is refused."""
+    from diffctrl.tune import settings
+
+    attrs = {f.name: f for f in dataclasses.fields(settings.Settings)}
+    for key, f in settings.SCHEMA.items():
+        assert attrs[key].metadata.get("field") is f and attrs[key].default == f.default, key
+    assert not [k for k in attrs if k not in settings.SCHEMA and "field" in attrs[k].metadata]
+    parsed = settings.parse_settings({})
+    assert all(getattr(parsed, k) == f.default for k, f in settings.SCHEMA.items())
+    with pytest.raises(TypeError, match="lr declared twice"):
+        settings.schema_fields(type("Twice", (), {"__annotations__": {"lr": float}, "lr": 0.1}))

@@ -193,11 +193,28 @@ def _field_spec(entry) -> FieldSpec:
     return FieldSpec(path, scale, bounds["low"], bounds["high"])
 
 
-@dataclasses.dataclass(frozen=True)
+_PY = {"str": str, "int": int, "float": float, "bool": bool}
+
+
+def schema_fields(cls):
+    """Class decorator: the frozen dataclass ``cls`` plus one keyword-only attribute per key of
+    :data:`SCHEMA`, typed and defaulted by its Field (each ``[tune]`` key declared once, there)."""
+    own = dict(cls.__dict__.get("__annotations__", {}))
+    twice = sorted(set(own) & set(SCHEMA))
+    if twice:
+        raise TypeError(f"Settings: {', '.join(twice)} declared twice, in the class body and in SCHEMA")
+    for key, f in SCHEMA.items():
+        own[key] = _PY[f.kind]
+        setattr(cls, key, dataclasses.field(default=f.default, kw_only=True, metadata={"field": f}))
+    cls.__annotations__ = own
+    return dataclasses.dataclass(frozen=True)(cls)
+
+
+@schema_fields
 class Settings:
-    """The validated ``[tune]`` table: the keys of :data:`SCHEMA` (defaults and meaning there)
-    and the sub-tables fields, weights, run, vary, cmaes, population, lm and limits.  Build it with
-    :func:`parse_settings`."""
+    """The validated ``[tune]`` table: the keys of :data:`SCHEMA` (attributes with the Fields'
+    defaults, declared there once) and the sub-tables fields, weights, run, vary, cmaes,
+    population, lm, init and limits.  Build it with :func:`parse_settings`."""
 
     fields: tuple[FieldSpec, ...]
     weights: tuple[tuple[str, float], ...]
@@ -206,40 +223,10 @@ class Settings:
     cmaes: tuple[tuple[str, Any], ...]  # [tune.cmaes], validated against CMAES_SCHEMA
     lm: tuple[tuple[str, Any], ...]  # [tune.lm], against LM_SCHEMA
     population: tuple[tuple[str, Any], ...]  # [tune.population], against POPULATION_SCHEMA
-    method: str
-    budget: int
-    per_joint: bool
-    transform: str
-    k_a_margin: float
-    steps: int
-    batch: int
-    val_batch: int
-    val_every: int
-    eval_batch: int
-    checkpoint_every: int
-    optimizer: str
-    lr: float
-    lr_end: float
-    schedule: str
-    warmup: int
-    clip: float
-    grad_mode: str
-    segment: int
-    eps_start: float
-    eps_end: float
-    fail_penalty: float
-    select: str
-    aggregate: str = "mean"
-    cvar_alpha: float = 0.25
-    rollout_clip: float = 0.0
     # [tune.init]: (path, value) pairs, value a float or a tuple per joint: where the tuner starts
     # for those tuned fields instead of the config's value (checked by parametrise)
     init: tuple[tuple[str, Any], ...] = ()
     limits: tuple[tuple[str, float], ...] = ()  # [tune.limits]: metric -> ratio to its reference
-    limit_penalty: float = 100.0
-    limit_ref: str = "batch"
-    allow_plant: bool = False  # tune.fields may name fields outside CONTROLLER_SIDE
-    normalize: str = "batch"  # the loss scales (NORMALIZE)
 
     @property
     def paths(self) -> tuple[str, ...]:
