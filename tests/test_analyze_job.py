@@ -1,5 +1,5 @@
 """``diffctrl analyze`` and experiments/analysis_cost.py --smoke, in subprocesses (they enable
-float64 at their entry point)."""
+float64 at their entry point); the analyze job's refusals of bad input in process."""
 import json
 import subprocess
 import sys
@@ -43,9 +43,14 @@ def test_analyze_writes_the_multipliers_margins_and_plots(tmp_path):
     (["--slices", "controller.foo"], "error: unknown field 'controller.foo'"),
     (["--slices", "controller.K", "--factors", "1", "0"], "error: analyze: --factors must be positive numbers, got [1.0, 0.0]"),
 ], ids=["q-star", "field", "factor"])
-def test_analyze_refuses_bad_input_in_one_line_before_computing(tmp_path, args, message):
-    r = cli("analyze", "--out", str(tmp_path / "x"), *args, timeout=300)
-    assert r.returncode == 2 and r.stderr.strip() == message, r.stderr[-2000:]
+def test_analyze_refuses_bad_input_in_one_line_before_computing(tmp_path, capsys, args, message):
+    """In process (cli.main: the same exit code and stderr, without a child's jax import); the
+    job's end-to-end subprocess run is the test above."""
+    from diffctrl import cli as cli_lib
+
+    rc = cli_lib.main(["analyze", "--out", str(tmp_path / "x"), *args])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.strip() == message, err[-2000:]
 
 
 def test_analysis_cost_smoke():
