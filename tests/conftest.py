@@ -1,4 +1,5 @@
 import atexit
+import gc
 import logging
 import os
 import shutil
@@ -26,6 +27,17 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from diffctrl import config  # noqa: E402
+
+# Fewer full garbage collections while the tests trace: tracing a closed loop (its jvp, vmap and
+# scan rules) allocates millions of short-lived objects, and each full collection walks the whole
+# heap (jax, numpy, mujoco, every jaxpr kept) and runs jax's backend collection after it.  The
+# objects alive now (the imported modules) are frozen out of the collections, and the young
+# generations are collected less often; the collector still runs, so cyclic garbage is freed.
+# Tracing the tuner's forward-mode batch gradient twice took 2.5 instead of 3.3-4.0 CPU-s, and
+# test_tune_targets + test_tune_lm 89 instead of 99 CPU-s side by side, peak memory lower
+# (experiments/results/suite/2026-12-24_suite3/).  Numbers are unchanged (GC frees memory only).
+gc.freeze()
+gc.set_threshold(10_000, 20, 100)
 
 SHORT = ["run.horizon=0.5", "run.dt=1e-3", "run.steady_start=0.1", "run.save_every=1"]
 
