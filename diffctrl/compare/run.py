@@ -138,9 +138,12 @@ def fingerprint(cfg: dict) -> str:
 
 
 def _static_key(cfg: dict) -> str:
-    """Methods with equal keys share one compiled loop: their configs differ only in floats."""
-    is_float = lambda v: isinstance(v, float) or (isinstance(v, list) and any(isinstance(x, float) for x in v))
-    key = {**cfg, **{s: {k: v for k, v in cfg[s].items() if not is_float(v)} for s in ("controller", "observer")}}
+    """Methods with equal keys share one compiled loop: their configs differ only in traceable
+    fields (what each field's declaration says, :attr:`diffctrl.spec.Field.static`)."""
+    key = {}
+    for sec, values in cfg.items():
+        fields = config.section_fields(cfg, sec) if isinstance(values, dict) else None
+        key[sec] = values if fields is None else {k: v for k, v in values.items() if k not in fields or fields[k].static}
     return json.dumps(key, sort_keys=True)
 
 
