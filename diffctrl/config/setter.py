@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffctrl import core
-from diffctrl.config.build import (build_params, check_traceable, field_values, get_field, params_from_values,
+from diffctrl.config.build import (check_traceable, field_values, get_field, params_from_values,
                                    plant_and_nominal, run_dtype, section_kinds)
 from diffctrl.errors import ConfigError
 
@@ -61,12 +61,13 @@ class _Reads(dict):
         return super().get(k, default)
 
 
-def leaf_targets(cfg: dict) -> dict[str, tuple]:
+def leaf_targets(cfg: dict, values: dict | None = None) -> dict[str, tuple]:
     """{"section.key": its leaf paths in LoopParams} for every traceable field that is only a
-    leaf (nothing else is derived from it); the other traceable fields are absent."""
+    leaf (nothing else is derived from it); the other traceable fields are absent.  ``values``:
+    the config's :func:`~diffctrl.config.build.field_values`, if the caller has them."""
     kinds_ = section_kinds(cfg)
     with jax.ensure_compile_time_eval():
-        values = field_values(cfg)
+        values = field_values(cfg) if values is None else values
         _, _, ctx = plant_and_nominal(cfg, values)
         out = {}
         for sec in ASSEMBLED:
@@ -114,8 +115,10 @@ class FieldSetter:
         self.dtype = run_dtype(cfg)
         self.config_values = {p: get_field(cfg, p) for p in self.fields}  # the config's own (plain data)
         self.sizes = {p: len(v) if isinstance(v, list) else None for p, v in self.config_values.items()}  # joints or None
-        self.targets = leaf_targets(cfg)
-        self._values = self._params = None
+        with jax.ensure_compile_time_eval():  # concrete arrays, even when made inside a trace
+            self.values = field_values(cfg)  # every traceable field's value, by section (what a rebuild starts from)
+        self.targets = leaf_targets(cfg, self.values)
+        self._params = None
 
     def leaf(self, path: str) -> bool:
         """Whether ``path`` is set by a replace of its leaves (no rebuild)."""
@@ -125,7 +128,7 @@ class FieldSetter:
         """The config's own params (built once, outside any trace)."""
         if self._params is None:
             with jax.ensure_compile_time_eval():
-                self._params = build_params(self.cfg)
+                self._params = params_from_values(self.cfg, self.values)
         return self._params
 
     def params(self, values: dict) -> core.LoopParams:
@@ -147,10 +150,7 @@ class FieldSetter:
         values = self.check(values)
         derived = [p for p in values if p not in self.targets]
         if derived:
-            if self._values is None:
-                with jax.ensure_compile_time_eval():
-                    self._values = field_values(self.cfg)
-            tree = dict(self._values)
+            tree = dict(self.values)
             for path, leaves in self.targets.items():  # the leaf fields as params holds them
                 sec, _, key = path.partition(".")
                 if path not in values:
@@ -168,11 +168,14 @@ class FieldSetter:
         """{path: plain value} of the fields of ``values`` as ``params`` holds them, in the run's
         dtype, shaped like the config's fields (a list per joint): a leaf field read from its
         leaf, a field the build derives from (no leaf to read) from ``values``."""
-        out = {}
-        for p, v in values.items():
-            x = np.asarray(self.get(params, p) if self.leaf(p) else np.asarray(v, self.dtype), np.float64)
-            out[p] = np.broadcast_to(x, (self.sizes[p],)).tolist() if self.sizes[p] else float(x)
-        return out
+        return {p: self.plain(p, self.get(params, p) if self.leaf(p) else np.asarray(v, self.dtype))
+                for p, v in values.items()}
+
+    def plain(self, path: str, value):
+        """``value`` of field ``path`` as the config holds it: a float, or a list per joint (a
+        shared value broadcast)."""
+        x = np.asarray(value, np.float64)
+        return np.broadcast_to(x, (self.sizes[path],)).tolist() if self.sizes[path] else float(x)
 
     def get(self, params: core.LoopParams, path: str):
         """The value of the leaf field ``path`` in ``params``."""

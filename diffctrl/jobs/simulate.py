@@ -51,9 +51,7 @@ def print_metrics(p: dict):
 
 
 def main(args) -> int:
-    from diffctrl import config
-
-    from diffctrl import runner
+    from diffctrl import config, runner
 
     sim = config.load_for_cli(args.config, args.overrides)
     p = runner.simulate(sim, args.out, figures=None if args.no_plots else paper_figures(sim))

@@ -44,11 +44,7 @@ class TuneResult(NamedTuple):
 
 def gains_report(problem: Problem, theta: dict) -> dict:
     """Physical values as plain Python, shaped like the config fields (lists per joint)."""
-    out, sizes = {}, problem.setters["eval"].sizes
-    for p, g in problem.gains(theta).items():
-        v = np.asarray(g, np.float64)
-        out[p] = np.broadcast_to(v, (sizes[p],)).tolist() if sizes[p] else float(v)
-    return out
+    return {p: problem.setters["eval"].plain(p, g) for p, g in problem.gains(theta).items()}
 
 
 def open_folder(problem: Problem, out, *, resume: bool = False, fresh: bool = False) -> io.RunFolder:

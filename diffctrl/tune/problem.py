@@ -126,7 +126,6 @@ def make_problem(cfg: dict, settings: Settings | None = None) -> Problem:
                    setters=setters, start=start)
 
 
-
 # The programs jitted for a problem object (and the evaluation rows they gave), kept for the last
 # MEMO_PROBLEMS problems: a tuning run traces and compiles each of its loops once, a second run of
 # the same problem object (a resume, a notebook cell run again, compare --tuned) none.  Keyed by the
